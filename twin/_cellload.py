@@ -1,0 +1,452 @@
+"""Validate a cell YAML document into :class:`twin.cell.Cell`.
+
+Every error names the file, the line (from the YAML node marks), the field path and what was
+expected, e.g. ``cell.yaml:42: segments[0].points_m[3]: expected 3 numbers, got 2``.
+"""
+
+from __future__ import annotations
+
+import ast
+import difflib
+import math
+import operator
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from twin.cell import (ArmSpec, Cell, DHRow, KeyPose, PositionerSpec, ProcessSpec, Schedule,
+                       SewSegment, TemplateSpec, TransitionSegment)
+from twin.errors import ConfigError
+
+FIT_MODES = ("control", "interpolate", "approximate")
+PARAMETRIZATIONS = ("chord", "centripetal")
+FEED_METHODS = ("exact", "taylor1", "taylor2")
+ORIENTATIONS = ("slerp", "spline")
+# Consecutive seam points closer than this are duplicates (a zero chord breaks the fit).
+MIN_POINT_SPACING_M = 1e-6
+
+
+def _line_map(node, path: str = "", out: dict | None = None) -> dict:
+    """Field path -> 1-based line of its value, from a composed YAML node tree."""
+    out = {} if out is None else out
+    if node is None:
+        return out
+    out.setdefault(path, node.start_mark.line + 1)
+    if isinstance(node, yaml.MappingNode):
+        for k, v in node.value:
+            key = str(k.value)
+            sub = f"{path}.{key}" if path else key
+            out[sub] = v.start_mark.line + 1
+            out.setdefault(sub + ":key", k.start_mark.line + 1)
+            _line_map(v, sub, out)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            sub = f"{path}[{i}]"
+            out[sub] = v.start_mark.line + 1
+            _line_map(v, sub, out)
+    return out
+
+
+_OPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
+        ast.Div: operator.truediv}
+
+
+def _eval_angle(text: str) -> float:
+    """Evaluate ``-pi/2``, ``50/360*pi`` and the like: numbers, ``pi``, + - * / only."""
+    def ev(n):
+        if isinstance(n, ast.Expression):
+            return ev(n.body)
+        if isinstance(n, ast.Constant) and isinstance(n.value, (int, float)) \
+                and not isinstance(n.value, bool):
+            return float(n.value)
+        if isinstance(n, ast.Name) and n.id == "pi":
+            return math.pi
+        if isinstance(n, ast.UnaryOp) and isinstance(n.op, (ast.USub, ast.UAdd)):
+            v = ev(n.operand)
+            return -v if isinstance(n.op, ast.USub) else v
+        if isinstance(n, ast.BinOp) and type(n.op) in _OPS:
+            return _OPS[type(n.op)](ev(n.left), ev(n.right))
+        raise ValueError
+    return ev(ast.parse(text.strip(), mode="eval"))
+
+
+class _Ctx:
+    def __init__(self, file: Path, lines: dict):
+        self.file = file
+        self.lines = lines
+
+    def err(self, path: str, msg: str) -> ConfigError:
+        line = self.lines.get(path)
+        p = path
+        while line is None and p:  # fall back to the nearest parent that has a line
+            p = p.rsplit(".", 1)[0] if "." in p else (p.rsplit("[", 1)[0] if "[" in p else "")
+            line = self.lines.get(p)
+        return ConfigError(msg, file=self.file, line=line, field=path or None)
+
+    # ------------------------------------------------------------- structure
+    def mapping(self, v, path: str, allowed: tuple[str, ...], required: tuple[str, ...] = ()):
+        if not isinstance(v, dict):
+            raise self.err(path, f"expected a mapping with keys {', '.join(allowed)}; "
+                                 f"got {type(v).__name__}")
+        for k in v:
+            if k not in allowed:
+                sub = f"{path}.{k}" if path else str(k)
+                close = difflib.get_close_matches(str(k), allowed, n=1)
+                hint = f"; did you mean '{close[0]}'?" if close else \
+                    f"; expected one of {', '.join(allowed)}"
+                e = self.err(sub, f"unknown key '{k}'{hint}")
+                e.line = self.lines.get(sub + ":key", e.line)
+                raise ConfigError(e.message, file=e.file, line=e.line, field=e.field)
+        for k in required:
+            if k not in v:
+                raise self.err(path, f"missing required key '{k}'")
+        return v
+
+    def seq(self, v, path: str, what: str) -> list:
+        if not isinstance(v, list):
+            raise self.err(path, f"expected a list of {what}, got {type(v).__name__}")
+        return v
+
+    # --------------------------------------------------------------- scalars
+    def number(self, v, path: str, *, positive: bool = False, nonneg: bool = False,
+               angle: bool = False) -> float:
+        if isinstance(v, bool):
+            raise self.err(path, f"expected a number, got {v!r}")
+        if isinstance(v, str) and angle:
+            try:
+                x = _eval_angle(v)
+            except (ValueError, SyntaxError, ZeroDivisionError):
+                raise self.err(path, f"expected a number or an expression of numbers and pi "
+                                     f"such as -pi/2, got {v!r}") from None
+        elif isinstance(v, (int, float)):
+            x = float(v)
+        else:
+            raise self.err(path, f"expected a number, got {type(v).__name__} {v!r}")
+        if not math.isfinite(x):
+            raise self.err(path, f"expected a finite number, got {v!r}")
+        if positive and x <= 0:
+            raise self.err(path, f"expected a number > 0, got {x!r}")
+        if nonneg and x < 0:
+            raise self.err(path, f"expected a number >= 0, got {x!r}")
+        return x
+
+    def integer(self, v, path: str, *, lo: int | None = None, hi: int | None = None) -> int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.err(path, f"expected an integer, got {v!r}")
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            rng = f"{lo if lo is not None else '-inf'}..{hi if hi is not None else 'inf'}"
+            raise self.err(path, f"expected an integer in {rng}, got {v}")
+        return int(v)
+
+    def string(self, v, path: str, choices: tuple[str, ...] | None = None) -> str:
+        if not isinstance(v, str) or not v.strip():
+            raise self.err(path, f"expected a non-empty string, got {v!r}")
+        if choices is not None and v not in choices:
+            raise self.err(path, f"expected one of {', '.join(choices)}, got {v!r}")
+        return v
+
+    def vector(self, v, path: str, n: int | None, *, angle: bool = False) -> np.ndarray:
+        if not isinstance(v, list):
+            raise self.err(path, f"expected a list of {n if n else ''} numbers, "
+                                 f"got {type(v).__name__}".replace("of  ", "of "))
+        if n is not None and len(v) != n:
+            raise self.err(path, f"expected {n} numbers, got {len(v)}")
+        return np.array([self.number(x, f"{path}[{i}]", angle=angle) for i, x in enumerate(v)])
+
+    def points(self, v, path: str) -> np.ndarray:
+        v = self.seq(v, path, "[x, y, z] points in metres")
+        return np.array([self.vector(p, f"{path}[{i}]", 3) for i, p in enumerate(v)]
+                        ).reshape(-1, 3)
+
+    def quaternion(self, v, path: str) -> np.ndarray:
+        q = self.vector(v, path, 4)
+        nq = float(np.linalg.norm(q))
+        if nq == 0.0:
+            raise self.err(path, "expected a unit quaternion [x, y, z, w], got all zeros")
+        if abs(nq - 1.0) > 1e-6:
+            raise self.err(path, f"expected a unit quaternion [x, y, z, w] (norm 1 within "
+                                 f"1e-6), got norm {nq:.9g}")
+        return q / nq
+
+    def pose(self, v, path: str) -> np.ndarray:
+        from twin.transforms import transform_from_pose
+
+        v = self.mapping(v, path, ("position_m", "quaternion_xyzw"),
+                         ("position_m", "quaternion_xyzw"))
+        return transform_from_pose(self.vector(v["position_m"], f"{path}.position_m", 3),
+                                   self.quaternion(v["quaternion_xyzw"],
+                                                   f"{path}.quaternion_xyzw"))
+
+
+def load(path: Path) -> Cell:
+    """Read, parse and validate the cell file at ``path``."""
+    path = Path(path)
+    try:
+        data_bytes = path.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"cannot read cell file: {e.strerror or e}", file=path) from e
+    try:
+        text = data_bytes.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError("not a text file; expected a YAML cell file (UTF-8)", file=path) from e
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError(f"YAML syntax error: {problem}", file=path,
+                          line=None if mark is None else mark.line + 1) from e
+    if not isinstance(data, dict):
+        raise ConfigError(f"expected a YAML mapping (a cell with name, positioner, process, "
+                          f"segments, ...) at the top level, got "
+                          f"{'an empty file' if data is None else type(data).__name__}",
+                          file=path, line=1)
+    ctx = _Ctx(path, _line_map(node))
+    return _build(ctx, data, path)
+
+
+def _build(ctx: _Ctx, d: dict, path: Path) -> Cell:
+    ctx.mapping(d, "", ("name", "arm", "positioner", "T_world_temp", "T_world_temp_sigma",
+                        "template", "process", "segments"),
+                ("positioner", "T_world_temp", "process", "segments"))
+    name = ctx.string(d.get("name", path.stem), "name")
+    arm = _arm(ctx, d.get("arm", {}), path)
+    positioner = _positioner(ctx, d["positioner"])
+    T_world_temp = ctx.pose(d["T_world_temp"], "T_world_temp")
+    template = _template(ctx, d.get("template", {}))
+    process = _process(ctx, d["process"])
+    segments = _segments(ctx, d["segments"], positioner, process)
+    return Cell(name=name, path=path, arm=arm, positioner=positioner,
+                T_world_temp=T_world_temp, template=template, process=process,
+                segments=segments, raw=d)
+
+
+def _arm(ctx: _Ctx, v, cell_path: Path) -> ArmSpec:
+    from twin.transforms import transform_from_pose
+
+    v = ctx.mapping(v, "arm", ("urdf", "base", "flange_link", "tool", "home_rad"))
+    urdf = ctx.string(v.get("urdf", "builtin:sewtwin_arm.urdf"), "arm.urdf")
+    if not (urdf.startswith("builtin:") or urdf.startswith("pybullet_data:")):
+        p = Path(urdf)
+        urdf = str(p if p.is_absolute() else (cell_path.parent / p).resolve())
+    ident = transform_from_pose([0, 0, 0], [0, 0, 0, 1])
+    base = ctx.pose(v["base"], "arm.base") if "base" in v else ident
+    tool = ctx.pose(v["tool"], "arm.tool") if "tool" in v else ident
+    home = ctx.vector(v["home_rad"], "arm.home_rad", None, angle=True) if "home_rad" in v \
+        else None
+    return ArmSpec(urdf=urdf, T_world_base=base,
+                   flange_link=ctx.string(v.get("flange_link", "flange"), "arm.flange_link"),
+                   T_flange_needle=tool, home=home)
+
+
+def _positioner(ctx: _Ctx, v) -> PositionerSpec:
+    from twin.transforms import transform_from_pose
+
+    v = ctx.mapping(v, "positioner", ("dh", "pbase", "lower_rad", "upper_rad",
+                                      "max_velocity_rad_per_s"), ("dh",))
+    rows = ctx.seq(v["dh"], "positioner.dh", "DH rows")
+    if not rows:
+        raise ctx.err("positioner.dh", "expected at least one DH row")
+    dh = []
+    for i, r in enumerate(rows):
+        p = f"positioner.dh[{i}]"
+        r = ctx.mapping(r, p, ("alpha_rad", "a_m", "d_m", "theta_offset_rad"),
+                        ("alpha_rad", "a_m", "d_m"))
+        dh.append(DHRow(alpha=ctx.number(r["alpha_rad"], f"{p}.alpha_rad", angle=True),
+                        a=ctx.number(r["a_m"], f"{p}.a_m"),
+                        d=ctx.number(r["d_m"], f"{p}.d_m"),
+                        theta_offset=ctx.number(r.get("theta_offset_rad", 0.0),
+                                                f"{p}.theta_offset_rad", angle=True)))
+    m = len(dh)
+    pbase = ctx.pose(v["pbase"], "positioner.pbase") if "pbase" in v \
+        else transform_from_pose([0, 0, 0], [0, 0, 0, 1])
+    lower = ctx.vector(v.get("lower_rad", [-math.pi] * m), "positioner.lower_rad", m, angle=True)
+    upper = ctx.vector(v.get("upper_rad", [math.pi] * m), "positioner.upper_rad", m, angle=True)
+    bad = np.flatnonzero(lower >= upper)
+    if bad.size:
+        raise ctx.err(f"positioner.upper_rad[{bad[0]}]",
+                      f"expected upper > lower ({lower[bad[0]]!r}), got {upper[bad[0]]!r}")
+    vmax = ctx.vector(v.get("max_velocity_rad_per_s", [1.0] * m),
+                      "positioner.max_velocity_rad_per_s", m, angle=True)
+    for i, x in enumerate(vmax):
+        if x <= 0:
+            raise ctx.err(f"positioner.max_velocity_rad_per_s[{i}]", f"expected > 0, got {x!r}")
+    return PositionerSpec(dh=tuple(dh), T_last_pbase=pbase, lower=lower, upper=upper,
+                          max_velocity=vmax)
+
+
+def _template(ctx: _Ctx, v) -> TemplateSpec:
+    v = ctx.mapping(v, "template", ("kind", "semi_axes_m", "height_m", "brim_z_m",
+                                    "band_height_m", "mesh"))
+    kind = ctx.string(v.get("kind", "ellipsoid_crown"), "template.kind",
+                      ("ellipsoid_crown", "mesh"))
+    axes = ctx.vector(v.get("semi_axes_m", [0.100, 0.084]), "template.semi_axes_m", 2)
+    if np.any(axes <= 0):
+        raise ctx.err("template.semi_axes_m", f"expected two lengths > 0, got {axes.tolist()}")
+    mesh = ctx.string(v["mesh"], "template.mesh") if "mesh" in v else None
+    if kind == "mesh" and mesh is None:
+        raise ctx.err("template", "missing required key 'mesh' for kind: mesh")
+    return TemplateSpec(kind=kind, semi_axes=axes,
+                        height=ctx.number(v.get("height_m", 0.12), "template.height_m",
+                                          positive=True),
+                        brim_z=ctx.number(v.get("brim_z_m", 0.03), "template.brim_z_m"),
+                        band_height=ctx.number(v.get("band_height_m", 0.025),
+                                               "template.band_height_m", nonneg=True),
+                        mesh=mesh)
+
+
+def _process(ctx: _Ctx, v) -> ProcessSpec:
+    v = ctx.mapping(v, "process", (
+        "sampling_time_s", "feed_m_per_s", "stitch_length_m", "needle_rate_per_min",
+        "nurbs_degree", "fit", "parametrization", "fit_tolerance_m", "feed_method",
+        "orientation", "transition_speed_m_per_s"), ("sampling_time_s", "stitch_length_m"))
+    T = ctx.number(v["sampling_time_s"], "process.sampling_time_s", positive=True)
+    d = ctx.number(v["stitch_length_m"], "process.stitch_length_m", positive=True)
+    if "feed_m_per_s" in v:
+        V = ctx.number(v["feed_m_per_s"], "process.feed_m_per_s", positive=True)
+        n = 60.0 * V / d
+        if "needle_rate_per_min" in v:
+            n_given = ctx.number(v["needle_rate_per_min"], "process.needle_rate_per_min",
+                                 positive=True)
+            if abs(n_given - n) > 1e-9 * n:
+                raise ctx.err("process.needle_rate_per_min",
+                              f"inconsistent with feed_m_per_s and stitch_length_m: V = d n / 60 "
+                              f"needs n = {n:.6g} strokes/min, got {n_given!r}")
+    elif "needle_rate_per_min" in v:
+        n = ctx.number(v["needle_rate_per_min"], "process.needle_rate_per_min", positive=True)
+        V = d * n / 60.0  # paper eq. 2
+    else:
+        raise ctx.err("process", "missing required key 'needle_rate_per_min' or 'feed_m_per_s' "
+                                 "(the feed V = d n / 60)")
+    return ProcessSpec(
+        T=T, V=V, d=d, n=n,
+        degree=ctx.integer(v.get("nurbs_degree", 5), "process.nurbs_degree", lo=1, hi=9),
+        fit=ctx.string(v.get("fit", "interpolate"), "process.fit", FIT_MODES),
+        parametrization=ctx.string(v.get("parametrization", "centripetal"),
+                                   "process.parametrization", PARAMETRIZATIONS),
+        tolerance=ctx.number(v.get("fit_tolerance_m", 1e-4), "process.fit_tolerance_m",
+                             positive=True),
+        feed_method=ctx.string(v.get("feed_method", "exact"), "process.feed_method",
+                               FEED_METHODS),
+        orientation=ctx.string(v.get("orientation", "spline"), "process.orientation",
+                               ORIENTATIONS),
+        transition_speed=ctx.number(v.get("transition_speed_m_per_s", 0.05),
+                                    "process.transition_speed_m_per_s", positive=True),
+    )
+
+
+def _schedule(ctx: _Ctx, v, path: str, m: int) -> Schedule:
+    v = ctx.mapping(v, path, ("hold_rad", "linear_rad", "velocity"))
+    if len(v) != 1:
+        raise ctx.err(path, "expected exactly one of hold_rad, linear_rad, velocity; got "
+                            f"{len(v)}: {', '.join(v) or 'none'}")
+    if "hold_rad" in v:
+        return Schedule("hold", ctx.vector(v["hold_rad"], f"{path}.hold_rad", m, angle=True))
+    if "linear_rad" in v:
+        lv = ctx.mapping(v["linear_rad"], f"{path}.linear_rad", ("from", "to"), ("from", "to"))
+        return Schedule("linear", ctx.vector(lv["from"], f"{path}.linear_rad.from", m, angle=True),
+                        theta_b=ctx.vector(lv["to"], f"{path}.linear_rad.to", m, angle=True))
+    vv = ctx.mapping(v["velocity"], f"{path}.velocity", ("start_rad", "rate_rad_per_s"),
+                     ("start_rad", "rate_rad_per_s"))
+    return Schedule("velocity", ctx.vector(vv["start_rad"], f"{path}.velocity.start_rad", m,
+                                           angle=True),
+                    rate=ctx.vector(vv["rate_rad_per_s"], f"{path}.velocity.rate_rad_per_s", m,
+                                    angle=True))
+
+
+def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) -> tuple:
+    v = ctx.seq(v, "segments", "segments")
+    if not v:
+        raise ctx.err("segments", "expected at least one sewing segment")
+    m = positioner.n_joints
+    out: list = []
+    names: set[str] = set()
+    for i, s in enumerate(v):
+        p = f"segments[{i}]"
+        if not isinstance(s, dict):
+            raise ctx.err(p, f"expected a mapping (a segment), got {type(s).__name__}")
+        kind = ctx.string(s.get("kind", "sew"), f"{p}.kind", ("sew", "transition"))
+        if kind == "sew":
+            ctx.mapping(s, p, ("name", "kind", "positioner", "points_m", "key_poses"),
+                        ("name", "positioner", "points_m", "key_poses"))
+        else:
+            ctx.mapping(s, p, ("name", "kind", "positioner", "duration_s", "lift_m", "via_m"),
+                        ("name", "positioner"))
+        name = ctx.string(s["name"], f"{p}.name")
+        if name in names:
+            raise ctx.err(f"{p}.name", f"duplicate segment name {name!r}; names must be unique")
+        names.add(name)
+        sched = _schedule(ctx, s["positioner"], f"{p}.positioner", m)
+        if kind == "transition":
+            if i == 0 or i == len(v) - 1 or s is None:
+                raise ctx.err(p, "a transition must stand between two sewing segments")
+            dur = None
+            if "duration_s" in s:
+                dur = ctx.number(s["duration_s"], f"{p}.duration_s", positive=True)
+            via = ctx.points(s.get("via_m", []), f"{p}.via_m")
+            out.append(TransitionSegment(
+                name=name, schedule=sched,
+                lift=ctx.number(s.get("lift_m", 0.015), f"{p}.lift_m", nonneg=True),
+                via=via, duration=dur))
+            continue
+        if isinstance(out[-1] if out else None, SewSegment):
+            pass  # two seams back to back: the second starts where the first ends (checked below)
+        pts = ctx.points(s["points_m"], f"{p}.points_m")
+        need = process.degree + 1 if process.fit != "interpolate" else max(2, process.degree + 1)
+        if len(pts) < need:
+            raise ctx.err(f"{p}.points_m", f"expected at least {need} seam points for a degree "
+                                           f"{process.degree} NURBS fit, got {len(pts)}")
+        gaps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        if np.all(np.linalg.norm(pts - pts[0], axis=1) < MIN_POINT_SPACING_M):
+            raise ctx.err(f"{p}.points_m", "zero-length seam: all points coincide")
+        dup = np.flatnonzero(gaps < MIN_POINT_SPACING_M)
+        if dup.size:
+            j = int(dup[0]) + 1
+            raise ctx.err(f"{p}.points_m[{j}]", f"duplicate consecutive seam point (closer than "
+                                                f"{MIN_POINT_SPACING_M} m to point {j - 1})")
+        kps = ctx.seq(s["key_poses"], f"{p}.key_poses", "key poses")
+        if not kps:
+            raise ctx.err(f"{p}.key_poses", "expected at least one key pose")
+        keys, labels = [], []
+        for k, kp in enumerate(kps):
+            kpath = f"{p}.key_poses[{k}]"
+            kp = ctx.mapping(kp, kpath, ("point", "label", "normal", "quaternion_xyzw"),
+                             ("point",))
+            idx = ctx.integer(kp["point"], f"{kpath}.point", lo=0, hi=len(pts) - 1)
+            if keys and idx <= keys[-1].point:
+                raise ctx.err(f"{kpath}.point", f"expected key poses in increasing point order; "
+                                                f"point {idx} after {keys[-1].point}")
+            has_n, has_q = "normal" in kp, "quaternion_xyzw" in kp
+            if has_n == has_q:
+                raise ctx.err(kpath, "expected exactly one of 'normal' (outward fabric normal) "
+                                     "and 'quaternion_xyzw' (needle orientation in pbase)")
+            if has_n:
+                nv = ctx.vector(kp["normal"], f"{kpath}.normal", 3)
+                nn = float(np.linalg.norm(nv))
+                if nn < 1e-9:
+                    raise ctx.err(f"{kpath}.normal", "expected a non-zero normal vector")
+                keys.append(KeyPose(point=idx, normal=nv / nn))
+            else:
+                keys.append(KeyPose(point=idx, q_pbase=ctx.quaternion(
+                    kp["quaternion_xyzw"], f"{kpath}.quaternion_xyzw")))
+            labels.append(str(kp.get("label", f"{name}:{idx}")))
+        out.append(SewSegment(name=name, points=pts, key_poses=tuple(keys), schedule=sched,
+                              key_labels=tuple(labels)))
+    _check_schedule_continuity(ctx, out)
+    return tuple(out)
+
+
+def _check_schedule_continuity(ctx: _Ctx, segs: list) -> None:
+    # The positioner cannot jump: a segment must start where the previous one ended. The
+    # end of a sewing segment depends on its duration, which is known only after feed
+    # sampling; the planner checks those. Here: hold/linear starts against hold/linear ends.
+    for i in range(1, len(segs)):
+        prev, cur = segs[i - 1].schedule, segs[i].schedule
+        end = prev.theta_a if prev.kind == "hold" else prev.theta_b if prev.kind == "linear" \
+            else None
+        if end is not None and np.abs(cur.theta_a - end).max() > 1e-9:
+            raise ctx.err(f"segments[{i}].positioner",
+                          f"positioner jump: this segment starts at {np.round(cur.theta_a, 6).tolist()}"
+                          f" rad but the previous one ends at {np.round(end, 6).tolist()} rad")

@@ -1,0 +1,322 @@
+"""The cell: everything sewtwin knows about one sewing cell, loaded from a YAML file.
+
+:func:`load_cell` reads a cell file with ``yaml.safe_load`` and validates it into the frozen
+dataclasses below. Every number in the file carries its unit in the key name
+(``sampling_time_s``, ``position_m``, ``alpha_rad``); inside the program everything is SI.
+Frames: ``world`` (arm base), ``temp`` (positioner base), ``pbase`` (template reference frame
+after the positioner joints), ``flange`` (arm flange), ``needle`` (TCP, the paper's tool axes:
+Z along the head axis parallel to the fabric, Y along the needle, X opposite to the motion).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "ArmSpec", "DHRow", "PositionerSpec", "TemplateSpec", "Schedule", "KeyPose",
+    "SewSegment", "TransitionSegment", "ProcessSpec", "Cell", "load_cell", "BUILTIN_HAT",
+]
+
+BUILTIN_HAT = Path(__file__).with_name("examples") / "hat.yaml"
+
+
+@dataclass(frozen=True)
+class ArmSpec:
+    """The six-axis (or more) arm.
+
+    Attributes
+    ----------
+    urdf : str
+        Resolved URDF path (``builtin:NAME`` resolves into the shipped ``urdf/`` folder,
+        ``pybullet_data:NAME`` into pybullet's data folder at simulation time; it is then kept
+        as that string).
+    T_world_base : (4, 4) ndarray
+        Pose of the URDF's base link in the world frame (m).
+    flange_link : str
+        Name of the flange link in the URDF.
+    T_flange_needle : (4, 4) ndarray
+        Needle (TCP) frame in the flange frame (m).
+    home : (k,) ndarray or None, rad
+        Joint angles to start IK from.
+    """
+
+    urdf: str
+    T_world_base: np.ndarray
+    flange_link: str
+    T_flange_needle: np.ndarray
+    home: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class DHRow:
+    """One standard Denavit-Hartenberg row: ``Rz(theta+offset) Tz(d) Tx(a) Rx(alpha)``.
+
+    Units: alpha and theta_offset in rad, a and d in m.
+    """
+
+    alpha: float
+    a: float
+    d: float
+    theta_offset: float = 0.0
+
+
+@dataclass(frozen=True)
+class PositionerSpec:
+    """The template positioner (paper Table 1 for the hat cell).
+
+    Attributes
+    ----------
+    dh : tuple of DHRow
+        One row per revolute joint, base (temp) to last frame.
+    T_last_pbase : (4, 4) ndarray
+        The template reference frame pbase in the last DH frame (identity in the paper).
+    lower, upper : (m,) ndarray, rad
+        Joint position limits.
+    max_velocity : (m,) ndarray, rad/s
+        Joint speed limits.
+    """
+
+    dh: tuple[DHRow, ...]
+    T_last_pbase: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    max_velocity: np.ndarray
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.dh)
+
+
+@dataclass(frozen=True)
+class TemplateSpec:
+    """Geometry of the 3D template in pbase (used by the twin for collision and rendering).
+
+    The built-in hat template is a half ellipsoid (the crown) on an elliptic band (the brim
+    band): the brim seam is the ellipse ``x = a cos phi, y = b sin phi, z = brim_z`` and the
+    crown surface ``(x/a)^2 + (y/b)^2 + ((z-brim_z)/h)^2 = 1, z >= brim_z``. Below the brim seam
+    an elliptic band of height ``band_height`` reaches down to the mounting plate.
+
+    Attributes
+    ----------
+    kind : str
+        ``"ellipsoid_crown"`` (the only built-in shape) or ``"mesh"``.
+    semi_axes : (2,) ndarray, m
+        a (front-back, pbase x) and b (side, pbase y) of the brim seam ellipse.
+    height : float, m
+        Crown height h above the brim seam.
+    brim_z : float, m
+        Height of the brim seam plane above the pbase origin.
+    band_height : float, m
+        Height of the band below the brim seam.
+    mesh : str or None
+        Mesh file for ``kind == "mesh"``.
+    """
+
+    kind: str = "ellipsoid_crown"
+    semi_axes: np.ndarray = field(default_factory=lambda: np.array([0.100, 0.084]))
+    height: float = 0.12
+    brim_z: float = 0.03
+    band_height: float = 0.025
+    mesh: str | None = None
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Positioner joint schedule over one segment (local time t from the segment start).
+
+    kind ``"hold"``: theta(t) = theta_a. ``"linear"``: theta_a -> theta_b over the segment's
+    duration. ``"velocity"``: theta(t) = theta_a + rate * t.
+
+    Attributes
+    ----------
+    kind : {"hold", "linear", "velocity"}
+    theta_a : (m,) ndarray, rad
+    theta_b : (m,) ndarray or None, rad
+    rate : (m,) ndarray or None, rad/s
+    """
+
+    kind: str
+    theta_a: np.ndarray
+    theta_b: np.ndarray | None = None
+    rate: np.ndarray | None = None
+
+    def at(self, t, duration: float) -> np.ndarray:
+        """Joint angles (n, m) in rad at local times ``t`` (n,) in s; ``duration`` in s."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if self.kind == "hold":
+            return np.broadcast_to(self.theta_a, (len(t), len(self.theta_a))).copy()
+        if self.kind == "linear":
+            s = np.clip(t / duration, 0.0, 1.0)[:, None] if duration > 0 else np.ones((len(t), 1))
+            return self.theta_a + s * (self.theta_b - self.theta_a)
+        if self.kind == "velocity":
+            return self.theta_a + t[:, None] * self.rate
+        raise ValueError(f"unknown schedule kind {self.kind!r}")
+
+    def velocity(self, t, duration: float) -> np.ndarray:
+        """Joint velocities (n, m) in rad/s at local times ``t`` (n,) in s."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        m = len(self.theta_a)
+        if self.kind == "hold":
+            return np.zeros((len(t), m))
+        if self.kind == "linear":
+            v = (self.theta_b - self.theta_a) / duration if duration > 0 else np.zeros(m)
+            return np.broadcast_to(v, (len(t), m)).copy()
+        return np.broadcast_to(self.rate, (len(t), m)).copy()
+
+
+@dataclass(frozen=True)
+class KeyPose:
+    """A key pose of the needle at a seam point (paper Fig. 5).
+
+    Exactly one of ``q_pbase`` and ``normal`` is set.
+
+    Attributes
+    ----------
+    point : int
+        Index into the segment's seam points.
+    q_pbase : (4,) ndarray or None
+        Needle orientation in pbase, scalar-last.
+    normal : (3,) ndarray or None
+        Outward fabric normal at the point (the direction the seam allowance stands), in
+        pbase. The planner builds the paper's tool frame from it: X = -tangent,
+        Z = -normal (orthogonalised against X), Y = Z x X.
+    """
+
+    point: int
+    q_pbase: np.ndarray | None = None
+    normal: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class SewSegment:
+    """A seam sewn with the needle down.
+
+    Attributes
+    ----------
+    name : str
+    points : (k, 3) ndarray, m
+        Calibrated seam points in pbase, in sewing order.
+    key_poses : tuple of KeyPose
+        In increasing point order.
+    schedule : Schedule
+    key_labels : tuple of str
+        Label of each key pose (``"1"``..``"10"`` in the hat cell), for plots.
+    """
+
+    name: str
+    points: np.ndarray
+    key_poses: tuple[KeyPose, ...]
+    schedule: Schedule
+    key_labels: tuple[str, ...] = ()
+    kind: str = "sew"
+
+
+@dataclass(frozen=True)
+class TransitionSegment:
+    """Needle lifted, moving from the previous seam's end to the next seam's start.
+
+    Attributes
+    ----------
+    name : str
+    schedule : Schedule
+    lift : float, m
+        Clearance along the fabric normal at both ends.
+    via : (k, 3) ndarray, m
+        Extra waypoints in pbase that keep the lifted needle clear of the template.
+    duration : float or None, s
+        Duration; None: from the path length and ``ProcessSpec.transition_speed``.
+    """
+
+    name: str
+    schedule: Schedule
+    lift: float
+    via: np.ndarray
+    duration: float | None = None
+    kind: str = "transition"
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    """Sewing process parameters.
+
+    Attributes
+    ----------
+    T : float, s
+        Sampling time (paper: 0.1 s).
+    V : float, m/s
+        Feed: needle speed relative to the fabric (paper eq. 2: V = d n / 60).
+    d : float, m
+        Stitch length.
+    n : float, strokes/min
+        Needle rate at feed V.
+    degree : int
+        NURBS degree (paper: 5).
+    fit : {"control", "interpolate", "approximate"}
+    parametrization : {"chord", "centripetal"}
+    tolerance : float, m
+        Fit tolerance for ``approximate``.
+    feed_method : {"exact", "taylor1", "taylor2"}
+    orientation : {"slerp", "spline"}
+    transition_speed : float, m/s
+        Nominal needle speed in transitions (relative to the template).
+    """
+
+    T: float
+    V: float
+    d: float
+    n: float
+    degree: int = 5
+    fit: str = "interpolate"
+    parametrization: str = "centripetal"
+    tolerance: float = 1e-4
+    feed_method: str = "exact"
+    orientation: str = "spline"
+    transition_speed: float = 0.05
+
+
+@dataclass(frozen=True)
+class Cell:
+    """A whole sewing cell.
+
+    Attributes
+    ----------
+    name : str
+    path : Path or None
+        The file it was loaded from.
+    arm : ArmSpec
+    positioner : PositionerSpec
+    T_world_temp : (4, 4) ndarray
+        Positioner base in the arm base frame (paper eq. 15, from calibration).
+    template : TemplateSpec
+    process : ProcessSpec
+    segments : tuple of SewSegment | TransitionSegment
+    raw : dict
+        The parsed YAML document (for tools that rewrite the file).
+    """
+
+    name: str
+    path: Path | None
+    arm: ArmSpec
+    positioner: PositionerSpec
+    T_world_temp: np.ndarray
+    template: TemplateSpec
+    process: ProcessSpec
+    segments: tuple
+    raw: dict = field(default_factory=dict)
+
+
+def load_cell(path=None) -> Cell:
+    """Load and validate a cell file; ``None`` loads the built-in hat cell.
+
+    Raises
+    ------
+    twin.errors.ConfigError
+        One error naming the file, the line where known, the field path and what was
+        expected.
+    """
+    from twin._cellload import load  # the validator lives apart from the types
+
+    return load(BUILTIN_HAT if path is None else Path(path))
