@@ -1,0 +1,121 @@
+"""Transitions: the needle lifted, moving from one seam's end to the next seam's start.
+
+Planned in the template frame pbase (the fabric's frame), so the needle keeps its clearance
+from the template however the positioner turns meanwhile. Position: a C2 cubic spline in
+time through ``p_a, p_a + lift n_a, via..., p_b + lift n_b, p_b`` whose end velocities
+equal the seams' feed velocities (V along the tangents), so the needle's velocity relative
+to the fabric is continuous where sewing stops and starts. Orientation: Slerp from the seam
+end's orientation to the next seam start's with a quintic smoothstep in time, so it starts
+and ends at rest and has no jump in orientation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.spatial.transform import Rotation, Slerp
+
+__all__ = ["TransitionPath", "plan_transition", "transition_times"]
+
+
+@dataclass(frozen=True)
+class TransitionPath:
+    """A planned transition in pbase.
+
+    Attributes
+    ----------
+    duration : float, s
+    position : CubicSpline
+        t (s, local) -> p_pbase (3,) m; ``position(t, 1)`` is the velocity (m/s).
+    q_a, q_b : (4,) ndarray
+        Needle orientations in pbase at the start and end (scalar-last).
+    max_speed : float, m/s
+        Largest needle speed relative to the template (sampled densely).
+    """
+
+    duration: float
+    position: CubicSpline
+    q_a: np.ndarray
+    q_b: np.ndarray
+    max_speed: float
+
+    def orientation(self, t) -> np.ndarray:
+        """Needle orientation (n, 4) in pbase at local times ``t`` (n,) in s."""
+        x = np.clip(np.asarray(t, dtype=float) / self.duration, 0.0, 1.0)
+        sigma = x ** 3 * (10.0 - 15.0 * x + 6.0 * x ** 2)  # quintic smoothstep: rest at both ends
+        q_b = self.q_b if np.dot(self.q_a, self.q_b) >= 0 else -self.q_b
+        slerp = Slerp([0.0, 1.0], Rotation.from_quat(np.vstack([self.q_a, q_b])))
+        return slerp(sigma).as_quat()
+
+
+def plan_transition(p_a, v_a, q_a, p_b, v_b, q_b, *, lift: float, via=None,
+                    speed: float, duration: float | None, T: float) -> TransitionPath:
+    """Plan a lifted move in pbase between two seams.
+
+    Parameters
+    ----------
+    p_a, p_b : (3,) array_like, m
+        Needle position at the end of the previous seam and the start of the next, pbase.
+    v_a, v_b : (3,) array_like, m/s
+        Needle velocity relative to the fabric there (feed V along the seam tangent).
+    q_a, q_b : (4,) array_like
+        Needle orientations there (pbase, scalar-last). The fabric normal is the needle
+        frame's -Z axis (the paper's tool frame: Z along the head, pointing at the fabric).
+    lift : float, m
+        Clearance along the fabric normal at both ends.
+    via : (k, 3) array_like or None, m
+        Clearance waypoints in pbase.
+    speed : float, m/s
+        Nominal speed used to choose the duration when ``duration`` is None.
+    duration : float or None, s
+        Duration of the move. None: the waypoint polyline's length / ``speed``, times 1.25 for
+        the curve's extra length, rounded up to a whole number of sampling periods.
+    T : float, s
+        Sampling time (the duration is rounded to it).
+
+    Returns
+    -------
+    TransitionPath
+    """
+    p_a, p_b = np.asarray(p_a, float), np.asarray(p_b, float)
+    q_a, q_b = np.asarray(q_a, float), np.asarray(q_b, float)
+    n_a = -Rotation.from_quat(q_a).as_matrix()[:, 2]
+    n_b = -Rotation.from_quat(q_b).as_matrix()[:, 2]
+    via = np.zeros((0, 3)) if via is None else np.asarray(via, float).reshape(-1, 3)
+    pts = [p_a]
+    if lift > 0:
+        pts.append(p_a + lift * n_a)
+    pts.extend(via)
+    if lift > 0:
+        pts.append(p_b + lift * n_b)
+    pts.append(p_b)
+    pts = np.asarray(pts)
+    chords = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    keep = np.concatenate([[True], chords > 1e-9])
+    pts, chords = pts[keep], chords[chords > 1e-9]
+    if len(pts) < 2:
+        # Same start and end, nothing between: a pause in place.
+        pts = np.vstack([p_a, p_b + 1e-12])
+        chords = np.array([1e-12])
+    if duration is None:
+        duration = max(T, math.ceil(1.25 * chords.sum() / speed / T - 1e-9) * T)
+    knots = np.concatenate([[0.0], np.cumsum(chords)]) / chords.sum() * duration
+    spline = CubicSpline(knots, pts, bc_type=((1, np.asarray(v_a, float)),
+                                              (1, np.asarray(v_b, float))))
+    tt = np.linspace(0.0, duration, 2001)
+    max_speed = float(np.linalg.norm(spline(tt, 1), axis=1).max())
+    return TransitionPath(duration=float(duration), position=spline, q_a=q_a, q_b=q_b,
+                          max_speed=max_speed)
+
+
+def transition_times(duration: float, T: float) -> np.ndarray:
+    """Local sample times strictly inside (0, duration): T, 2T, ... (s), shape (k,).
+
+    The end points belong to the seams on either side.
+    """
+    k = int(math.floor(duration / T + 1e-9))
+    t = np.arange(1, k + 1) * T
+    return t[t < duration - 1e-9]
