@@ -1,0 +1,73 @@
+"""``sewtwin plan``: plan a cell's seams into a trajectory file."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from twin.errors import ConfigError
+
+__all__ = ["register", "run"]
+
+
+def register(sub) -> None:
+    """Add the ``plan`` subcommand to an argparse subparsers object."""
+    p = sub.add_parser(
+        "plan", help="plan the seams of a cell into a trajectory (CSV or JSON)",
+        description="Fit the seams, sample them at constant feed, orient the needle, run the "
+                    "positioner schedule and write the trajectory (design.md's format). With "
+                    "no CELL, the built-in hat cell.")
+    p.add_argument("cell", nargs="?", type=Path, help="cell YAML file (default: built-in hat)")
+    p.add_argument("--out", "-o", type=Path, required=True,
+                   help="trajectory file to write: .csv or .json")
+    p.add_argument("--feed-method", choices=("exact", "taylor1", "taylor2"),
+                   help="feed sampling (default: the cell's process.feed_method)")
+    p.add_argument("--orientation", choices=("slerp", "spline"),
+                   help="orientation between key poses (default: the cell's)")
+    p.add_argument("--joints", action="store_true",
+                   help="solve IK in the twin and add q1..qN (rad) to the file")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Plan and write; print a summary. Returns the exit code."""
+    from twin.cell import load_cell
+    from twin.plan import make_plan
+
+    out = Path(args.out)
+    if out.suffix.lower() not in (".csv", ".json"):
+        raise ConfigError("expected an output file ending in .csv or .json", file=out,
+                          field="--out")
+    if not out.parent.exists():
+        raise ConfigError("the output folder does not exist", file=out, field="--out")
+    cell = load_cell(args.cell)
+    plan = make_plan(cell, feed_method=args.feed_method, orientation=args.orientation)
+    traj = plan.trajectory
+    if args.joints:
+        from twin.sim.ik import solve_trajectory  # pybullet only when asked for
+
+        traj = solve_trajectory(cell, traj)
+    traj.write(out)
+    s = plan.summary()
+    print(f"cell          {cell.name} ({cell.path})")
+    print(f"methods       fit={cell.process.fit} feed={traj.meta['feed_method']} "
+          f"orientation={traj.meta['orientation']}")
+    print(f"samples       {s['samples']}  (T = {cell.process.T:g} s)")
+    print(f"duration      {s['duration_s']:.4f} s")
+    print(f"path length   {s['path_length_m']:.6f} m  (sewn {s['sewn_length_m']:.6f} m)")
+    print(f"max feed err  {s['max_feed_error']:.3e}  (max |dS - V T| / (V T), sewing)")
+    print(f"max drift     {s['max_drift_m']:.3e} m")
+    print(f"fit residual  {s['max_fit_residual_m']:.3e} m  (max at the calibrated points)")
+    for seg in s["segments"]:
+        if seg["kind"] == "sew":
+            print(f"  {seg['name']:<14} sew         {seg['samples']:4d} samples "
+                  f"{seg['duration_s']:8.3f} s {seg['length_m']:.6f} m  "
+                  f"feed err {seg['max_rel_step_error']:.2e}  fit {seg['fit_max_residual_m']:.2e} m")
+        else:
+            print(f"  {seg['name']:<14} transition  {seg['samples']:4d} samples "
+                  f"{seg['duration_s']:8.3f} s {seg['length_m']:.6f} m  "
+                  f"max speed {seg['max_speed_m_per_s']:.4f} m/s")
+    print(f"wrote {out}")
+    sys.stdout.flush()
+    return 0

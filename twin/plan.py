@@ -1,0 +1,291 @@
+"""Compose a Cell into a Trajectory (the paper's Omega, eq. 19).
+
+For every sewing segment: fit the seam points (pbase) with a NURBS curve, sample it at
+constant feed V and sampling time T, orient the needle from the key poses (scheduled by arc
+length, not raw u), run the positioner schedule theta(t), and compose eq. 18::
+
+    T_world_needle(t_i) = T_world_temp @ T_temp_pbase(theta(t_i)) @ T_pbase_needle(u_i)
+
+The needle moves at V relative to the fabric (pbase) whatever the positioner does; the
+world-frame speed is whatever results (paper Fig. 10). Transitions lift the needle and join
+one seam's end to the next seam's start (:mod:`twin.path.transition`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from twin.cell import Cell, SewSegment, TransitionSegment
+from twin.errors import PlanningError
+from twin.path.feed import feed_errors, sample_feed
+from twin.path.fit import fit_curve
+from twin.path.orientation import KeyPoseInterpolator, frame_from_tangent_normal, \
+    make_continuous
+from twin.path.transition import plan_transition, transition_times
+from twin.positioner import forward_kinematics
+from twin.trajectory import Trajectory
+from twin.transforms import transforms_from_poses
+
+__all__ = ["plan_cell", "make_plan", "Plan", "SegmentPlan"]
+
+
+@dataclass
+class SegmentPlan:
+    """One planned segment (local time from the segment's start).
+
+    Attributes
+    ----------
+    name, kind : str
+    t : (k,) ndarray, s
+        Local sample times.
+    u : (k,) ndarray
+        Curve parameter (sewing) or progress 0..1 (transition).
+    p_pbase : (k, 3) ndarray, m
+    q_pbase : (k, 4) ndarray
+        Needle orientation in pbase.
+    theta : (k, m) ndarray, rad
+    feed : (k,) ndarray, m/s
+        Needle speed relative to the fabric.
+    duration : float, s
+    fit, curve, samples, interp, path
+        The fit result, NURBS curve, feed samples and orientation interpolator (sewing), or
+        the transition path (transition).
+    stats : dict
+        JSON-ready figures: length, fit residual, feed error, ...
+    """
+
+    name: str
+    kind: str
+    t: np.ndarray
+    u: np.ndarray
+    p_pbase: np.ndarray
+    q_pbase: np.ndarray
+    theta: np.ndarray
+    feed: np.ndarray
+    duration: float
+    fit: object = None
+    curve: object = None
+    samples: object = None
+    interp: object = None
+    path: object = None
+    stats: dict = field(default_factory=dict)
+
+
+@dataclass
+class Plan:
+    """The planned cell: the trajectory plus each segment's intermediate results."""
+
+    trajectory: Trajectory
+    segments: list
+    cell: Cell
+
+    def summary(self) -> dict:
+        """JSON-ready summary: samples, duration (s), lengths (m), feed and fit figures."""
+        traj = self.trajectory
+        sew = [s.stats for s in self.segments if s.kind == "sew"]
+        return {
+            "samples": len(traj),
+            "duration_s": float(traj.t[-1] - traj.t[0]),
+            "sewn_length_m": float(sum(s["length_m"] for s in sew)),
+            "path_length_m": float(sum(s.stats["length_m"] for s in self.segments)),
+            "max_feed_error": float(max(s["max_rel_step_error"] for s in sew)),
+            "max_drift_m": float(max(s["max_drift_m"] for s in sew)),
+            "max_fit_residual_m": float(max(s["fit_max_residual_m"] for s in sew)),
+            "segments": [s.stats for s in self.segments],
+        }
+
+
+def plan_cell(cell: Cell, *, feed_method: str | None = None,
+              orientation: str | None = None) -> Trajectory:
+    """Plan the cell's whole program and return the Trajectory.
+
+    Parameters
+    ----------
+    cell : Cell
+    feed_method : {"exact", "taylor1", "taylor2"} or None
+        None: the cell's ``process.feed_method``.
+    orientation : {"slerp", "spline"} or None
+        None: the cell's ``process.orientation``.
+
+    Raises
+    ------
+    PlanningError
+        Naming the segment (``segments[i]``) and what is wrong.
+    """
+    return make_plan(cell, feed_method=feed_method, orientation=orientation).trajectory
+
+
+def make_plan(cell: Cell, *, feed_method: str | None = None,
+              orientation: str | None = None) -> Plan:
+    """Like :func:`plan_cell`, also returning every segment's curve, fit and figures."""
+    proc = cell.process
+    feed_method = feed_method or proc.feed_method
+    orientation = orientation or proc.orientation
+    file = cell.path
+    segs: list[SegmentPlan] = []
+    # Sewing segments first (transitions need both neighbours' end states).
+    planned: dict[int, SegmentPlan] = {}
+    for i, seg in enumerate(cell.segments):
+        if isinstance(seg, SewSegment):
+            planned[i] = _plan_sew(cell, i, seg, feed_method, orientation)
+    for i, seg in enumerate(cell.segments):
+        if isinstance(seg, TransitionSegment):
+            planned[i] = _plan_transition(cell, i, seg, planned[i - 1], planned[i + 1])
+    segs = [planned[i] for i in range(len(cell.segments))]
+    _check_continuity(cell, segs)
+
+    # Stitch the segments end to end in time. Sewing segments keep both ends; transitions
+    # hold only interior samples; two seams back to back share the joining sample.
+    parts, t0 = [], 0.0
+    for i, sp in enumerate(segs):
+        t_local, keep = sp.t, np.ones(len(sp.t), bool)
+        if i > 0 and sp.kind == "sew" and segs[i - 1].kind == "sew":
+            keep[0] = False
+        parts.append((sp, t0 + t_local[keep], keep))
+        t0 += sp.duration
+    t = np.concatenate([p[1] for p in parts])
+    name = np.concatenate([np.full(int(p[2].sum()), p[0].name, dtype=object) for p in parts])
+    sewing = np.concatenate([np.full(int(p[2].sum()), p[0].kind == "sew") for p in parts])
+    u = np.concatenate([p[0].u[p[2]] for p in parts])
+    p_pbase = np.concatenate([p[0].p_pbase[p[2]] for p in parts])
+    q_pbase = make_continuous(np.concatenate([p[0].q_pbase[p[2]] for p in parts]))
+    theta = np.concatenate([p[0].theta[p[2]] for p in parts])
+    feed = np.concatenate([p[0].feed[p[2]] for p in parts])
+
+    T_temp_pbase = forward_kinematics(cell.positioner.dh, theta, cell.positioner.T_last_pbase)
+    T_pbase_needle = transforms_from_poses(p_pbase, q_pbase)
+    T_world_needle = cell.T_world_temp @ T_temp_pbase @ T_pbase_needle  # eq. 18
+    q_world = make_continuous(Rotation.from_matrix(T_world_needle[:, :3, :3]).as_quat())
+    if np.any(np.diff(t) <= 0):
+        raise PlanningError("internal: sample times do not increase", file=file)
+    needle_rate = np.where(sewing, 60.0 * feed / proc.d, 0.0)
+    meta = {
+        "cell": cell.name,
+        "cell_file": None if cell.path is None else str(cell.path),
+        "sampling_time_s": proc.T, "feed_m_per_s": proc.V, "stitch_length_m": proc.d,
+        "needle_rate_per_min": proc.n, "nurbs_degree": proc.degree, "fit": proc.fit,
+        "feed_method": feed_method, "orientation": orientation,
+        "positioner_dh": [[r.alpha, r.a, r.d, r.theta_offset] for r in cell.positioner.dh],
+        "T_last_pbase": cell.positioner.T_last_pbase.tolist(),
+        "T_world_temp": cell.T_world_temp.tolist(),
+        "segments": [s.stats for s in segs],
+    }
+    traj = Trajectory(t=t, u=u, segment=name.astype(str), sewing=sewing, p_pbase=p_pbase,
+                      p_world=T_world_needle[:, :3, 3], q_world=q_world, theta=theta,
+                      feed=feed, needle_rate=needle_rate, meta=meta)
+    return Plan(trajectory=traj, segments=segs, cell=cell)
+
+
+def _plan_sew(cell: Cell, i: int, seg: SewSegment, feed_method: str,
+              orientation: str) -> SegmentPlan:
+    proc = cell.process
+    where = f"segments[{i}]"
+    try:
+        fit = fit_curve(seg.points, degree=proc.degree, mode=proc.fit,
+                        parametrization=proc.parametrization, tolerance=proc.tolerance)
+    except ValueError as e:
+        raise PlanningError(f"cannot fit the seam: {e}", file=cell.path,
+                            field=f"{where}.points_m") from e
+    curve = fit.curve
+    samples = sample_feed(curve, proc.V, proc.T, method=feed_method)
+    errs = feed_errors(curve, samples, proc.V, proc.T)
+
+    # Key poses sit at the key seam points; the orientation is scheduled by arc length.
+    u_keys = fit.u_points[[k.point for k in seg.key_poses]]
+    s_keys = curve.cumulative_arc_length(u_keys)
+    C1 = curve.derivatives(u_keys, order=1)[1]
+    tangents = C1 / np.linalg.norm(C1, axis=1, keepdims=True)
+    # The fabric normal is the measured quantity (the flap stands along it between the
+    # clamping plates); the fitted curve's tangent may lean out of the tangent plane by the
+    # fit error. So Z = -normal exactly and the tangent is projected onto the tangent plane.
+    q_keys = []
+    for k, kp in enumerate(seg.key_poses):
+        if kp.q_pbase is not None:
+            q_keys.append(kp.q_pbase)
+            continue
+        try:
+            t_k = tangents[k] - np.dot(tangents[k], kp.normal) * kp.normal
+            q_keys.append(frame_from_tangent_normal(t_k[None], kp.normal[None])[0])
+        except ValueError as e:
+            raise PlanningError(f"normal is parallel to the seam tangent ({e})",
+                                file=cell.path,
+                                field=f"{where}.key_poses[{k}].normal") from e
+    interp = KeyPoseInterpolator(s_keys, np.asarray(q_keys), method=orientation)
+    q = interp(samples.s)
+    p = curve.evaluate(samples.u)
+    theta = seg.schedule.at(samples.t, samples.t[-1])
+    # Feed at each sample: the exact arc length of the step that ends there over its time
+    # (the first sample takes its outgoing step): honest for the Taylor methods too.
+    ds, dt = np.diff(samples.s), np.diff(samples.t)
+    step = ds / dt
+    feed = np.concatenate([[step[0]], step]) if len(step) else np.array([proc.V])
+    stats = {
+        "name": seg.name, "kind": "sew", "samples": int(len(samples.u)),
+        "duration_s": float(samples.t[-1]), "length_m": float(samples.length),
+        "fit_mode": fit.mode, "fit_max_residual_m": float(fit.max_residual),
+        "fit_rms_residual_m": float(fit.rms_residual),
+        "max_rel_step_error": float(errs["max_rel_step_error"]),
+        "max_drift_m": float(errs["max_drift_m"]),
+        "max_rel_chord_error": float(errs["max_rel_chord_error"]),
+        "chord_error_floor": float(errs["chord_error_floor"]),
+        "key_labels": list(seg.key_labels), "key_s_m": s_keys.tolist(),
+    }
+    return SegmentPlan(name=seg.name, kind="sew", t=samples.t, u=samples.u, p_pbase=p,
+                       q_pbase=q, theta=theta, feed=feed, duration=float(samples.t[-1]),
+                       fit=fit, curve=curve, samples=samples, interp=interp, stats=stats)
+
+
+def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPlan,
+                     nxt: SegmentPlan) -> SegmentPlan:
+    proc = cell.process
+    if prev.kind != "sew" or nxt.kind != "sew":
+        raise PlanningError("a transition must stand between two sewing segments",
+                            file=cell.path, field=f"segments[{i}]")
+    V = proc.V
+    t_a = _unit(prev.curve.derivatives([1.0], order=1)[1][0])
+    t_b = _unit(nxt.curve.derivatives([0.0], order=1)[1][0])
+    path = plan_transition(prev.p_pbase[-1], V * t_a, prev.q_pbase[-1], nxt.p_pbase[0],
+                           V * t_b, nxt.q_pbase[0], lift=seg.lift, via=seg.via,
+                           speed=proc.transition_speed, duration=seg.duration, T=proc.T)
+    t = transition_times(path.duration, proc.T)
+    p = path.position(t)
+    v = path.position(t, 1)
+    q = path.orientation(t)
+    theta = seg.schedule.at(t, path.duration)
+    length = float(_polyline_length(path.position(np.linspace(0, path.duration, 4001))))
+    stats = {"name": seg.name, "kind": "transition", "samples": int(len(t)),
+             "duration_s": path.duration, "length_m": length,
+             "max_speed_m_per_s": path.max_speed}
+    return SegmentPlan(name=seg.name, kind="transition", t=t, u=t / path.duration, p_pbase=p,
+                       q_pbase=q, theta=theta, feed=np.linalg.norm(v, axis=1),
+                       duration=path.duration, path=path, stats=stats)
+
+
+def _check_continuity(cell: Cell, segs: list) -> None:
+    for i in range(1, len(segs)):
+        a, b = segs[i - 1], segs[i]
+        seg_b = cell.segments[i]
+        th_end = cell.segments[i - 1].schedule.at([a.duration], a.duration)[0]
+        th_start = seg_b.schedule.at([0.0], b.duration)[0]
+        if np.abs(th_end - th_start).max() > 1e-9:
+            raise PlanningError(
+                f"positioner jump: starts at {np.round(th_start, 6).tolist()} rad but segment "
+                f"'{a.name}' ends at {np.round(th_end, 6).tolist()} rad", file=cell.path,
+                field=f"segments[{i}].positioner")
+        if a.kind == "sew" and b.kind == "sew" and \
+                np.linalg.norm(a.p_pbase[-1] - b.p_pbase[0]) > 1e-6:
+            raise PlanningError(
+                f"seam '{b.name}' does not start where '{a.name}' ends "
+                f"({np.linalg.norm(a.p_pbase[-1] - b.p_pbase[0]):.4g} m apart); put a "
+                f"transition segment between them", file=cell.path, field=f"segments[{i}]")
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _polyline_length(p: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
