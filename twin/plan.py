@@ -31,6 +31,10 @@ from twin.transforms import transforms_from_poses
 
 __all__ = ["plan_cell", "make_plan", "Plan", "SegmentPlan"]
 
+#: A key pose's fabric normal may lean this far (deg) out of the plane normal to the seam
+#: tangent (fit error, rounding) before it is treated as a mistake in the cell file.
+MAX_NORMAL_LEAN_DEG = 15.0
+
 
 @dataclass
 class SegmentPlan:
@@ -207,6 +211,12 @@ def _plan_sew(cell: Cell, i: int, seg: SewSegment, feed_method: str,
             q_keys.append(kp.q_pbase)
             continue
         try:
+            lean = np.degrees(np.arcsin(min(1.0, abs(float(np.dot(tangents[k], kp.normal))))))
+            if lean > MAX_NORMAL_LEAN_DEG:
+                raise PlanningError(
+                    f"the fabric normal must be perpendicular to the seam: it leans "
+                    f"{lean:.1f} deg towards the tangent (at most {MAX_NORMAL_LEAN_DEG} deg)",
+                    file=cell.path, field=f"{where}.key_poses[{k}].normal")
             t_k = tangents[k] - np.dot(tangents[k], kp.normal) * kp.normal
             q_keys.append(frame_from_tangent_normal(t_k[None], kp.normal[None])[0])
         except ValueError as e:
