@@ -1,0 +1,17 @@
+"""Seam path math in the template frame: NURBS curves, fitting, constant-feed sampling.
+
+numpy and scipy only (design.md's dependency rule).
+"""
+
+from twin.path.feed import FeedSamples, feed_errors, sample_feed
+from twin.path.fit import FitResult, fit_curve
+from twin.path.nurbs import NurbsCurve
+
+__all__ = [
+    "NurbsCurve",
+    "FitResult",
+    "fit_curve",
+    "FeedSamples",
+    "sample_feed",
+    "feed_errors",
+]
