@@ -154,6 +154,21 @@ def test_angular_velocity_matches_finite_differences(method):
     np.testing.assert_allclose(interp.angular_velocity(s, np.full(60, 2 * V)), 2 * w, rtol=1e-15)
 
 
+@pytest.mark.parametrize("method", METHODS)
+def test_angular_acceleration_matches_finite_differences_of_rate(method):
+    rng = np.random.default_rng(1234)
+    s_keys, q_keys = random_keys(rng)
+    interp = KeyPoseInterpolator(s_keys, q_keys, method)
+    j = rng.integers(0, len(s_keys) - 1, size=40)
+    s = s_keys[j] + rng.uniform(0.05, 0.95, size=40) * np.diff(s_keys)[j]
+    V, A = 0.05, 0.3  # s(t) = s + V t + A t^2 / 2 around t = 0
+    h = 1e-5
+    a_fd = (interp.angular_velocity(s + V * h + A * h * h / 2, V + A * h)
+            - interp.angular_velocity(s - V * h + A * h * h / 2, V - A * h)) / (2 * h)
+    a = interp.angular_acceleration(s, V, A)
+    np.testing.assert_allclose(a, a_fd, rtol=0, atol=1e-6 * np.abs(a).max())
+
+
 def test_slerp_rate_is_constant_in_s_per_segment():
     # Scheduled in arc length: equal steps in s turn equal angles (eq. 14 in s, not in u).
     rng = np.random.default_rng(1234)
@@ -174,8 +189,20 @@ def test_spline_rate_is_continuous_at_keys_and_slerp_jumps():
     jump_spline = omega_jump_at_keys(spline, V)
     jump_slerp = omega_jump_at_keys(slerp, V)
     assert jump_spline.shape == jump_slerp.shape == (6,)
-    assert np.max(jump_spline) < 1e-6
+    assert np.max(jump_spline) < 1e-7
     assert np.min(jump_slerp) > 0.1
+    # Analytically: the two polynomial pieces meeting at each key (s_k and the float below).
+    inner = s_keys[1:-1]
+    below = np.nextafter(inner, -np.inf)
+    s_all = np.linspace(s_keys[0], s_keys[-1], 1001)
+    for interp, small in ((spline, True), (slerp, False)):
+        dw = interp.angular_velocity(inner, V) - interp.angular_velocity(below, V)
+        rel = np.linalg.norm(dw, axis=1) / np.linalg.norm(
+            interp.angular_velocity(s_all, V), axis=1).mean()
+        assert (np.max(rel) < 1e-12) if small else (np.min(rel) > 0.1)
+    da = spline.angular_acceleration(inner, V) - spline.angular_acceleration(below, V)
+    a_mean = np.linalg.norm(spline.angular_acceleration(s_all, V), axis=1).mean()
+    assert np.max(np.linalg.norm(da, axis=1)) / a_mean < 1e-8  # scipy's solver TOL is 1e-9
     # The one-sided differences agree with slerp's analytic per-segment rate.
     w_minus, w_plus = omega_at_keys(slerp, V)
     np.testing.assert_allclose(w_plus, slerp.angular_velocity(s_keys[1:-1], V), atol=1e-9)

@@ -292,6 +292,39 @@ class KeyPoseInterpolator:
         w *= rate[:, None]
         return w[0] if scalar else w
 
+    def angular_acceleration(self, s, ds_dt=1.0, d2s_dt2=0.0) -> np.ndarray:
+        """Angular acceleration of the interpolated frame.
+
+        Parameters
+        ----------
+        s : (n,) array_like, m or s (the unit of ``s_keys``)
+        ds_dt : float or (n,) array_like
+            Rate of the schedule variable (m/s for arc length).
+        d2s_dt2 : float or (n,) array_like
+            Its rate of change (m/s^2); zero at constant feed.
+
+        Returns
+        -------
+        (n, 3) ndarray, rad/s^2
+            ``d(omega)/dt`` in the frame F the quaternions map into. slerp: zero inside each
+            segment apart from the ``d2s_dt2`` term (its rate jumps at the keys instead);
+            spline: continuous across the keys to scipy's solver tolerance (about 1e-9
+            relative).
+        """
+        s, scalar = _check_s(s)
+        rate = np.broadcast_to(np.asarray(ds_dt, dtype=float), s.shape)
+        acc = np.broadcast_to(np.asarray(d2s_dt2, dtype=float), s.shape)
+        if not (np.all(np.isfinite(rate)) and np.all(np.isfinite(acc))):
+            raise ValueError("Expected finite ds_dt and d2s_dt2")
+        a = self.angular_velocity(s, 1.0) * acc[:, None]
+        if self.n_keys >= 2 and self.method == "spline":
+            _, _, inside = self._locate(s)
+            if np.any(inside):
+                si = s[inside]
+                # Spatial = R * body: the omega x omega term of the frame change vanishes.
+                a[inside] += self._spline(si).apply(self._spline(si, 2)) * rate[inside, None] ** 2
+        return a[0] if scalar else a
+
 
 def omega_at_keys(interp: KeyPoseInterpolator, V: float = 1.0, *,
                   h: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -308,7 +341,9 @@ def omega_at_keys(interp: KeyPoseInterpolator, V: float = 1.0, *,
     V : float
         Path speed ds/dt (m/s when s is arc length).
     h : float, optional
-        Difference step in units of s; default 1e-4 of the shortest key spacing.
+        Difference step in units of s; default 1e-5 of the shortest key spacing (where the
+        O(h^2) truncation and the 1e-16 / h rounding of the rotation vectors balance, about
+        1e-10 relative on seam-like keys).
 
     Returns
     -------
@@ -319,7 +354,7 @@ def omega_at_keys(interp: KeyPoseInterpolator, V: float = 1.0, *,
     if sk.size < 3:
         raise ValueError(f"Expected an interpolator with at least 3 keys, got {sk.size}")
     if h is None:
-        h = 1e-4 * float(np.min(np.diff(sk)))
+        h = 1e-5 * float(np.min(np.diff(sk)))
     if not h > 0:
         raise ValueError(f"Expected a positive step h, got {h!r}")
     s0 = sk[1:-1]
