@@ -15,3 +15,20 @@ __all__ = [
     "sample_feed",
     "feed_errors",
 ]
+
+# Orientation along the seam (key poses: slerp or C2 rotation spline).
+from twin.path.orientation import (  # noqa: E402
+    KeyPoseInterpolator,
+    frame_from_tangent_normal,
+    make_continuous,
+    omega_at_keys,
+    omega_jump_at_keys,
+)
+
+__all__ += [
+    "KeyPoseInterpolator",
+    "frame_from_tangent_normal",
+    "make_continuous",
+    "omega_at_keys",
+    "omega_jump_at_keys",
+]
