@@ -147,6 +147,37 @@ def test_point_velocity_matches_finite_differences_of_mapped_point():
     np.testing.assert_allclose(np.linalg.norm(pts, axis=1), r * rate, rtol=1e-14)
 
 
+def test_moving_needle_velocity_matches_finite_differences_of_composed_path():
+    # A needle on a circle in pbase (speed 0.05 m/s relative to the template) while joint 1
+    # turns at the paper's 50/360*pi rad/s and joint 2 sweeps: the world-frame velocity is
+    # the positioner's point velocity plus the rotated relative velocity.
+    rng = np.random.default_rng(1234)
+    table, rate = paper_table1(), np.array([50 / 360 * np.pi, -0.2])
+    T_last = homogeneous(Rotation.random(random_state=11), [0.0, 0.0, 0.02])
+    r, V = 0.09, 0.05
+    t = rng.uniform(0, 10, size=25)
+
+    def p_of(tt):
+        a = V / r * tt
+        return np.stack([r * np.cos(a), r * np.sin(a), np.full_like(a, 0.03)], axis=1)
+
+    def theta_of(tt):
+        return np.array([0.0, -np.pi / 2]) + tt[:, None] * rate
+
+    def world(tt):
+        T = forward_kinematics(table, theta_of(tt), T_last)
+        return np.einsum("nij,nj->ni", T[:, :3, :3], p_of(tt)) + T[:, :3, 3]
+
+    h = 1e-6
+    v_fd = (world(t + h) - world(t - h)) / (2 * h)
+    a = V / r * t
+    v_rel = V * np.stack([-np.sin(a), np.cos(a), np.zeros_like(a)], axis=1)
+    v = point_velocity(table, theta_of(t), np.tile(rate, (25, 1)), p_of(t), T_last,
+                       v_pbase=v_rel)
+    np.testing.assert_allclose(v, v_fd, rtol=0, atol=1e-9)
+    assert np.ptp(np.linalg.norm(v, axis=1)) > 1e-3  # the world speed is not V
+
+
 def test_bad_arguments_raise_value_error():
     with pytest.raises(ValueError, match="shape"):
         forward_kinematics(paper_table1(), [0.0, 0.0, 0.0])

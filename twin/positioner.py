@@ -277,7 +277,8 @@ def frame_velocity(dh_rows, theta, theta_dot, T_last_pbase=None) -> tuple[np.nda
     return (v[0], w[0]) if single else (v, w)
 
 
-def point_velocity(dh_rows, theta, theta_dot, p_pbase, T_last_pbase=None) -> np.ndarray:
+def point_velocity(dh_rows, theta, theta_dot, p_pbase, T_last_pbase=None, *,
+                   v_pbase=None) -> np.ndarray:
     """Velocity in temp of points fixed in pbase (fabric points) while the positioner turns.
 
     Parameters
@@ -288,13 +289,16 @@ def point_velocity(dh_rows, theta, theta_dot, p_pbase, T_last_pbase=None) -> np.
     p_pbase : (n, 3) array_like, m
         One point per sample, in pbase (a single (3,) point is used for every sample).
     T_last_pbase : (4, 4) array_like, optional
+    v_pbase : (n, 3) array_like, m/s, optional
+        Velocity of the point relative to the template, in pbase (the needle's feed
+        velocity ``C'(u) du/dt``). Default: the point is fixed on the template.
 
     Returns
     -------
     (n, 3) ndarray, m/s
-        ``v_origin + omega x (R_temp_pbase p_pbase)``, in temp. Add
-        ``R_temp_pbase @ dp_pbase/dt`` for a point that also moves on the template (the
-        needle), then rotate by ``R_world_temp`` for the world-frame speed.
+        ``v_origin + omega x (R_temp_pbase p_pbase) + R_temp_pbase v_pbase``, in temp.
+        Rotate by ``R_world_temp`` for the world frame (the speed is the same: T_world_temp
+        is fixed).
     """
     table = dh_table(dh_rows)
     th, single = _theta_batch(theta, table.shape[0])
@@ -306,4 +310,11 @@ def point_velocity(dh_rows, theta, theta_dot, p_pbase, T_last_pbase=None) -> np.
         raise ValueError(f"Expected p_pbase with shape (3,) or ({th.shape[0]}, 3), got {p.shape}")
     R = forward_kinematics(table, th, T_last_pbase)[:, :3, :3]
     out = v + np.cross(w, np.einsum("nij,nj->ni", R, p))
+    if v_pbase is not None:
+        vr = np.asarray(v_pbase, dtype=float)
+        if vr.shape == (3,):
+            vr = np.broadcast_to(vr, p.shape)
+        if vr.shape != p.shape:
+            raise ValueError(f"Expected v_pbase with shape (3,) or {p.shape}, got {vr.shape}")
+        out = out + np.einsum("nij,nj->ni", R, vr)
     return out[0] if single else out
