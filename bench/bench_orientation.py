@@ -32,6 +32,11 @@ def best_time(fn, repeat: int) -> float:
     return best
 
 
+def fd_omega(interp, s: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """The obvious way to get omega without an analytic rate: two evaluations."""
+    return (interp(s + h) * interp(s - h).inv()).as_rotvec() * (V / (2 * h))
+
+
 def random_case(rng: np.random.Generator, k: int = 10):
     s = np.cumsum(rng.uniform(0.02, 0.12, size=k))
     rv = np.cumsum(rng.normal(scale=0.6, size=(k, 3)), axis=0)
@@ -99,7 +104,8 @@ def report_case(name: str, s_keys: np.ndarray, q_keys: np.ndarray) -> None:
 def report_speed(n: int, repeat: int) -> None:
     rng = np.random.default_rng(1234)
     s_keys, q_keys = random_case(rng)
-    s = np.sort(rng.uniform(s_keys[0], s_keys[-1], size=n))
+    # Off the ends by more than the difference step, so the baseline stays in its range.
+    s = np.sort(rng.uniform(s_keys[0] + 1e-5, s_keys[-1] - 1e-5, size=n))
     rots = Rotation.from_quat(q_keys)
     print(f"\nevaluation time, {n} samples, {len(s_keys)} keys (best of {repeat})")
     base_slerp = Slerp(s_keys, rots)
@@ -110,11 +116,11 @@ def report_speed(n: int, repeat: int) -> None:
         ("spline quaternions", KeyPoseInterpolator(s_keys, q_keys, "spline"),
          lambda f: f(s), lambda: base_spline(s).as_quat(), "scipy RotationSpline(s).as_quat()"),
         ("slerp  omega", KeyPoseInterpolator(s_keys, q_keys, "slerp"),
-         lambda f: f.angular_velocity(s, V), lambda: base_slerp(s).as_quat(),
-         "scipy Slerp(s).as_quat()"),
+         lambda f: f.angular_velocity(s, V), lambda: fd_omega(base_slerp, s),
+         "central differences of scipy Slerp"),
         ("spline omega", KeyPoseInterpolator(s_keys, q_keys, "spline"),
-         lambda f: f.angular_velocity(s, V), lambda: base_spline(s, 1),
-         "scipy RotationSpline(s, 1) (body rate only)"),
+         lambda f: f.angular_velocity(s, V), lambda: fd_omega(base_spline, s),
+         "central differences of scipy RotationSpline"),
     ]
     for label, interp, ours, base, base_name in rows:
         t_ours = best_time(lambda: ours(interp), repeat)
