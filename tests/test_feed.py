@@ -150,3 +150,24 @@ def test_zero_speed_curve_is_rejected() -> None:
     c = NurbsCurve(P, np.ones(4), [0, 0, 0, 0.5, 1, 1, 1], 2)
     with pytest.raises(ValueError, match="speed"):
         sample_feed(c, V, T)
+
+
+def test_inverse_seed_is_the_quintic_hermite_of_scipy() -> None:
+    # The seed's Bernstein coefficients are derived by hand; scipy's own constructor of the
+    # same Hermite interpolant is the oracle.
+    from scipy.interpolate import BPoly
+
+    from twin.path.feed import _inverse_seed
+
+    rng = np.random.default_rng(1234)
+    c = _seam_curve(rng)
+    ub, sb = c.arc_length_table()
+    _, d1, d2 = c.derivatives(ub)
+    sp = np.linalg.norm(d1, axis=1)
+    ref = BPoly.from_derivatives(
+        sb, np.column_stack([ub, 1 / sp, -np.einsum("ij,ij->i", d1, d2) / sp ** 4]))
+    seed = _inverse_seed(c)
+    x = rng.uniform(0.0, c.length, 500)
+    np.testing.assert_allclose(seed(x), ref(x), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(seed.derivative(2)(sb[1:-1]), ref.derivative(2)(sb[1:-1]),
+                               rtol=1e-9, atol=1e-9 * np.max(np.abs(ref.derivative(2)(sb))))

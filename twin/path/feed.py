@@ -46,7 +46,8 @@ MIN_LAST_STEP_S = 1e-9
 _NEWTON_ULPS = 64.0
 _NEWTON_ACCEPT = 1e-12
 _NEWTON_MAX_ITER = 60
-_SPEED_GRID_PER_SPAN = 64
+_SPEED_GRID_PER_SPAN = 16
+_FLOOR_GRID_PER_SPAN = 256
 
 
 @dataclass(frozen=True)
@@ -90,9 +91,9 @@ def _check_positive(value: float, name: str, unit: str) -> float:
     return v
 
 
-def _speed_grid(curve: NurbsCurve) -> NDArray[np.float64]:
+def _speed_grid(curve: NurbsCurve, per_span: int = _SPEED_GRID_PER_SPAN) -> NDArray[np.float64]:
     b = curve.breakpoints
-    frac = np.linspace(0.0, 1.0, _SPEED_GRID_PER_SPAN, endpoint=False)
+    frac = np.linspace(0.0, 1.0, per_span, endpoint=False)
     return np.concatenate([(b[:-1, None] + np.diff(b)[:, None] * frac).ravel(), [1.0]])
 
 
@@ -107,15 +108,28 @@ def _check_regular(curve: NurbsCurve) -> None:
 
 
 def _inverse_seed(curve: NurbsCurve) -> BPoly:
-    # Quintic Hermite u(s) through the arc-length table. At an interior knot of reduced
-    # continuity the right-hand derivatives are used; Newton removes the seed's error anyway.
+    """Quintic Hermite u(s) through the arc-length table, matching u, du/ds, d2u/ds2."""
     ub, sb = curve.arc_length_table()
     _, d1, d2 = curve._derivs(ub, 2)
     sp = np.linalg.norm(d1, axis=1)
     du = 1.0 / sp
     ddu = -np.einsum("ij,ij->i", d1, d2) / sp ** 4
-    return BPoly.from_derivatives(sb, np.column_stack([ub, du, ddu]),
-                                  extrapolate=True)
+    # Bernstein coefficients of the quintic Hermite interpolant on each interval of width
+    # h (from B'(0) = 5 (c1 - c0)/h and B''(0) = 20 (c2 - 2 c1 + c0)/h^2, and mirrored at
+    # the right end). BPoly.from_derivatives builds the same polynomial interval by
+    # interval in Python, which dominated the sampling time on long seams. At an interior
+    # knot of reduced continuity the right-hand derivatives are used; Newton removes the
+    # seed's error either way.
+    h = np.diff(sb)
+    y0, y1 = ub[:-1], ub[1:]
+    c = np.empty((6, h.size))
+    c[0] = y0
+    c[1] = y0 + h * du[:-1] / 5.0
+    c[2] = y0 + 2.0 * h * du[:-1] / 5.0 + h ** 2 * ddu[:-1] / 20.0
+    c[3] = y1 - 2.0 * h * du[1:] / 5.0 + h ** 2 * ddu[1:] / 20.0
+    c[4] = y1 - h * du[1:] / 5.0
+    c[5] = y1
+    return BPoly(c, sb, extrapolate=True)
 
 
 def _solve_u(curve: NurbsCurve, targets: NDArray[np.float64]) -> tuple[NDArray[np.float64],
@@ -286,7 +300,7 @@ def feed_errors(curve: NurbsCurve, samples: FeedSamples, V: float, T: float) -> 
     dS = np.diff(s)[:-1]
     C = curve.evaluate(u)
     chord = np.linalg.norm(np.diff(C, axis=0), axis=1)[:-1]
-    grid = np.unique(np.concatenate([_speed_grid(curve), u]))
+    grid = np.unique(np.concatenate([_speed_grid(curve, _FLOOR_GRID_PER_SPAN), u]))
     kappa = curve.curvature(grid)
     out = {
         "max_rel_step_error": float(np.max(np.abs(dS - step)) / step) if dS.size else 0.0,

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import BSpline, make_interp_spline
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from twin.path.nurbs import NurbsCurve
 
@@ -131,7 +132,9 @@ def _interpolate(Q: NDArray[np.float64], p: int, ub: NDArray[np.float64]) -> Nur
     return _bspline_curve(t, np.asarray(spl.c), p)
 
 
-def _lsq(Q: NDArray[np.float64], p: int, ub: NDArray[np.float64], n_ctrl: int) -> NurbsCurve:
+def _lsq(Q: NDArray[np.float64], p: int, ub: NDArray[np.float64],
+         n_ctrl: int) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+    """Least-squares control points with the ends fixed; also the knots and max residual."""
     t = _approx_knots(ub, p, n_ctrl)
     N = BSpline.design_matrix(ub, t, p).toarray()
     ctrl = np.empty((n_ctrl, 3))
@@ -139,8 +142,19 @@ def _lsq(Q: NDArray[np.float64], p: int, ub: NDArray[np.float64], n_ctrl: int) -
     ctrl[-1] = Q[-1]
     # Rows 0 and m are the clamped end conditions, met exactly by ctrl[0] and ctrl[-1].
     rhs = Q[1:-1] - np.outer(N[1:-1, 0], Q[0]) - np.outer(N[1:-1, -1], Q[-1])
-    ctrl[1:-1] = np.linalg.lstsq(N[1:-1, 1:-1], rhs, rcond=None)[0]
-    return _bspline_curve(t, ctrl, p)
+    if n_ctrl > 2:
+        A = N[1:-1, 1:-1]
+        # Normal equations (The NURBS Book eq. 9.66): the knots of eq. 9.69 put a parameter
+        # in every span, so A is well conditioned and Cholesky is safe and several times
+        # faster than an SVD; lstsq remains the fallback.
+        try:
+            ctrl[1:-1] = cho_solve(cho_factor(A.T @ A), A.T @ rhs)
+        except LinAlgError:
+            ctrl[1:-1] = np.linalg.lstsq(A, rhs, rcond=None)[0]
+    # The residual at the fit parameters straight from the design matrix: no curve needed
+    # for the counts that are rejected.
+    worst = float(np.max(np.linalg.norm(N @ ctrl - Q, axis=1)))
+    return t, ctrl, worst
 
 
 def _result(curve: NurbsCurve, Q: NDArray[np.float64], u: NDArray[np.float64],
@@ -207,8 +221,12 @@ def fit_curve(points: ArrayLike, degree: int = 5, mode: str = "interpolate",
     if mode == "interpolate":
         return _result(_interpolate(Q, p, ub), Q, ub, mode)
 
+    # The fewest control points: increase the count until the tolerance is met. The
+    # residual is not monotone in the count, so this is a scan, not a bisection.
     for n_ctrl in range(p + 1, k):
-        res = _result(_lsq(Q, p, ub, n_ctrl), Q, ub.copy(), mode)
-        if res.max_residual <= tolerance:
-            return res
+        t, ctrl, worst = _lsq(Q, p, ub, n_ctrl)
+        if worst <= tolerance:
+            res = _result(_bspline_curve(t, ctrl, p), Q, ub, mode)
+            if res.max_residual <= tolerance:
+                return res
     return _result(_interpolate(Q, p, ub), Q, ub, mode)

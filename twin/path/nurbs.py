@@ -23,6 +23,7 @@ import numpy as np
 from numpy.polynomial.legendre import leggauss
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import BSpline
+from scipy.spatial import cKDTree
 
 __all__ = ["NurbsCurve", "GL_NODES"]
 
@@ -419,9 +420,9 @@ class NurbsCurve:
         b = self._span_breaks
         frac = np.linspace(0.0, 1.0, int(samples_per_span), endpoint=False)
         grid = np.concatenate([(b[:-1, None] + np.diff(b)[:, None] * frac).ravel(), [1.0]])
-        G = self._derivs(grid, 0)[0]
-        d2 = ((X[:, None, :] - G[None, :, :]) ** 2).sum(axis=2)
-        u = grid[np.argmin(d2, axis=1)]
+        # A k-d tree keeps the start search O(n log n) for long seams.
+        _, nearest = cKDTree(self._derivs(grid, 0)[0]).query(X)
+        u = grid[nearest]
         for _ in range(int(newton_steps)):
             C, d1, dd = self._derivs(u, 2)
             r = C - X
