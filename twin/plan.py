@@ -23,7 +23,7 @@ from twin.errors import PlanningError
 from twin.path.feed import feed_errors, sample_feed
 from twin.path.fit import fit_curve
 from twin.path.orientation import KeyPoseInterpolator, frame_from_tangent_normal, \
-    make_continuous
+    make_continuous, omega_jump_at_keys
 from twin.path.transition import plan_transition, transition_times
 from twin.positioner import forward_kinematics
 from twin.trajectory import Trajectory
@@ -242,6 +242,9 @@ def _plan_sew(cell: Cell, i: int, seg: SewSegment, feed_method: str,
         "max_rel_chord_error": float(errs["max_rel_chord_error"]),
         "chord_error_floor": float(errs["chord_error_floor"]),
         "key_labels": list(seg.key_labels), "key_s_m": s_keys.tolist(),
+        # angular-velocity jump at the interior key poses, relative to the mean |omega|
+        "max_omega_jump": float(np.max(omega_jump_at_keys(interp, proc.V)))
+        if len(s_keys) >= 3 else 0.0,
     }
     return SegmentPlan(name=seg.name, kind="sew", t=samples.t, u=samples.u, p_pbase=p,
                        q_pbase=q, theta=theta, feed=feed, duration=float(samples.t[-1]),

@@ -25,6 +25,8 @@ def register(sub) -> None:
                    help="feed sampling (default: the cell's process.feed_method)")
     p.add_argument("--orientation", choices=("slerp", "spline"),
                    help="orientation between key poses (default: the cell's)")
+    p.add_argument("--compare", action="store_true",
+                   help="also print every feed method and orientation side by side")
     p.add_argument("--joints", action="store_true",
                    help="solve IK in the twin and add q1..qN (rad) to the file")
     p.set_defaults(func=run)
@@ -68,6 +70,28 @@ def run(args: argparse.Namespace) -> int:
             print(f"  {seg['name']:<14} transition  {seg['samples']:4d} samples "
                   f"{seg['duration_s']:8.3f} s {seg['length_m']:.6f} m  "
                   f"max speed {seg['max_speed_m_per_s']:.4f} m/s")
+    if args.compare:
+        _compare(cell)
     print(f"wrote {out}")
     sys.stdout.flush()
     return 0
+
+
+def _compare(cell) -> None:
+    """Print the paper's methods beside the corrected ones on this cell."""
+    from twin.plan import make_plan
+
+    print("compare (sewing segments; step error and drift from Gauss-Legendre arc length):")
+    print(f"  {'feed':<8} {'orient':<7} {'samples':>7} {'max |dS-VT|/VT':>15} {'drift m':>10} "
+          f"{'chord err':>10} {'omega jump':>10}")
+    for feed in ("exact", "taylor1", "taylor2"):
+        for orient in ("slerp", "spline"):
+            s = make_plan(cell, feed_method=feed, orientation=orient).summary()
+            sew = [g for g in s["segments"] if g["kind"] == "sew"]
+            print(f"  {feed:<8} {orient:<7} {s['samples']:7d} {s['max_feed_error']:15.3e} "
+                  f"{s['max_drift_m']:10.2e} "
+                  f"{max(g['max_rel_chord_error'] for g in sew):10.2e} "
+                  f"{max(g['max_omega_jump'] for g in sew):10.2e}")
+    floor = max(g["chord_error_floor"] for g in s["segments"] if g["kind"] == "sew")
+    print(f"  chord error floor kappa^2 (V T)^2 / 24 = {floor:.2e}; omega jump = max "
+          f"|w(s_k+) - w(s_k-)| / mean |w| at interior key poses")
