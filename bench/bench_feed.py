@@ -11,9 +11,12 @@ Figures (the last, clamped step excluded from the step figures):
   step err   max |dS_i - V*T| / (V*T), dS_i Gauss-Legendre arc length between samples
   drift      max |s(u_i) - i*V*T|, metres
   chord err  max | |C(u_i+1) - C(u_i)| - V*T | / (V*T)
-  floor      max kappa^2 (V*T)^2 / 24: the chord error an exact arc step must have
+  floor      max kappa^2 (V*T)^2 / 24: how much shorter than V*T the chord of an exact
+             arc step is where the curvature is highest (exact sits at or just below it)
   runtime    best of 5 calls of sample_feed on a fresh curve (arc-length table included), ms
-The script exits 1 if exact misses 1e-10 (step) or 1e-9 m (drift) on any curve.
+For exact, the step error is re-measured with scipy.integrate.quad (an independent
+integrator). The script exits 1 if exact misses 1e-10 (step, either integrator) or 1e-9 m
+(drift) on any curve.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import time
 
 import numpy as np
 import yaml
+from scipy.integrate import quad
 
 from twin.path.feed import FEED_METHODS, feed_errors, sample_feed
 from twin.path.fit import fit_curve
@@ -68,6 +72,16 @@ def _hat_curves() -> tuple[list[tuple[str, NurbsCurve]], float, float]:
     return out, V, T
 
 
+def _quad_step_error(c: NurbsCurve, fs, V: float, T: float) -> float:
+    # An independent integrator for the same figure (adaptive Gauss-Kronrod, knots given).
+    def length(a: float, b: float) -> float:
+        pts = [x for x in c.breakpoints if a < x < b]
+        return quad(lambda x: float(c.speed(x)[0]), a, b, points=pts or None, limit=200,
+                    epsabs=0.0, epsrel=1e-13)[0]
+    dS = np.array([length(a, b) for a, b in zip(fs.u[:-2], fs.u[1:-1])])
+    return float(np.max(np.abs(dS - V * T)) / (V * T))
+
+
 def main() -> int:
     hat, V, T = _hat_curves()
     curves = [("synthetic seam (control)", _synthetic())] + hat
@@ -80,6 +94,7 @@ def main() -> int:
     print(head)
     print("-" * len(head))
     ok = True
+    exact_quad: list[tuple[str, float]] = []
     for name, c in curves:
         for method in FEED_METHODS:
             best = np.inf
@@ -95,6 +110,11 @@ def main() -> int:
                   f"{e['chord_error_floor']:>10.2e}{e['n_samples']:>9d}{best * 1e3:>7.2f}")
             if method == "exact":
                 ok &= e["max_rel_step_error"] <= 1e-10 and e["max_drift_m"] <= 1e-9
+                exact_quad.append((name, _quad_step_error(c, fs, V, T)))
+    print("exact, re-measured with scipy.integrate.quad instead of our Gauss-Legendre:")
+    for name, err in exact_quad:
+        print(f"  {name:<30} max step error {err:.2e}")
+        ok &= err <= 1e-10
     print("exact: step error <= 1e-10 and drift <= 1e-9 m on every curve:",
           "PASS" if ok else "FAIL")
     return 0 if ok else 1

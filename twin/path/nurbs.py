@@ -430,6 +430,12 @@ class NurbsCurve:
             fp = np.einsum("ij,ij->i", d1, d1) + np.einsum("ij,ij->i", r, dd)
             step = np.where(fp > 0.0, f / np.where(fp > 0.0, fp, 1.0), 0.0)
             u_new = np.clip(u - step, 0.0, 1.0)
+            # Newton on f can climb towards a distance maximum far from the start; a step
+            # that moves the point away is refused (the dense start is already close).
+            d_old = np.einsum("ij,ij->i", r, r)
+            r_new = self._derivs(u_new, 0)[0] - X
+            worse = np.einsum("ij,ij->i", r_new, r_new) > d_old
+            u_new = np.where(worse, u, u_new)
             if np.max(np.abs(u_new - u)) <= 1e-15:
                 u = u_new
                 break
