@@ -5,7 +5,8 @@ Run: python bench/bench_feed.py
 Curves: a synthetic seam-like degree-5 curve (an unevenly calibrated brim oval fitted the
 paper's way, points as control points) and, when twin/examples/hat.yaml is present, each
 sewing segment of the hat cell fitted with the cell's own fit mode and with the paper's
-control mode. V and T are the cell's (the paper's 5 cm/s and 0.1 s otherwise).
+control mode (their fit residuals are printed first). V and T are the cell's (the paper's
+5 cm/s and 0.1 s otherwise).
 
 Figures (the last, clamped step excluded from the step figures):
   step err   max |dS_i - V*T| / (V*T), dS_i Gauss-Legendre arc length between samples
@@ -69,6 +70,10 @@ def _hat_curves() -> tuple[list[tuple[str, NurbsCurve]], float, float]:
         for m in dict.fromkeys([mode, "control"]):
             fit = fit_curve(pts, degree=degree, mode=m, parametrization=par, tolerance=tol)
             out.append((f"hat {seg.get('name', '?')} ({m})", fit.curve))
+            print(f"fit {'hat ' + str(seg.get('name', '?')):<10} {m:<12} {pts.shape[0]:>3} points "
+                  f"{fit.curve.control_points.shape[0]:>3} control points   residual at the "
+                  f"calibrated points: max {fit.max_residual * 1e3:.3g} mm, "
+                  f"rms {fit.rms_residual * 1e3:.3g} mm")
     return out, V, T
 
 
