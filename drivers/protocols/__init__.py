@@ -1,0 +1,188 @@
+"""Streaming protocols, loaded lazily from a registry (like python-can's interface backends).
+
+A protocol turns one control period's command (joint angles or a needle pose) into CAN frames,
+decodes what the controller sends back into :class:`Feedback`, :class:`Status` and
+:class:`ProtocolFault` events, and knows the frame set it puts on the bus (for the bus-load
+check) and its hold/stop sequence. Register a new one by adding ``name -> "module:Class"`` to
+:data:`PROTOCOLS`; a protocol whose module fails to import reports a clear error and breaks no
+other.
+"""
+
+from __future__ import annotations
+
+import importlib
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from twin.errors import HardwareInitError
+
+__all__ = ["PROTOCOLS", "get_protocol", "Protocol", "Feedback", "Status", "ProtocolFault"]
+
+#: Protocol name -> "module:Class".
+PROTOCOLS: dict[str, str] = {
+    "dbc": "drivers.protocols.dbc:DbcProtocol",
+    "cia402": "drivers.protocols.cia402:Cia402Protocol",
+}
+
+
+def get_protocol(name: str) -> type["Protocol"]:
+    """The protocol class registered as ``name``.
+
+    Raises
+    ------
+    HardwareInitError
+        Unknown name, or its module cannot be imported (the original error chained).
+    """
+    try:
+        target = PROTOCOLS[name]
+    except KeyError:
+        raise HardwareInitError(
+            f"unknown protocol {name!r}; expected one of {', '.join(sorted(PROTOCOLS))}") from None
+    modname, _, clsname = target.partition(":")
+    try:
+        return getattr(importlib.import_module(modname), clsname)
+    except (ImportError, AttributeError) as e:
+        raise HardwareInitError(f"protocol {name!r} ({target}) cannot be loaded: {e}") from e
+
+
+@dataclass
+class Feedback:
+    """One complete feedback set from the controller.
+
+    Attributes
+    ----------
+    values : (n,) ndarray
+        Actual joint angles (rad) or actual pose ``x, y, z, qx, qy, qz, qw`` (m, 1).
+    ack : int
+        Which command the controller last applied, in the protocol's own numbering
+        (the 4-bit counter for ``dbc``; the SYNC index mod 256 for ``cia402``).
+    timestamp : float
+        Receive time (s, ``time.time()`` base) of the last frame of the set.
+    """
+
+    values: np.ndarray
+    ack: int
+    timestamp: float
+    velocities: np.ndarray | None = None
+
+
+@dataclass
+class Status:
+    """Controller state (heartbeat).
+
+    Attributes
+    ----------
+    state : str
+        ``BOOT``, ``READY``, ``TRACKING``, ``HOLDING``, ``FAULT``, ``ESTOP`` (dbc names; cia402
+        maps its state machine onto these).
+    fault : str
+        ``NONE`` or the controller's fault name.
+    boot_id : int
+        Changes whenever the controller restarts.
+    timestamp : float
+        Receive time (s).
+    axis : int
+        Axis index the fault is about (-1 if none).
+    """
+
+    state: str
+    fault: str
+    boot_id: int
+    timestamp: float
+    axis: int = -1
+    heartbeat: bool = True
+
+
+@dataclass
+class ProtocolFault:
+    """Something the protocol layer found wrong in what it received (E2E, EMCY, e-stop...).
+
+    Attributes
+    ----------
+    kind : str
+        Short fault name (``e2e``, ``estop``, ``emcy``, ``reboot``, ...).
+    detail : str
+        One line for the report.
+    """
+
+    kind: str
+    detail: str
+
+
+@dataclass
+class Capabilities:
+    """What the streamer needs to know about a protocol instance."""
+
+    space: str                     # "joint" or "pose"
+    n_values: int                  # values per command
+    quantum: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per value resolution
+    ack_modulus: int = 16          # how the ack numbering wraps
+
+
+class Protocol(ABC):
+    """Base of streaming protocols (host side).
+
+    Parameters
+    ----------
+    n_axes : int
+        Number of arm joints (joint space) — ignored in pose space except for set-up.
+    space : {"joint", "pose"}
+        Stream joint angles or Cartesian needle poses.
+    """
+
+    name: str = ""
+
+    def __init__(self, n_axes: int, space: str = "joint") -> None:
+        if space not in ("joint", "pose"):
+            raise ValueError(f"Expected space 'joint' or 'pose', got {space!r}")
+        if int(n_axes) < 1:
+            raise ValueError(f"Expected at least one axis, got {n_axes}")
+        self.n_axes = int(n_axes)
+        self.space = space
+
+    @property
+    @abstractmethod
+    def capabilities(self) -> Capabilities:
+        """Value count, quantisation and ack numbering."""
+
+    @abstractmethod
+    def bring_up(self, bus: can.BusABC, period: float, exchange, timeout: float) -> None:
+        """Take the controller to the state in which it follows cyclic commands.
+
+        ``exchange(frames, wait_s)`` sends the frames (logged) and returns the events
+        decoded during ``wait_s`` seconds.
+        """
+
+    @abstractmethod
+    def command_frames(self, sample: int, values: np.ndarray, hold: bool = False) -> list[can.Message]:
+        """Frames for one control period carrying ``values`` (rad or m/1), sample index ``sample``."""
+
+    @abstractmethod
+    def stop_frames(self, reason: str) -> list[can.Message]:
+        """The frames that end a stream (``reason`` ``end``, ``fault`` or ``user``)."""
+
+    @abstractmethod
+    def keepalive_frames(self, now: float) -> list[can.Message]:
+        """Host heartbeat frames due at ``now`` (s, perf_counter base), possibly none."""
+
+    @abstractmethod
+    def decode(self, msg: can.Message) -> list:
+        """Events (:class:`Feedback`, :class:`Status`, :class:`ProtocolFault`) in ``msg``."""
+
+    @abstractmethod
+    def frame_set(self, rate_hz: float, feedback_divider: int) -> list:
+        """The :class:`drivers.bus.FrameSpec` list this protocol puts on the bus."""
+
+    def ack_of(self, sample: int) -> int:
+        """The ack value the controller reports after applying ``sample``."""
+        return sample % self.capabilities.ack_modulus
+
+    def resume_frames(self) -> list[can.Message]:
+        """Frames that clear a stop so streaming may resume (default none)."""
+        return []
+
+    def shutdown(self) -> None:
+        """Release what :meth:`bring_up` acquired (safe to call twice)."""

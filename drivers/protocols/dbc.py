@@ -1,0 +1,313 @@
+"""The ``dbc`` protocol: sewtwin's own joint and needle-pose stream, described by sewtwin.dbc.
+
+Layout (``drivers/sewtwin.dbc`` is the reference; cantools reads it in the tests): every frame
+is a classic 8-byte CAN frame with an 11-bit identifier; bytes 0..5 carry two signed 24-bit
+little-endian values, byte 6 holds a 4-bit rolling COUNTER (low nibble) and a 4-bit MODE or
+ACK (high nibble), byte 7 a CRC-8/AUTOSAR over the identifier (2 bytes, little-endian) and
+bytes 0..6, so a frame that arrives under the wrong identifier fails its check too (the idea of
+the AUTOSAR E2E data ID).
+
+- ``JOINT_CMD_k`` (0x100 + k): axes 2k+1, 2k+2 at 1e-6 rad (range +-8.388 rad); COUNTER is the
+  sample index mod 16, the same in every frame of one sample.
+- ``JOINT_FB_k`` (0x180 + k): actual angles; ACK = COUNTER of the last command set applied.
+- ``POSE_CMD_1..3`` (0x110..0x112): needle pose in ``world``: (X, Y), (Z, QX), (QY, QZ); metres
+  at 1e-6 m, quaternion components at 1.25e-7; QW >= 0 is implied (the host flips the sign).
+- ``POSE_FB_1..3`` (0x190..0x192), ``ESTOP`` (0x010), ``STOP`` (0x020), ``STATUS`` (0x1F0,
+  the controller heartbeat, also sent on every state change) and ``HOST_CONTROL`` (0x1F1, the
+  host heartbeat and enable/reset commands).
+
+The hot path packs a frame as one ``struct.Struct("<Q")`` word; the CRC uses a 256-entry table
+built from crccheck's CRC-8/AUTOSAR (so the parameters are the library's, not typed in here).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+from crccheck.crc import Crc8Autosar
+
+from drivers.bus import FrameSpec
+from drivers.protocols import Capabilities, Feedback, Protocol, ProtocolFault, Status
+
+__all__ = [
+    "DBC_PATH", "DbcProtocol", "crc8", "pack_pair", "unpack_pair", "pack_bytes",
+    "JOINT_CMD", "JOINT_FB", "POSE_CMD", "POSE_FB", "ESTOP", "STOP", "STATUS", "HOST_CONTROL",
+    "STATES", "FAULTS", "COMMANDS", "STOP_REASONS", "MODE_TRACK", "MODE_HOLD",
+    "JOINT_SCALE", "POSE_SCALES", "MAX_AXES",
+]
+
+DBC_PATH = Path(__file__).resolve().parent.parent / "sewtwin.dbc"
+
+JOINT_CMD, JOINT_FB, POSE_CMD, POSE_FB = 0x100, 0x180, 0x110, 0x190
+ESTOP, STOP, STATUS, HOST_CONTROL = 0x010, 0x020, 0x1F0, 0x1F1
+MAX_AXES = 8
+JOINT_SCALE = 1e-6
+#: Scale of x, y, z, qx, qy, qz in the POSE frames (m, 1).
+POSE_SCALES = np.array([1e-6, 1e-6, 1e-6, 1.25e-7, 1.25e-7, 1.25e-7])
+MODE_IDLE, MODE_TRACK, MODE_HOLD = 0, 1, 2
+STATES = ("BOOT", "READY", "TRACKING", "HOLDING", "FAULT", "ESTOP")
+FAULTS = ("NONE", "WATCHDOG", "COMMAND_E2E", "LIMIT", "FOLLOWING", "INTERNAL")
+COMMANDS = ("NONE", "ENABLE", "DISABLE", "RESET")
+STOP_REASONS = ("end", "fault", "user")
+
+_WORD = struct.Struct("<Q")
+_I24 = 1 << 24
+_I24_MAX = (1 << 23) - 1
+
+
+def _table() -> tuple[int, ...]:
+    # Non-reflected CRC-8: table[b] is the register after shifting in b from 0. crccheck gives
+    # calc(b, initvalue=0) = table[b] ^ xorout.
+    xorout = Crc8Autosar._xor_output
+    return tuple(Crc8Autosar.calc(bytes([b]), initvalue=0) ^ xorout for b in range(256))
+
+
+_CRC_TABLE = _table()
+_CRC_INIT = Crc8Autosar._initvalue
+_CRC_XOR = Crc8Autosar._xor_output
+
+
+def crc8(data: bytes) -> int:
+    """CRC-8/AUTOSAR (poly 0x2F, init 0xFF, xorout 0xFF) of ``data``."""
+    crc = _CRC_INIT
+    table = _CRC_TABLE
+    for b in data:
+        crc = table[crc ^ b]
+    return crc ^ _CRC_XOR
+
+
+def pack_pair(arbitration_id: int, a: int, b: int, counter: int, nibble: int) -> bytes:
+    """The 8 data bytes of a pair frame: raw int24 ``a``, ``b``, COUNTER, MODE/ACK, CRC.
+
+    Raises
+    ------
+    ValueError
+        ``a`` or ``b`` outside the signed 24-bit range.
+    """
+    if not (-_I24_MAX - 1 <= a <= _I24_MAX and -_I24_MAX - 1 <= b <= _I24_MAX):
+        raise ValueError(f"Expected raw values within signed 24 bits, got {a}, {b}")
+    word = (a % _I24) | ((b % _I24) << 24) | ((counter & 0xF) << 48) | ((nibble & 0xF) << 52)
+    head = _WORD.pack(word)[:7]
+    crc = crc8(bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF)) + head)
+    return head + bytes((crc,))
+
+
+def pack_bytes(arbitration_id: int, payload: bytes, counter: int) -> bytes:
+    """8 data bytes of a non-pair frame: ``payload`` (<= 6 bytes), COUNTER, CRC."""
+    head = payload.ljust(6, b"\0") + bytes((counter & 0xF,))
+    crc = crc8(bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF)) + head)
+    return head + bytes((crc,))
+
+
+def unpack_pair(arbitration_id: int, data: bytes) -> tuple[int, int, int, int, bool]:
+    """Decode a pair frame into (raw a, raw b, COUNTER, MODE/ACK, CRC ok)."""
+    word = _WORD.unpack(data)[0]
+    a = word & 0xFFFFFF
+    b = (word >> 24) & 0xFFFFFF
+    a -= (a & 0x800000) << 1
+    b -= (b & 0x800000) << 1
+    ok = crc8(bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF)) + data[:7]) == data[7]
+    return a, b, (word >> 48) & 0xF, (word >> 52) & 0xF, ok
+
+
+def check_crc(arbitration_id: int, data: bytes) -> bool:
+    """True when byte 7 of ``data`` is the CRC of the identifier and bytes 0..6."""
+    return (len(data) == 8 and
+            crc8(bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF)) + bytes(data[:7])) == data[7])
+
+
+def pose_to_raw(pose: np.ndarray) -> list[int]:
+    """Raw integers (6,) of a pose ``x, y, z, qx, qy, qz, qw`` (m, 1), sign chosen so qw >= 0."""
+    p = np.asarray(pose, dtype=float)
+    q = p[3:7] * (1.0 if p[6] >= 0 else -1.0)
+    vals = np.concatenate([p[:3], q[:3]]) / POSE_SCALES
+    return [int(v) for v in np.rint(vals)]
+
+
+def raw_to_pose(raw) -> np.ndarray:
+    """Pose ``x, y, z, qx, qy, qz, qw`` (7,) from the 6 raw integers."""
+    v = np.asarray(raw, dtype=float) * POSE_SCALES
+    w = math.sqrt(max(0.0, 1.0 - float(v[3] ** 2 + v[4] ** 2 + v[5] ** 2)))
+    return np.concatenate([v, [w]])
+
+
+class DbcProtocol(Protocol):
+    """Host side of the ``dbc`` stream.
+
+    Parameters
+    ----------
+    n_axes : int
+        Arm joints, 1..8 (joint space).
+    space : {"joint", "pose"}
+        Joint angles (JOINT_CMD) or needle poses (POSE_CMD).
+    heartbeat_period : float
+        Host heartbeat period (s).
+    """
+
+    name = "dbc"
+
+    def __init__(self, n_axes: int, space: str = "joint", heartbeat_period: float = 0.05) -> None:
+        super().__init__(n_axes, space)
+        if space == "joint" and self.n_axes > MAX_AXES:
+            raise ValueError(f"Expected at most {MAX_AXES} axes for the dbc protocol, got {n_axes}")
+        self.heartbeat_period = float(heartbeat_period)
+        if space == "joint":
+            self._n_frames = (self.n_axes + 1) // 2
+            self._cmd_base, self._fb_base = JOINT_CMD, JOINT_FB
+            self._n_values = self.n_axes
+        else:
+            self._n_frames = 3
+            self._cmd_base, self._fb_base = POSE_CMD, POSE_FB
+            self._n_values = 7
+        self._cmd_ids = [self._cmd_base + k for k in range(self._n_frames)]
+        self._fb_ids = {self._fb_base + k: k for k in range(self._n_frames)}
+        self._fb_counter: dict[int, int] = {}
+        self._fb_raw = [None] * self._n_frames
+        self._fb_meta = [None] * self._n_frames
+        self._ctl_counter = 0
+        self._stop_counter = 0
+        self._next_keepalive = 0.0
+        self._status_counter: int | None = None
+        self._ctl_command = 0
+        self._period_us = 0
+
+    @property
+    def capabilities(self) -> Capabilities:
+        if self.space == "joint":
+            quantum = np.full(self.n_axes, JOINT_SCALE)
+        else:
+            quantum = np.concatenate([POSE_SCALES, [POSE_SCALES[3]]])
+        return Capabilities(self.space, self._n_values, quantum, 16)
+
+    # ------------------------------------------------------------------ host frames
+    def _control(self, command: int) -> can.Message:
+        payload = struct.pack("<BBBH", command, self.n_axes, 0 if self.space == "joint" else 1,
+                              min(self._period_us, 0xFFFF))
+        data = pack_bytes(HOST_CONTROL, payload, self._ctl_counter)
+        self._ctl_counter = (self._ctl_counter + 1) & 0xF
+        return can.Message(arbitration_id=HOST_CONTROL, data=data, is_extended_id=False)
+
+    def bring_up(self, bus, period, exchange, timeout):
+        from twin.errors import HardwareInitError, HardwareTimeoutError
+
+        self._period_us = int(round(period * 1e6))
+        self._fb_counter.clear()
+        self._fb_meta = [None] * self._n_frames
+        self._status_counter = None
+        deadline = time.monotonic() + timeout
+        have_fb = False
+        state = None
+        resets = 0
+        while time.monotonic() < deadline:
+            cmd = 1
+            if state in ("FAULT", "ESTOP", "HOLDING") and resets < 3:
+                cmd = 3
+                resets += 1
+            for ev in exchange([self._control(cmd)], min(0.05, self.heartbeat_period)):
+                if isinstance(ev, Status):
+                    state = ev.state
+                elif isinstance(ev, Feedback):
+                    have_fb = True
+                elif isinstance(ev, ProtocolFault) and ev.kind == "estop":
+                    raise HardwareInitError(f"controller reports an e-stop: {ev.detail}")
+            if state in ("READY", "TRACKING") and have_fb:
+                return
+        raise HardwareTimeoutError(
+            f"dbc controller did not become ready within {timeout:g} s "
+            f"(last state {state or 'none received'}, feedback {'yes' if have_fb else 'none'})")
+
+    def command_frames(self, sample, values, hold=False):
+        mode = MODE_HOLD if hold else MODE_TRACK
+        counter = sample & 0xF
+        if self.space == "joint":
+            raw = [int(v) for v in np.rint(np.asarray(values, dtype=float) / JOINT_SCALE)]
+            if len(raw) % 2:
+                raw.append(0)
+        else:
+            raw = pose_to_raw(values)
+        out = []
+        for k, fid in enumerate(self._cmd_ids):
+            out.append(can.Message(arbitration_id=fid, is_extended_id=False,
+                                   data=pack_pair(fid, raw[2 * k], raw[2 * k + 1], counter, mode)))
+        return out
+
+    def stop_frames(self, reason):
+        data = pack_bytes(STOP, bytes((STOP_REASONS.index(reason),)), self._stop_counter)
+        self._stop_counter = (self._stop_counter + 1) & 0xF
+        return [can.Message(arbitration_id=STOP, data=data, is_extended_id=False)]
+
+    def resume_frames(self):
+        return [self._control(3), self._control(1)]
+
+    def keepalive_frames(self, now):
+        if now < self._next_keepalive:
+            return []
+        self._next_keepalive = now + self.heartbeat_period
+        return [self._control(0)]
+
+    # ------------------------------------------------------------------ decoding
+    def decode(self, msg):
+        fid = msg.arbitration_id
+        if msg.is_extended_id or msg.is_error_frame:
+            return []
+        k = self._fb_ids.get(fid)
+        if k is not None:
+            return self._decode_feedback(k, msg)
+        if fid == STATUS:
+            if not check_crc(fid, msg.data):
+                return [ProtocolFault("e2e", f"STATUS 0x{fid:03X}: CRC mismatch")]
+            d = msg.data
+            counter = d[6] & 0xF
+            if counter == self._status_counter:
+                return [ProtocolFault("e2e", "STATUS repeated with the same counter (stale heartbeat)")]
+            self._status_counter = counter
+            state = STATES[d[0]] if d[0] < len(STATES) else f"STATE{d[0]}"
+            fault = FAULTS[d[1]] if d[1] < len(FAULTS) else f"FAULT{d[1]}"
+            axis = d[2] if d[2] != 0xFF else -1
+            return [Status(state, fault, d[3], msg.timestamp, axis)]
+        if fid == ESTOP:
+            return [ProtocolFault("estop", f"controller e-stop (source {msg.data[0]})")]
+        return []
+
+    def _decode_feedback(self, k: int, msg) -> list:
+        fid = msg.arbitration_id
+        if len(msg.data) != 8:
+            return [ProtocolFault("e2e", f"feedback 0x{fid:03X}: {len(msg.data)} bytes, expected 8")]
+        a, b, counter, ack, ok = unpack_pair(fid, bytes(msg.data))
+        if not ok:
+            return [ProtocolFault("e2e", f"feedback 0x{fid:03X}: CRC mismatch")]
+        prev = self._fb_counter.get(fid)
+        self._fb_counter[fid] = counter
+        if prev is not None and counter != (prev + 1) & 0xF:
+            what = ("repeated (stale or duplicated)" if counter == prev else
+                    "out of order or a frame was lost")
+            return [ProtocolFault("e2e", f"feedback 0x{fid:03X}: counter {counter} after {prev}, "
+                                         f"expected {(prev + 1) & 0xF}: {what}")]
+        self._fb_raw[k] = (a, b)
+        self._fb_meta[k] = (counter, ack)
+        if k != self._n_frames - 1:
+            return []
+        metas = set(self._fb_meta)
+        if len(metas) != 1 or None in metas:
+            self._fb_meta = [None] * self._n_frames
+            return [ProtocolFault("e2e", "feedback set incomplete or mixed: frames of different "
+                                         "cycles (a frame was lost, delayed or reordered)")]
+        raw = [v for pair in self._fb_raw for v in pair]
+        self._fb_meta = [None] * self._n_frames
+        if self.space == "joint":
+            values = np.asarray(raw[: self.n_axes], dtype=float) * JOINT_SCALE
+        else:
+            values = raw_to_pose(raw[:6])
+        return [Feedback(values, ack, msg.timestamp)]
+
+    def frame_set(self, rate_hz, feedback_divider):
+        hb = 1.0 / self.heartbeat_period
+        return [FrameSpec("command", 8, rate_hz * self._n_frames),
+                FrameSpec("feedback", 8, rate_hz * self._n_frames / feedback_divider),
+                FrameSpec("host heartbeat", 8, hb),
+                FrameSpec("controller status", 8, max(hb, 20.0))]

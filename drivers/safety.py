@@ -1,0 +1,308 @@
+"""Joint limits, resampling to the controller rate, and the checks made before a frame leaves.
+
+Resampling uses a shape-preserving piecewise-cubic Hermite interpolant (scipy's
+``PchipInterpolator``) per joint: between two trajectory samples the command stays inside the
+interval spanned by those two samples (no overshoot), and it is C1. Orientations (pose
+streaming) are resampled with scipy's ``Slerp``, positions with PCHIP.
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+from scipy.interpolate import PchipInterpolator
+from scipy.spatial.transform import Rotation, Slerp
+
+from twin.errors import ConfigError, SafetyError
+
+__all__ = ["JointLimits", "resample", "resample_poses", "check_limits", "limit_violations",
+           "approach", "stop_ramp"]
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-joint limits (k joints).
+
+    Attributes
+    ----------
+    lower, upper : (k,) ndarray, rad
+        Position limits.
+    velocity : (k,) ndarray, rad/s
+        Speed limits (> 0).
+    acceleration : (k,) ndarray, rad/s^2
+        Acceleration limits (> 0).
+    names : tuple of str
+        Joint names for reports.
+    """
+
+    lower: np.ndarray
+    upper: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        arrs = [np.atleast_1d(np.asarray(getattr(self, n), dtype=float))
+                for n in ("lower", "upper", "velocity", "acceleration")]
+        k = len(arrs[0])
+        for n, a in zip(("lower", "upper", "velocity", "acceleration"), arrs):
+            if a.shape != (k,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"JointLimits.{n}: expected ({k},) finite values, got {a}")
+            object.__setattr__(self, n, a)
+        if np.any(self.lower >= self.upper):
+            raise ValueError("JointLimits: expected lower < upper for every joint")
+        if np.any(self.velocity <= 0) or np.any(self.acceleration <= 0):
+            raise ValueError("JointLimits: expected positive velocity and acceleration limits")
+        names = tuple(self.names) or tuple(f"q{j + 1}" for j in range(k))
+        if len(names) != k:
+            raise ValueError(f"JointLimits.names: expected {k} names, got {len(names)}")
+        object.__setattr__(self, "names", names)
+
+    def __len__(self) -> int:
+        return len(self.lower)
+
+    @classmethod
+    def default(cls, k: int) -> "JointLimits":
+        """Conservative defaults for a k-joint arm: +-2 pi rad, 2 rad/s, 10 rad/s^2."""
+        return cls(np.full(k, -2 * math.pi), np.full(k, 2 * math.pi), np.full(k, 2.0),
+                   np.full(k, 10.0))
+
+    @classmethod
+    def from_yaml(cls, path) -> "JointLimits":
+        """Read a limits file::
+
+            joints:
+              - {name: j1, lower_rad: -3.1, upper_rad: 3.1, max_velocity_rad_s: 2.0,
+                 max_acceleration_rad_s2: 10.0}
+              ...
+
+        Raises
+        ------
+        ConfigError
+            Unreadable file, missing or non-numeric fields (naming the field path).
+        """
+        path = Path(path)
+        try:
+            doc = yaml.safe_load(path.read_text())
+        except (OSError, yaml.YAMLError) as e:
+            raise ConfigError(f"cannot read limits file: {e}", file=path) from e
+        if not isinstance(doc, dict) or not isinstance(doc.get("joints"), list) or not doc["joints"]:
+            raise ConfigError("expected a mapping with a non-empty 'joints' list", file=path,
+                              field="joints")
+        cols: dict[str, list] = {k: [] for k in ("lower_rad", "upper_rad", "max_velocity_rad_s",
+                                                 "max_acceleration_rad_s2")}
+        names = []
+        for i, j in enumerate(doc["joints"]):
+            if not isinstance(j, dict):
+                raise ConfigError("expected a mapping", file=path, field=f"joints[{i}]")
+            names.append(str(j.get("name", f"q{i + 1}")))
+            for key in cols:
+                v = j.get(key)
+                if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                    raise ConfigError(f"expected a finite number, got {v!r}", file=path,
+                                      field=f"joints[{i}].{key}")
+                cols[key].append(float(v))
+        try:
+            return cls(*(np.array(cols[k]) for k in cols), names=tuple(names))
+        except ValueError as e:
+            raise ConfigError(str(e), file=path, field="joints") from e
+
+    @classmethod
+    def from_urdf(cls, path, acceleration: float = 10.0) -> "JointLimits":
+        """Limits of the revolute/prismatic joints of a URDF, in file order.
+
+        URDF has no acceleration limit; ``acceleration`` (rad/s^2) is used for every joint.
+        Continuous joints get +-2 pi.
+        """
+        path = Path(path)
+        try:
+            root = ET.parse(path).getroot()
+        except (OSError, ET.ParseError) as e:
+            raise ConfigError(f"cannot read URDF: {e}", file=path) from e
+        lo, hi, vel, names = [], [], [], []
+        for j in root.iter("joint"):
+            kind = j.get("type")
+            if kind not in ("revolute", "prismatic", "continuous"):
+                continue
+            lim = j.find("limit")
+            names.append(j.get("name", f"q{len(names) + 1}"))
+            if kind == "continuous" or lim is None:
+                lo.append(-2 * math.pi)
+                hi.append(2 * math.pi)
+            else:
+                lo.append(float(lim.get("lower", -2 * math.pi)))
+                hi.append(float(lim.get("upper", 2 * math.pi)))
+            v = float(lim.get("velocity", 0)) if lim is not None else 0.0
+            vel.append(v if v > 0 else 2.0)
+        if not names:
+            raise ConfigError("no movable joints found", file=path, field="robot.joint")
+        return cls(np.array(lo), np.array(hi), np.array(vel), np.full(len(names), acceleration),
+                   names=tuple(names))
+
+
+def resample(t: np.ndarray, values: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
+    """Resample joint trajectories to a fixed period without overshoot.
+
+    Parameters
+    ----------
+    t : (n,) ndarray, s
+        Strictly increasing sample times.
+    values : (n, k) ndarray
+        Samples (rad or m).
+    period : float, s
+        Controller period.
+
+    Returns
+    -------
+    t_out : (m,) ndarray, s
+        ``t[0] + i * period``; the last sample is ``t[-1]`` (the grid is stretched by at most
+        one period so that the final pose is reached exactly).
+    v_out : (m, k) ndarray
+        Interpolated values.
+    """
+    t = np.asarray(t, dtype=float)
+    values = np.asarray(values, dtype=float)
+    if values.ndim != 2 or len(t) != len(values) or len(t) < 2:
+        raise ValueError(f"Expected t (n,) and values (n, k) with n >= 2, got {t.shape}, {values.shape}")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(values))):
+        raise ValueError("Expected finite trajectory values (found NaN or inf)")
+    if period <= 0:
+        raise ValueError(f"Expected a positive period, got {period}")
+    n_out = max(2, int(math.ceil((t[-1] - t[0]) / period - 1e-9)) + 1)
+    t_out = t[0] + np.arange(n_out) * period
+    t_out[-1] = min(t_out[-1], t[-1])
+    t_eval = np.minimum(t_out, t[-1])
+    return t_out, PchipInterpolator(t, values, axis=0)(t_eval)
+
+
+def resample_poses(t: np.ndarray, poses: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
+    """Resample needle poses ``(n, 7)`` ``x, y, z, qx, qy, qz, qw`` (m, 1): PCHIP + Slerp."""
+    poses = np.asarray(poses, dtype=float)
+    if poses.ndim != 2 or poses.shape[1] != 7:
+        raise ValueError(f"Expected poses (n, 7), got {poses.shape}")
+    t_out, p = resample(t, poses[:, :3], period)
+    slerp = Slerp(np.asarray(t, dtype=float), Rotation.from_quat(poses[:, 3:]))
+    q = slerp(np.minimum(t_out, t[-1])).as_quat()
+    # keep the sign continuous (q and -q are the same rotation)
+    flip = np.cumprod(np.where(np.sum(q[1:] * q[:-1], axis=1) < 0, -1.0, 1.0))
+    q[1:] *= flip[:, None]
+    return t_out, np.hstack([p, q])
+
+
+def limit_violations(q: np.ndarray, period: float, limits: JointLimits,
+                     max_report: int = 5, v0: np.ndarray | None = None) -> list[str]:
+    """Human-readable violations of position, velocity and acceleration limits.
+
+    Parameters
+    ----------
+    q : (m, k) ndarray, rad
+        Commands at a fixed period.
+    period : float, s
+    limits : JointLimits
+    max_report : int
+        At most this many lines (first in time first).
+    v0 : (k,) ndarray, optional, rad/s
+        Velocity before the first command (default 0: the stream starts from rest).
+
+    Returns
+    -------
+    list of str
+        Empty when every command is within limits.
+    """
+    q = np.asarray(q, dtype=float)
+    if q.ndim != 2 or q.shape[1] != len(limits):
+        raise ValueError(f"Expected commands (m, {len(limits)}), got {q.shape}")
+    found: list[tuple[int, str]] = []
+    bad = ~np.isfinite(q)
+    if bad.any():
+        i, j = np.argwhere(bad)[0]
+        return [f"{limits.names[j]} sample {i}: not a finite number"]
+    tol = 1e-9
+    for kind, arr, lo, hi, unit in (
+        ("position", q, limits.lower, limits.upper, "rad"),
+    ):
+        for i, j in np.argwhere((arr < lo - tol) | (arr > hi + tol))[:max_report]:
+            found.append((int(i), f"{limits.names[j]} sample {i} (t={i * period:.4f} s): {kind} "
+                                  f"{arr[i, j]:.6g} {unit} outside [{lo[j]:.6g}, {hi[j]:.6g}]"))
+    v0 = np.zeros(q.shape[1]) if v0 is None else np.asarray(v0, dtype=float)
+    v = np.diff(q, axis=0) / period
+    vv = np.vstack([v0, v])
+    for i, j in np.argwhere(np.abs(v) > limits.velocity * (1 + 1e-9))[:max_report]:
+        found.append((int(i) + 1, f"{limits.names[j]} sample {i + 1} (t={(i + 1) * period:.4f} s): "
+                                  f"velocity {v[i, j]:.6g} rad/s exceeds {limits.velocity[j]:.6g}"))
+    a = np.diff(vv, axis=0) / period
+    for i, j in np.argwhere(np.abs(a) > limits.acceleration * (1 + 1e-9))[:max_report]:
+        found.append((int(i) + 1, f"{limits.names[j]} sample {i + 1} (t={(i + 1) * period:.4f} s): "
+                                  f"acceleration {a[i, j]:.6g} rad/s^2 exceeds "
+                                  f"{limits.acceleration[j]:.6g}"))
+    found.sort(key=lambda x: x[0])
+    return [s for _, s in found[:max_report]]
+
+
+def check_limits(q: np.ndarray, period: float, limits: JointLimits,
+                 v0: np.ndarray | None = None) -> None:
+    """Raise :class:`SafetyError` listing the first violations; return None when all is in limits."""
+    bad = limit_violations(q, period, limits, v0=v0)
+    if bad:
+        raise SafetyError("refused before the first frame: " + "; ".join(bad))
+
+
+def stop_ramp(q_last: np.ndarray, v_last: np.ndarray, period: float,
+              acceleration: np.ndarray, max_periods: int) -> np.ndarray:
+    """Positions (s, k) that bring the joints from velocity ``v_last`` to rest.
+
+    All joints decelerate together (synchronised, linear velocity decay) in the fewest periods
+    that keep every joint's deceleration within ``acceleration`` (rad/s^2), but never more than
+    ``max_periods``. The last row repeats: the hold position.
+    """
+    v_last = np.asarray(v_last, dtype=float)
+    need = np.abs(v_last) / (np.asarray(acceleration, dtype=float) * period)
+    s = int(min(max_periods, max(1, math.ceil(float(np.max(need)) - 1e-9))))
+    steps = [np.asarray(q_last, dtype=float)]
+    for i in range(1, s + 1):
+        steps.append(steps[-1] + v_last * (1 - i / s) * period)
+    return np.array(steps[1:])
+
+
+def approach(q_from: np.ndarray, q_to: np.ndarray, v_to: np.ndarray, a_to: np.ndarray,
+             period: float, limits: JointLimits, max_duration: float = 60.0) -> np.ndarray:
+    """A quintic move from rest at ``q_from`` that arrives at ``q_to`` with ``v_to``, ``a_to``.
+
+    Used to resume after a stop: it ends in the plan's own state at the resume sample, so the
+    stream continues without a jump in position, velocity or acceleration. The duration grows
+    until the move is within ``limits``.
+
+    Returns
+    -------
+    (s, k) ndarray, rad
+        Commands at ``period``, excluding ``q_from`` itself and excluding ``q_to`` (the plan
+        sample that follows).
+    """
+    q0 = np.asarray(q_from, dtype=float)
+    q1 = np.asarray(q_to, dtype=float)
+    v1 = np.asarray(v_to, dtype=float)
+    a1 = np.asarray(a_to, dtype=float)
+    d = np.abs(q1 - q0)
+    dur = max(2 * period, float(np.max(np.sqrt(5.8 * d / limits.acceleration))),
+              float(np.max(1.9 * d / limits.velocity)))
+    while dur <= max_duration:
+        n = int(math.ceil(dur / period))
+        T = n * period
+        tau = np.arange(1, n) * period
+        # Quintic with boundary conditions (q0, 0, 0) -> (q1, v1, a1) over T.
+        h = q1 - q0
+        c3 = (20 * h - 8 * v1 * T + a1 * T ** 2) / (2 * T ** 3)
+        c4 = (-30 * h + 14 * v1 * T - 2 * a1 * T ** 2) / (2 * T ** 4)
+        c5 = (12 * h - 6 * v1 * T + a1 * T ** 2) / (2 * T ** 5)
+        tt = tau[:, None]
+        q = q0 + c3 * tt ** 3 + c4 * tt ** 4 + c5 * tt ** 5
+        full = np.vstack([q0, q, q1])
+        if not limit_violations(full, period, limits, max_report=1):
+            return q
+        dur *= 1.25
+    raise SafetyError(f"no move within the joint limits reaches the resume sample in {max_duration:g} s")

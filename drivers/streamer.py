@@ -1,0 +1,622 @@
+"""The real-time streamer: plan, check, send on absolute deadlines, watch, stop, resume.
+
+Order of work, and why:
+
+1. :meth:`Streamer.prepare` resamples the trajectory to the controller period (PCHIP, no
+   overshoot), checks every command against the joint position, velocity and acceleration
+   limits and the bus load against ``max_bus_load`` -- all before the bus is touched, so a
+   refused plan sends nothing.
+2. :meth:`Streamer.run` brings the controller up (protocol set-up), checks that it stands at
+   the first command, then sends one command per period on absolute deadlines
+   (``t0 + i * period``; sleep until ``spin_s`` before the deadline, then spin, releasing the
+   GIL so an in-process mock keeps running). Each period it first drains the receive queue and
+   evaluates every watchdog: E2E errors, feedback acknowledgement lag, heartbeat timeout,
+   following error, actual joint limits, controller fault/e-stop/reboot, send errors, bus-off.
+3. On a fault it sends nothing but the hold/stop sequence: a synchronised deceleration ramp
+   within the acceleration limits (when the controller still follows and the bus works) and
+   the protocol's stop frames. :class:`StreamResult` gives the reason and the last sample the
+   controller acknowledged; :meth:`Streamer.resume` continues from there with a quintic move
+   from the held position into the plan's own state (position, velocity, acceleration), so
+   there is no jump.
+
+Every frame sent and received goes to the :class:`drivers.framelog.FrameLog`.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import can
+import numpy as np
+
+from drivers.bus import bus_load
+from drivers.framelog import FrameLog
+from drivers.protocols import Feedback, Protocol, ProtocolFault, Status
+from drivers.safety import JointLimits, approach, check_limits, resample, resample_poses, stop_ramp
+from twin.errors import ConfigError, HardwareInitError, SafetyError
+
+__all__ = ["StreamConfig", "CommandPlan", "StreamResult", "Streamer", "POSE_LIMITS"]
+
+#: Limits used to check pose streams: x, y, z (m, m/s, m/s^2) and quaternion components.
+POSE_LIMITS = JointLimits(np.r_[[-5.0] * 3, [-1.0001] * 4], np.r_[[5.0] * 3, [1.0001] * 4],
+                          np.r_[[1.0] * 3, [6.0] * 4], np.r_[[10.0] * 3, [60.0] * 4],
+                          names=("x", "y", "z", "qx", "qy", "qz", "qw"))
+
+# Faults after which the controller still follows and the bus still works: ramp down.
+_RAMP_KINDS = {"e2e", "feedback-timeout", "heartbeat-loss", "following-error",
+               "limit-violation", "user"}
+
+
+@dataclass
+class StreamConfig:
+    """Streaming parameters.
+
+    Attributes
+    ----------
+    rate_hz : float
+        Controller rate (250..1000 Hz).
+    bitrate, data_bitrate : int
+        Nominal and CAN FD data bit rates (bit/s) for the bus-load check.
+    max_bus_load : float
+        Refuse a frame set above this fraction of the bus (0.70).
+    feedback_divider : int
+        The controller sends feedback every this many commands.
+    max_ack_lag : int
+        Periods the acknowledgement may trail the last command (plus ``feedback_divider - 1``).
+    heartbeat_timeout : float, s
+        Controller heartbeat timeout (2.5 heartbeat periods: loss is caught within 3).
+    following_error : float
+        Largest |actual - commanded| (rad; m in pose space) before stopping.
+    start_tolerance : float
+        Largest |actual - first command| to start (rad or m).
+    limit_margin : float, rad
+        Actual positions beyond the position limits by more than this stop the stream.
+    max_stop_periods : int
+        Upper bound on the stop ramp length (periods).
+    bringup_timeout : float, s
+    realtime : bool
+        Try SCHED_FIFO for the streaming thread (never required).
+    spin_s : float, s
+        Spin (instead of sleep) for the last ``spin_s`` before each deadline.
+    """
+
+    rate_hz: float = 250.0
+    bitrate: int = 1_000_000
+    data_bitrate: int | None = None
+    max_bus_load: float = 0.70
+    feedback_divider: int = 1
+    max_ack_lag: int = 2
+    heartbeat_timeout: float = 0.125
+    following_error: float = 0.05
+    start_tolerance: float = 1e-3
+    limit_margin: float = 1e-3
+    max_stop_periods: int = 100
+    bringup_timeout: float = 2.0
+    realtime: bool = False
+    spin_s: float = 0.0008
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.rate_hz <= 2000.0:
+            raise ValueError(f"Expected a controller rate of 1..2000 Hz, got {self.rate_hz}")
+        if self.feedback_divider < 1:
+            raise ValueError(f"Expected feedback_divider >= 1, got {self.feedback_divider}")
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+@dataclass
+class CommandPlan:
+    """Commands at the controller period, checked and ready to stream.
+
+    Attributes
+    ----------
+    t : (m,) ndarray, s
+    values : (m, k) ndarray
+        Joint angles (rad) or poses ``x, y, z, qx, qy, qz, qw``.
+    space : {"joint", "pose"}
+    period : float, s
+    bus_load : float
+        Worst-case fraction of the bus.
+    """
+
+    t: np.ndarray
+    values: np.ndarray
+    space: str
+    period: float
+    bus_load: float
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass
+class StreamResult:
+    """What happened in one :meth:`Streamer.run` or :meth:`Streamer.resume`.
+
+    Attributes
+    ----------
+    completed : bool
+        Every command was sent and acknowledged and the stream was closed normally.
+    reason : str or None
+        Fault kind and detail, one line (None when completed).
+    fault_kind : str or None
+    first_index, next_index : int
+        Plan index streamed first, and the first plan index not sent.
+    last_acked : int
+        Last plan index the controller acknowledged (-1: none).
+    fault_seq : int or None
+        Stream sequence number (commands sent since the controller was enabled) at which the
+        fault was detected: the first command not sent.
+    seq_start : int
+        Sequence number of the first command of this run.
+    lateness : (c,) ndarray, s
+        Send time minus deadline of every period.
+    frames_sent, frames_received : int
+    hold : (k,) ndarray or None
+        Last command sent (the hold position after a stop).
+    feedback : (k,) ndarray or None
+        Last actual values received.
+    sent : list of (seq, plan index or -1, values, hold flag)
+        Every command sent, in order (plan index -1: approach move; hold flag: stop ramp).
+    stop_sent : bool
+        The protocol's stop frames went out.
+    realtime : str
+        Scheduling used (``SCHED_FIFO`` or why not).
+    """
+
+    completed: bool = False
+    reason: str | None = None
+    fault_kind: str | None = None
+    first_index: int = 0
+    next_index: int = 0
+    last_acked: int = -1
+    fault_seq: int | None = None
+    seq_start: int = 0
+    lateness: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    frames_sent: int = 0
+    frames_received: int = 0
+    hold: np.ndarray | None = None
+    feedback: np.ndarray | None = None
+    sent: list = field(default_factory=list)
+    stop_sent: bool = False
+    realtime: str = "SCHED_OTHER"
+
+
+class _Fault(Exception):
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(f"{kind}: {detail}")
+        self.kind = kind
+        self.detail = detail
+
+
+class Streamer:
+    """Streams a :class:`CommandPlan` through a protocol on an open bus.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        Open bus (see :func:`drivers.bus.open_bus`).
+    protocol : Protocol
+        Host side of the protocol (``dbc`` or ``cia402``).
+    limits : JointLimits
+        Joint limits (joint space), one per axis; ignored in pose space (:data:`POSE_LIMITS`).
+    config : StreamConfig
+    log : FrameLog, optional
+        Where every frame goes.
+    """
+
+    def __init__(self, bus: can.BusABC, protocol: Protocol, limits: JointLimits | None = None,
+                 config: StreamConfig | None = None, log: FrameLog | None = None) -> None:
+        self.bus = bus
+        self.protocol = protocol
+        self.config = config or StreamConfig()
+        self.log = log
+        caps = protocol.capabilities
+        if caps.space == "joint":
+            self.limits = limits if limits is not None else JointLimits.default(caps.n_values)
+            if len(self.limits) != caps.n_values:
+                raise ConfigError(f"joint limits give {len(self.limits)} joints, the "
+                                  f"{protocol.name} stream has {caps.n_values} axes")
+        else:
+            self.limits = POSE_LIMITS
+        self._seq = 0
+        self._sent_hist: collections.deque = collections.deque(maxlen=64)
+        self._frames_sent = 0
+        self._frames_received = 0
+        self.stop_requested = False
+        self._reset_watch()
+
+    # ------------------------------------------------------------------ planning
+    def prepare(self, trajectory) -> CommandPlan:
+        """Resample and check a :class:`twin.trajectory.Trajectory`; nothing is sent.
+
+        Raises
+        ------
+        ConfigError
+            No joint columns (joint space) or the wrong number of joints.
+        SafetyError
+            A command violates a limit, or the frame set exceeds the bus-load limit.
+        """
+        caps = self.protocol.capabilities
+        if caps.space == "joint":
+            if trajectory.joints is None:
+                raise ConfigError("trajectory has no joint columns q1..qN; plan with "
+                                  "`sewtwin plan --joints` or stream in pose space",
+                                  field="q1..qN")
+            if trajectory.joints.shape[1] != caps.n_values:
+                raise ConfigError(f"trajectory has {trajectory.joints.shape[1]} joint columns "
+                                  f"(q1..q{trajectory.joints.shape[1]}), the controller "
+                                  f"expects {caps.n_values}", field="q1..qN")
+            values = trajectory.joints
+        else:
+            values = np.hstack([trajectory.p_world, trajectory.q_world])
+        return self.prepare_values(trajectory.t, values)
+
+    def prepare_values(self, t: np.ndarray, values: np.ndarray) -> CommandPlan:
+        """Like :meth:`prepare` for raw samples ``t`` (n,) s and ``values`` (n, k)."""
+        caps = self.protocol.capabilities
+        t = np.asarray(t, dtype=float)
+        values = np.asarray(values, dtype=float)
+        if values.ndim != 2 or values.shape[1] != caps.n_values:
+            raise ConfigError(f"expected {caps.n_values} values per sample, got array "
+                              f"of shape {values.shape}")
+        if not (np.all(np.isfinite(values)) and np.all(np.isfinite(t))):
+            i = int(np.argwhere(~np.isfinite(np.column_stack([t, values])))[0][0])
+            raise ConfigError(f"sample {i} is not finite (NaN or inf); nothing sent")
+        if len(t) < 2 or np.any(np.diff(t) <= 0):
+            raise ConfigError("expected at least 2 samples with strictly increasing time")
+        period = self.config.period
+        if caps.space == "joint":
+            tt, q = resample(t, values, period)
+        else:
+            tt, q = resample_poses(t, values, period)
+        check_limits(q, period, self.limits)
+        load = self.bus_load()
+        if load > self.config.max_bus_load:
+            raise SafetyError(
+                f"refused: worst-case bus load {100 * load:.1f} % at {self.config.rate_hz:g} Hz "
+                f"and {self.config.bitrate} bit/s exceeds {100 * self.config.max_bus_load:.0f} % "
+                f"(lower --rate, raise --bitrate, or feed back less often)")
+        return CommandPlan(tt, q, caps.space, period, load)
+
+    def bus_load(self) -> float:
+        """Worst-case bus load of the protocol's frame set at the configured rate (0..1)."""
+        frames = self.protocol.frame_set(self.config.rate_hz, self.config.feedback_divider)
+        return bus_load(frames, self.config.bitrate, self.config.data_bitrate)
+
+    # ------------------------------------------------------------------ I/O helpers
+    def _send(self, msg: can.Message) -> None:
+        msg.timestamp = time.time()
+        self.bus.send(msg)
+        self._frames_sent += 1
+        if self.log is not None:
+            self.log.tx(msg, msg.timestamp)
+
+    def _drain(self, timeout: float = 0.0) -> list:
+        events = []
+        end = time.perf_counter() + timeout
+        while True:
+            rem = end - time.perf_counter()
+            msg = self.bus.recv(timeout=max(0.0, rem))
+            if msg is None:
+                if rem <= 0:
+                    return events
+                continue
+            self._frames_received += 1
+            if self.log is not None:
+                self.log.rx(msg)
+            for ev in self.protocol.decode(msg):
+                events.append(ev)
+                self._absorb(ev)
+
+    def _exchange(self, frames, wait_s: float) -> list:
+        for f in frames:
+            self._send(f)
+        return self._drain(wait_s)
+
+    def _wait_until(self, deadline: float) -> None:
+        spin = self.config.spin_s
+        while True:
+            rem = deadline - time.perf_counter()
+            if rem <= 0:
+                return
+            time.sleep(rem - spin if rem > spin else 0)
+
+    # ------------------------------------------------------------------ watchdogs
+    def _reset_watch(self) -> None:
+        self._last_acked_seq = -1
+        self._last_fb: Feedback | None = None
+        self._last_hb = None
+        self._boot_id = None
+        self._pending: list[_Fault] = []
+
+    def _absorb(self, ev) -> None:
+        """Update the watch state from one event (faults are queued, raised by _check)."""
+        if isinstance(ev, Feedback):
+            self._last_fb = ev
+            seq = self._seq_of_ack(ev.ack)
+            if seq is not None:
+                self._last_acked_seq = max(self._last_acked_seq, seq)
+        elif isinstance(ev, Status):
+            if ev.heartbeat:
+                self._last_hb = time.perf_counter()
+            if self._boot_id is not None and ev.boot_id != self._boot_id:
+                self._pending.append(_Fault("reboot", f"controller restarted (boot id "
+                                                      f"{self._boot_id} -> {ev.boot_id})"))
+            self._boot_id = ev.boot_id
+            if ev.state == "BOOT":
+                self._pending.append(_Fault("reboot", "controller reports BOOT state"))
+            elif ev.state in ("FAULT", "ESTOP"):
+                axis = f" on axis {ev.axis + 1}" if ev.axis >= 0 else ""
+                kind = "estop" if ev.state == "ESTOP" else "controller-fault"
+                if ev.fault == "LIMIT":
+                    kind = "limit-violation"
+                self._pending.append(_Fault(kind, f"controller state {ev.state}, fault "
+                                                  f"{ev.fault}{axis}"))
+        elif isinstance(ev, ProtocolFault):
+            self._pending.append(_Fault(ev.kind, ev.detail))
+
+    def _seq_of_ack(self, ack: int) -> int | None:
+        for seq, _, _ in reversed(self._sent_hist):
+            if self.protocol.ack_of(seq) == ack:
+                return seq
+        return None
+
+    def _check(self, now: float, streaming: bool) -> None:
+        cfg = self.config
+        if self._pending:
+            raise self._pending[0]
+        state = getattr(self.bus, "state", can.BusState.ACTIVE)
+        if state == can.BusState.ERROR:
+            raise _Fault("bus-off", "the CAN controller reports bus-off (BusState.ERROR)")
+        if self._last_hb is not None and now - self._last_hb > cfg.heartbeat_timeout:
+            raise _Fault("heartbeat-loss", f"no controller heartbeat for "
+                                           f"{1e3 * (now - self._last_hb):.0f} ms "
+                                           f"(timeout {1e3 * cfg.heartbeat_timeout:.0f} ms)")
+        if not streaming or not self._sent_hist:
+            return
+        allowed = cfg.max_ack_lag + cfg.feedback_divider - 1
+        lag = (self._seq - 1) - self._last_acked_seq
+        if lag > allowed:
+            # Give a starved controller thread/process half a period before calling it lost.
+            self._drain(0.5 * cfg.period)
+            if self._pending:
+                raise self._pending[0]
+            lag = (self._seq - 1) - self._last_acked_seq
+            if lag > allowed:
+                raise _Fault("feedback-timeout", f"last acknowledged command is {lag} periods "
+                                                 f"old (allowed {allowed})")
+        fb = self._last_fb
+        if fb is None:
+            return
+        caps = self.protocol.capabilities
+        n = caps.n_values if caps.space == "joint" else 3
+        act = fb.values[:n]
+        if caps.space == "joint":
+            over = (act < self.limits.lower - cfg.limit_margin) | (act > self.limits.upper + cfg.limit_margin)
+            if over.any():
+                j = int(np.flatnonzero(over)[0])
+                raise _Fault("limit-violation", f"actual {self.limits.names[j]} = {act[j]:.6g} rad "
+                                                f"outside [{self.limits.lower[j]:.6g}, "
+                                                f"{self.limits.upper[j]:.6g}]")
+        # Following error against the commands around the acknowledged one (a drive may lag
+        # its command by a tick or two).
+        near = [v for seq, _, v in self._sent_hist
+                if self._last_acked_seq - 2 <= seq <= self._last_acked_seq]
+        if near:
+            errs = [float(np.max(np.abs(act - v[:n]))) for v in near]
+            err = min(errs)
+            if err > cfg.following_error:
+                j = int(np.argmax(np.abs(act - near[int(np.argmin(errs))][:n])))
+                raise _Fault("following-error", f"|actual - command| = {err:.4g} on "
+                                                f"{self.limits.names[j]} exceeds "
+                                                f"{cfg.following_error:g}")
+
+    # ------------------------------------------------------------------ running
+    def run(self, plan: CommandPlan, start_index: int = 0,
+            progress: Callable[[int, int, float], None] | None = None) -> StreamResult:
+        """Bring the controller up and stream ``plan[start_index:]``.
+
+        Parameters
+        ----------
+        plan : CommandPlan
+        start_index : int
+            First plan sample (the controller must stand at it within ``start_tolerance``).
+        progress : callable, optional
+            ``progress(index, total, lateness_s)`` called every few periods.
+
+        Returns
+        -------
+        StreamResult
+            ``completed`` or the fault that stopped it (faults are reported, not raised).
+
+        Raises
+        ------
+        HardwareInitError, HardwareTimeoutError
+            The controller cannot be brought up (nothing streamed).
+        SafetyError
+            The controller does not stand at the first command (nothing streamed).
+        """
+        self._bring_up()
+        fb = self._last_fb
+        first = plan.values[start_index]
+        err = np.max(np.abs(fb.values[: len(first)] - first))
+        if err > self.config.start_tolerance:
+            raise SafetyError(f"controller stands {err:.4g} away from the first command "
+                              f"(tolerance {self.config.start_tolerance:g}); nothing streamed")
+        items = [(i, plan.values[i]) for i in range(start_index, len(plan))]
+        return self._stream(plan, items, progress)
+
+    def resume(self, plan: CommandPlan, previous: StreamResult,
+               progress: Callable[[int, int, float], None] | None = None) -> StreamResult:
+        """Continue ``plan`` after a stop, from the last acknowledged sample, without a jump.
+
+        The controller is reset and enabled again; a quintic move within the limits takes it
+        from where it holds into the plan's position, velocity and acceleration at the last
+        acknowledged sample, and the plan continues from there.
+        """
+        for f in self.protocol.resume_frames():
+            self._send(f)
+        self._bring_up()
+        i0 = max(previous.last_acked, 0)
+        q = plan.values
+        P = plan.period
+        v = (q[min(i0 + 1, len(q) - 1)] - q[max(i0 - 1, 0)]) / (2 * P) if len(q) > 2 else 0 * q[0]
+        a = ((q[min(i0 + 1, len(q) - 1)] - 2 * q[i0] + q[max(i0 - 1, 0)]) / P ** 2
+             if 0 < i0 < len(q) - 1 else 0 * q[0])
+        here = self._last_fb.values[: q.shape[1]]
+        if plan.space == "pose":
+            here = here.copy()
+        move = approach(here, q[i0], v, a, P, self.limits)
+        items = [(-1, row) for row in move] + [(i, q[i]) for i in range(i0, len(q))]
+        check_limits(np.vstack([here] + [r for _, r in items]), P, self.limits)
+        return self._stream(plan, items, progress)
+
+    def _bring_up(self) -> None:
+        self._reset_watch()
+        self._sent_hist.clear()
+        self._seq = 0
+        self.protocol.bring_up(self.bus, self.config.period, self._exchange,
+                               self.config.bringup_timeout)
+        deadline = time.monotonic() + self.config.bringup_timeout
+        while self._last_fb is None and time.monotonic() < deadline:
+            self._drain(0.01)
+        if self._last_fb is None:
+            raise HardwareInitError("controller sends no feedback after set-up")
+        self._pending.clear()
+
+    def _stream(self, plan: CommandPlan, items, progress=None) -> StreamResult:
+        cfg = self.config
+        P = cfg.period
+        res = StreamResult(first_index=items[0][0] if items[0][0] >= 0 else
+                           next(i for i, _ in items if i >= 0), seq_start=self._seq)
+        res.next_index = res.first_index
+        f0 = self._frames_sent
+        r0 = self._frames_received
+        lateness = np.zeros(len(items) + cfg.max_ack_lag + cfg.feedback_divider + 2)
+        res.realtime = self._enter_realtime()
+        t0 = time.perf_counter() + P
+        c = 0
+        last_values = None
+        prev_values = None
+        try:
+            try:
+                for idx, values in items:
+                    deadline = t0 + c * P
+                    self._wait_until(deadline)
+                    now = time.perf_counter()
+                    lateness[c] = now - deadline
+                    c += 1
+                    self._drain()
+                    if self.stop_requested:
+                        raise _Fault("user", "stop requested (Ctrl-C)")
+                    self._check(now, streaming=True)
+                    frames = self.protocol.command_frames(self._seq, values)
+                    frames += self.protocol.keepalive_frames(now)
+                    try:
+                        for f in frames:
+                            self._send(f)
+                    except can.CanError as e:
+                        raise _Fault("send-error", f"{e.__class__.__name__}: {e}") from e
+                    res.sent.append((self._seq, idx, values, False))
+                    self._sent_hist.append((self._seq, idx, values))
+                    self._seq += 1
+                    prev_values, last_values = last_values, values
+                    if idx >= 0:
+                        res.next_index = idx + 1
+                    if progress is not None and c % 25 == 0:
+                        progress(idx, len(plan), float(lateness[c - 1]))
+                # Wait for the last acknowledgement, still watching.
+                for _ in range(cfg.max_ack_lag + cfg.feedback_divider + 1):
+                    if self._last_acked_seq >= self._seq - 1:
+                        break
+                    deadline = t0 + c * P
+                    self._wait_until(deadline)
+                    lateness[c] = time.perf_counter() - deadline
+                    c += 1
+                    self._drain()
+                    self._check(time.perf_counter(), streaming=False)
+                if self._last_acked_seq < self._seq - 1:
+                    raise _Fault("feedback-timeout", "last command never acknowledged")
+                self._send_stop(res, "end")
+                res.completed = True
+            except _Fault as fault:
+                res.fault_kind = fault.kind
+                res.reason = f"{fault.kind}: {fault.detail}"
+                res.fault_seq = self._seq
+                if fault.kind in _RAMP_KINDS and last_values is not None:
+                    c = self._ramp(res, t0, c, last_values, prev_values)
+                self._send_stop(res, "user" if fault.kind == "user" else "fault")
+            # Collect what the controller says after the stop (logged), a few periods.
+            self._drain(3 * P)
+        finally:
+            self._leave_realtime()
+        res.lateness = lateness[:c]
+        res.frames_sent = self._frames_sent - f0
+        res.frames_received = self._frames_received - r0
+        res.hold = None if last_values is None else np.array(last_values, dtype=float)
+        if res.sent:
+            res.hold = np.array(res.sent[-1][2], dtype=float)
+        res.feedback = None if self._last_fb is None else self._last_fb.values.copy()
+        acked = [idx for seq, idx, _, hold in res.sent if seq <= self._last_acked_seq and idx >= 0]
+        res.last_acked = max(acked) if acked else -1
+        return res
+
+    def _ramp(self, res: StreamResult, t0: float, c: int, last, prev) -> int:
+        P = self.config.period
+        v = np.zeros_like(last) if prev is None else (np.asarray(last) - np.asarray(prev)) / P
+        ramp = stop_ramp(last, v, P, self.limits.acceleration, self.config.max_stop_periods)
+        if self.protocol.capabilities.space == "pose":
+            ramp[:, 3:] /= np.linalg.norm(ramp[:, 3:], axis=1, keepdims=True)
+        for row in ramp:
+            self._wait_until(t0 + c * P)
+            c += 1
+            self._drain()
+            try:
+                for f in self.protocol.command_frames(self._seq, row, hold=True):
+                    self._send(f)
+            except can.CanError:
+                break
+            res.sent.append((self._seq, -1, row, True))
+            self._sent_hist.append((self._seq, -1, row))
+            self._seq += 1
+        return c
+
+    def _send_stop(self, res: StreamResult, reason: str) -> None:
+        try:
+            for f in self.protocol.stop_frames(reason):
+                self._send(f)
+            res.stop_sent = True
+        except can.CanError as e:
+            res.stop_sent = False
+            res.reason = (res.reason or "") + f"; stop frame not sent ({e}): the controller's " \
+                                              f"command watchdog must hold"
+
+    def _enter_realtime(self) -> str:
+        self._old_sched = None
+        if not self.config.realtime:
+            return "SCHED_OTHER (not requested)"
+        if not hasattr(os, "sched_setscheduler"):
+            return "SCHED_OTHER (not supported here)"
+        try:
+            self._old_sched = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+            return "SCHED_FIFO 50"
+        except (PermissionError, OSError) as e:
+            self._old_sched = None
+            return f"SCHED_OTHER (SCHED_FIFO not permitted: {e.strerror or e})"
+
+    def _leave_realtime(self) -> None:
+        if self._old_sched is not None:
+            try:
+                os.sched_setscheduler(0, self._old_sched[0], self._old_sched[1])
+            except OSError:
+                pass
+            self._old_sched = None
