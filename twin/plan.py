@@ -194,7 +194,11 @@ def _plan_sew(cell: Cell, i: int, seg: SewSegment, feed_method: str,
         raise PlanningError(f"cannot fit the seam: {e}", file=cell.path,
                             field=f"{where}.points_m") from e
     curve = fit.curve
-    samples = sample_feed(curve, proc.V, proc.T, method=feed_method)
+    try:
+        samples = sample_feed(curve, proc.V, proc.T, method=feed_method)
+    except ValueError as e:
+        raise PlanningError(f"cannot sample the seam at constant feed: {e}", file=cell.path,
+                            field=f"{where}.points_m") from e
     errs = feed_errors(curve, samples, proc.V, proc.T)
 
     # Key poses sit at the key seam points; the orientation is scheduled by arc length.
