@@ -255,3 +255,15 @@ def test_cli_plan_default_cell(tmp_path):
                        capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert json.loads(out_j.read_text())["meta"]["feed_method"] == "taylor2"
+
+
+def test_plan_plots_are_written(cell, plan, tmp_path):
+    import matplotlib.image as mpimg
+
+    from twin.plan_plots import plot_feed_methods, plot_orientation_methods, plot_plan
+
+    for f in (plot_plan(plan, tmp_path), plot_feed_methods(cell, tmp_path),
+              plot_orientation_methods(cell, tmp_path)):
+        img = mpimg.imread(f)
+        assert img.shape[0] > 300 and img.shape[1] > 300
+        assert img[..., :3].std() > 0.05  # not a blank canvas

@@ -27,6 +27,8 @@ def register(sub) -> None:
                    help="orientation between key poses (default: the cell's)")
     p.add_argument("--compare", action="store_true",
                    help="also print every feed method and orientation side by side")
+    p.add_argument("--plot", type=Path, metavar="DIR",
+                   help="write PNG figures (feed methods, orientation methods, path) to DIR")
     p.add_argument("--joints", action="store_true",
                    help="solve IK in the twin and add q1..qN (rad) to the file")
     p.set_defaults(func=run)
@@ -72,6 +74,13 @@ def run(args: argparse.Namespace) -> int:
                   f"max speed {seg['max_speed_m_per_s']:.4f} m/s")
     if args.compare:
         _compare(cell)
+    if args.plot:
+        from twin.plan_plots import plot_feed_methods, plot_orientation_methods, plot_plan
+
+        args.plot.mkdir(parents=True, exist_ok=True)
+        for f in (plot_plan(plan, args.plot), plot_feed_methods(cell, args.plot),
+                  plot_orientation_methods(cell, args.plot)):
+            print(f"wrote {f}")
     print(f"wrote {out}")
     sys.stdout.flush()
     return 0
