@@ -12,8 +12,9 @@ arm:
     quaternion_xyzw: [0.0, 0.0, 0.0, 1.0]
   flange_link: flange
   tool:                               # T_flange_needle: needle TCP on the flange
-    position_m: [0.0, 0.0, 0.2]
+    position_m: [0.0, 0.0, 0.2]         # = the needle link of urdf/sewtwin_arm.urdf
     quaternion_xyzw: [0.0, 0.0, 0.0, 1.0]
+  home_rad: [-0.4, 0.7, -0.5, 0.0, 1.4, 2.7]  # IK start: elbow up, wrist not flipped
 
 positioner:                           # paper Table 1, standard DH
   dh:
@@ -27,8 +28,8 @@ positioner:                           # paper Table 1, standard DH
   max_velocity_rad_per_s: [1.0, 1.0]
 
 T_world_temp:                         # paper eq. 15 (T_world2temp), from calibration
-  position_m: [0.55, 0.0, 0.25]
-  quaternion_xyzw: [0.0, 0.0, 0.0, 1.0]
+  position_m: [0.70, -0.30, 0.25]     # off the arm's x axis: keeps the wrist away
+  quaternion_xyzw: [0.0, 0.0, 0.0, 1.0]  # from its singularity on the brim (twin check)
 
 template:                             # geometry in pbase (twin collision, rendering)
   kind: ellipsoid_crown

@@ -1,0 +1,312 @@
+"""Inverse kinematics along a whole needle trajectory.
+
+Each node is solved by Newton iterations on the pose error (position in m, rotation vector in
+rad, both in world) with the geometric Jacobian of the double-precision chain
+(:mod:`twin.sim.chain`), warm-started from the previous node's solution extrapolated
+linearly. For more than six joints the step is the least-norm one (``J^T (J J^T)^-1 e``), so
+the redundant arm moves as little as possible between nodes and never jumps branch. The first
+node starts from the cell's ``arm.home`` (or, without one, from pybullet's
+``calculateInverseKinematics``) and is brought to tolerance by damped least squares.
+
+Every node is solved to ``tol_pos`` (1e-12 m by default, below the 1e-9 m the twin promises)
+and ``tol_rot`` (1e-12 rad, promise 1e-8 rad); joint limits and the joint step between nodes
+are checked. Nodes that fail are collected and raised together as
+:class:`twin.errors.ReachabilityError` naming index, segment and reason; nothing is ever
+approximated silently.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from twin.errors import ReachabilityError
+
+__all__ = ["IKResult", "pose_error", "solve_path", "solve_trajectory", "solve_node",
+           "MAX_JOINT_STEP"]
+
+# A step larger than this between two nodes (rad, at T = 0.1 s that is 5 rad/s) can only be
+# a branch change or a pass near a singularity; it is reported as unreachable.
+MAX_JOINT_STEP = 0.5
+
+
+@dataclass(frozen=True)
+class IKResult:
+    """Joint path and its quality.
+
+    Attributes
+    ----------
+    q : (n, k) ndarray, rad
+    pos_err, rot_err : (n,) ndarray, m and rad
+        Pose error of each node (double-precision chain FK).
+    iterations : (n,) int ndarray
+        Newton iterations per node.
+    max_step : float, rad
+        Largest joint change between consecutive nodes.
+    max_step_node : int
+        Node index where it occurs (the step into that node).
+    max_step_joint : int
+    limit_margin : float, rad
+        Smallest distance of any joint to its limits over the path.
+    """
+
+    q: np.ndarray
+    pos_err: np.ndarray
+    rot_err: np.ndarray
+    iterations: np.ndarray
+    max_step: float
+    max_step_node: int
+    max_step_joint: int
+    limit_margin: float
+
+
+def pose_error(T_target, T) -> tuple[np.ndarray, np.ndarray]:
+    """Position and rotation-vector error of pose ``T`` against ``T_target`` (both (4, 4)).
+
+    Returns
+    -------
+    e_pos : (3,) ndarray, m
+        ``p_target - p`` in the common frame.
+    e_rot : (3,) ndarray, rad
+        Rotation vector of ``R_target R^T`` (the rotation still to apply, same frame).
+    """
+    e_p = T_target[:3, 3] - T[:3, 3]
+    # the product of two rotations is orthonormal to rounding: skip scipy's SVD clean-up
+    e_r = Rotation.from_matrix(T_target[:3, :3] @ T[:3, :3].T, assume_valid=True).as_rotvec()
+    return e_p, e_r
+
+
+def _step(J: np.ndarray, e: np.ndarray, damping: float) -> np.ndarray:
+    k = J.shape[1]
+    if k == 6 and damping == 0.0:
+        return np.linalg.solve(J, e)
+    A = J @ J.T
+    if damping:
+        A = A + damping ** 2 * np.eye(6)
+    return J.T @ np.linalg.solve(A, e)
+
+
+def solve_node(chain, T_base_target, q0, T_tip_tool=None, *, tol_pos: float = 1e-12,
+               tol_rot: float = 1e-12, max_iter: int = 60, max_dq: float = 0.3,
+               damping: float = 0.0) -> tuple[np.ndarray, float, float, int, bool]:
+    """Newton / damped least squares for one pose.
+
+    Parameters
+    ----------
+    chain : twin.sim.chain.Chain
+    T_base_target : (4, 4) ndarray
+        Target pose of the tool frame in the chain's base frame (m).
+    q0 : (k,) ndarray, rad
+        Start.
+    T_tip_tool : (4, 4) ndarray, optional
+        Tool frame on the chain's tip link (the needle on the flange).
+    tol_pos, tol_rot : float, m and rad
+    max_iter : int
+    max_dq : float, rad
+        Largest joint change per iteration (keeps far starts on their branch).
+    damping : float
+        Levenberg-Marquardt damping (m); 0 is pure Newton / least norm.
+
+    Returns
+    -------
+    q : (k,) ndarray
+    pos_err, rot_err : float
+    iterations : int
+    converged : bool
+    """
+    q = np.array(q0, dtype=float)
+    best = (np.inf, q.copy(), np.inf, np.inf)
+    for it in range(max_iter + 1):
+        J, T = chain.jacobian(q, T_tip_tool)
+        e_p, e_r = pose_error(T_base_target, T)
+        ep, er = float(np.linalg.norm(e_p)), float(np.linalg.norm(e_r))
+        if ep + er < best[0]:
+            best = (ep + er, q.copy(), ep, er)
+        if ep <= tol_pos and er <= tol_rot:
+            return q, ep, er, it, True
+        if it == max_iter:
+            break
+        try:
+            dq = _step(J, np.concatenate([e_p, e_r]), damping)
+        except np.linalg.LinAlgError:
+            dq = _step(J, np.concatenate([e_p, e_r]), 1e-3)
+        big = np.abs(dq).max()
+        if big > max_dq:
+            dq *= max_dq / big
+        q = q + dq
+    _, q, ep, er = best
+    return q, ep, er, max_iter, False
+
+
+def _seed_first(scene, T_world_target, home) -> np.ndarray:
+    """A start for the first node: the cell's home, polished, else pybullet's IK."""
+    chain = scene.chain
+    T_base = np.linalg.inv(scene.T_world_base) @ T_world_target
+    starts = []
+    if home is not None:
+        starts.append(np.asarray(home, dtype=float))
+    starts.append(None)
+    for s in starts:
+        if s is None:
+            s = _pybullet_seed(scene, T_world_target)
+        q, ep, er, _, ok = solve_node(chain, T_base, s, scene.T_flange_needle,
+                                      max_iter=400, max_dq=0.1, damping=1e-3)
+        # damped steps stall a little above the target; Newton finishes from there
+        q, ep, er, _, ok = solve_node(chain, T_base, q, scene.T_flange_needle, max_iter=40)
+        if ok and np.all(q >= chain.lower - 1e-12) and np.all(q <= chain.upper + 1e-12):
+            return q
+    return q
+
+
+def _pybullet_seed(scene, T_world_target) -> np.ndarray:
+    import pybullet as p
+
+    from twin.transforms import pose_from_transform
+
+    T_flange = T_world_target @ np.linalg.inv(scene.T_flange_needle)
+    pos, quat = pose_from_transform(T_flange)
+    ch = scene.chain
+    lo = np.where(np.isfinite(ch.lower), ch.lower, -2 * np.pi)
+    hi = np.where(np.isfinite(ch.upper), ch.upper, 2 * np.pi)
+    rest = (lo + hi) / 2
+    sol = p.calculateInverseKinematics(
+        scene.arm_id, scene.flange_link_index, pos.tolist(), quat.tolist(),
+        lowerLimits=lo.tolist(), upperLimits=hi.tolist(), jointRanges=(hi - lo).tolist(),
+        restPoses=rest.tolist(), maxNumIterations=200, residualThreshold=1e-6,
+        physicsClientId=scene.client)
+    idx = [scene.arm_movable.index(j) for j in scene._arm_q_index]
+    return np.array(sol)[idx]
+
+
+def solve_path(scene, T_world_needle, segments=None, *, home=None, tol_pos: float = 1e-12,
+               tol_rot: float = 1e-12, max_step: float = MAX_JOINT_STEP,
+               raise_on_failure: bool = True) -> IKResult:
+    """Solve IK for every node of a needle path.
+
+    Parameters
+    ----------
+    scene : twin.sim.scene.Scene
+        Supplies the chain, base pose and tool transform.
+    T_world_needle : (n, 4, 4) array_like
+        Needle poses in world (m).
+    segments : (n,) array_like of str, optional
+        Segment name per node (for error messages).
+    home : (k,) array_like, optional, rad
+        Start for the first node (the cell's ``arm.home``).
+    tol_pos, tol_rot : float, m and rad
+        Per-node tolerances.
+    max_step : float, rad
+        Largest joint change allowed between consecutive nodes.
+    raise_on_failure : bool
+
+    Returns
+    -------
+    IKResult
+
+    Raises
+    ------
+    ReachabilityError
+        Listing every failing node: index, segment and reason (not converged / out of reach,
+        joint limit, branch jump).
+    """
+    T_all = np.asarray(T_world_needle, dtype=float)
+    if T_all.ndim != 3 or T_all.shape[1:] != (4, 4):
+        raise ValueError(f"Expected T_world_needle with shape (n, 4, 4), got {T_all.shape}")
+    n = len(T_all)
+    seg = np.asarray(segments if segments is not None else ["?"] * n, dtype=str)
+    chain = scene.chain
+    T_base_world = np.linalg.inv(scene.T_world_base)
+    Q = np.empty((n, chain.n))
+    pe, re, its = np.empty(n), np.empty(n), np.zeros(n, dtype=int)
+    failures: list[str] = []
+    reach = _reach_estimate(chain, scene.T_flange_needle)
+    for i in range(n):
+        T_b = T_base_world @ T_all[i]
+        if i == 0:
+            q0 = _seed_first(scene, T_all[0], home)
+        elif i == 1:
+            q0 = Q[0]
+        else:
+            q0 = 2 * Q[i - 1] - Q[i - 2]    # linear extrapolation: 1-2 Newton steps suffice
+        q, ep, er, it, ok = solve_node(chain, T_b, q0, scene.T_flange_needle,
+                                       tol_pos=tol_pos, tol_rot=tol_rot)
+        if not ok and i > 0:
+            q, ep, er, it2, ok = solve_node(chain, T_b, Q[i - 1], scene.T_flange_needle,
+                                            tol_pos=tol_pos, tol_rot=tol_rot, max_iter=200,
+                                            max_dq=0.05, damping=1e-4)
+            if ok is False:
+                q, ep, er, it3, ok = solve_node(chain, T_b, q, scene.T_flange_needle,
+                                                tol_pos=tol_pos, tol_rot=tol_rot)
+            it += it2
+        Q[i], pe[i], re[i], its[i] = q, ep, er, it
+        if not ok:
+            dist = float(np.linalg.norm(T_b[:3, 3] - chain.frames(np.zeros(chain.n))[0][1, :3, 3]))
+            why = (f"out of reach ({dist:.3f} m from the shoulder, reach about {reach:.3f} m)"
+                   if dist > reach else "no IK solution near the previous node")
+            failures.append(f"node {i} ({seg[i]}): {why}; left error {ep:.2e} m, {er:.2e} rad")
+            continue
+        bad = np.flatnonzero((q < chain.lower - 1e-12) | (q > chain.upper + 1e-12))
+        for j in bad:
+            failures.append(f"node {i} ({seg[i]}): joint {chain.names[j]} at {q[j]:.4f} rad "
+                            f"outside [{chain.lower[j]:.4f}, {chain.upper[j]:.4f}]")
+        if i > 0:
+            step = np.abs(q - Q[i - 1])
+            if step.max() > max_step:
+                j = int(step.argmax())
+                failures.append(f"node {i} ({seg[i]}): joint {chain.names[j]} jumps "
+                                f"{step[j]:.3f} rad from the previous node (> {max_step} rad: "
+                                f"a branch change or a singularity)")
+    if failures and raise_on_failure:
+        more = f" (+{len(failures) - 12} more)" if len(failures) > 12 else ""
+        raise ReachabilityError(f"{len(failures)} IK failure(s): " + "; ".join(failures[:12])
+                                + more, field="trajectory")
+    steps = np.abs(np.diff(Q, axis=0)) if n > 1 else np.zeros((1, chain.n))
+    flat = int(steps.argmax())
+    margin = np.minimum(Q - chain.lower, chain.upper - Q)
+    return IKResult(q=Q, pos_err=pe, rot_err=re, iterations=its,
+                    max_step=float(steps.max()), max_step_node=flat // chain.n + 1,
+                    max_step_joint=flat % chain.n, limit_margin=float(margin.min()))
+
+
+def _reach_estimate(chain, T_tip_tool) -> float:
+    """Sum of the link offsets from the second joint to the tool (m): an upper bound."""
+    total = 0.0
+    for j in chain.joints[1:]:
+        total += float(np.linalg.norm(j.T_parent_joint[:3, 3]))
+    return total + float(np.linalg.norm(np.asarray(T_tip_tool)[:3, 3]))
+
+
+def solve_trajectory(cell, traj, *, scene=None, **kwargs):
+    """Fill a trajectory's arm joints: ``Trajectory`` with ``joints`` (n, k) in rad.
+
+    This is what ``sewtwin plan --joints`` calls. A scene is opened (pybullet DIRECT) when
+    none is given.
+
+    Parameters
+    ----------
+    cell : twin.cell.Cell
+    traj : twin.trajectory.Trajectory
+    scene : twin.sim.scene.Scene, optional
+    **kwargs
+        Passed to :func:`solve_path` (``tol_pos``, ``tol_rot``, ``max_step``).
+
+    Returns
+    -------
+    twin.trajectory.Trajectory
+
+    Raises
+    ------
+    ReachabilityError, ConfigError
+    """
+    from twin.sim.scene import Scene
+
+    own = scene is None
+    sc = Scene(cell) if own else scene
+    try:
+        res = solve_path(sc, traj.T_world_needle, traj.segment, home=cell.arm.home, **kwargs)
+    finally:
+        if own:
+            sc.close()
+    return traj.with_joints(res.q)

@@ -1,0 +1,317 @@
+"""The pybullet scene of a sewing cell: arm with sewing head, positioner with template, floor.
+
+:class:`Scene` is the one place that connects to pybullet. It loads
+
+- the arm URDF named in the cell at ``T_world_base``; when that URDF has no sewing head (no
+  ``needle`` link) the head is merged onto ``flange_link`` at the cell's ``T_flange_needle``;
+  when it has one, its flange-to-needle transform must equal the cell's;
+- the positioner, generated from the cell's DH table with the template meshes on ``pbase``,
+  at ``T_world_temp``;
+- a floor slab at world z = 0.
+
+Public attributes (stable API, used by the calibration tools too): ``client``, ``arm_id``,
+``positioner_id``, ``floor_id``, ``pbase_link_index``, ``flange_link_index``,
+``needle_link_index``, ``arm_joint_indices``, ``positioner_joint_indices``, ``chain``
+(double-precision kinematics of the arm, :class:`twin.sim.chain.Chain`), ``cell``.
+Methods: :meth:`set_arm`, :meth:`set_positioner`, :meth:`close` (also a context manager).
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from twin.errors import ConfigError
+from twin.sim import urdfgen
+from twin.sim.chain import Chain, read_chain
+from twin.transforms import invert_transform, pose_from_transform
+
+__all__ = ["Scene", "resolve_urdf", "FLOOR_HALF_EXTENT"]
+
+FLOOR_HALF_EXTENT = 2.0  # m
+
+
+def resolve_urdf(spec: str, cell_file=None) -> Path:
+    """File of an arm URDF named in a cell file.
+
+    Parameters
+    ----------
+    spec : str
+        ``builtin:NAME`` (the shipped ``urdf`` package), ``pybullet_data:NAME`` (pybullet's
+        data folder) or a path (relative paths are taken relative to the cell file).
+    cell_file : path-like, optional
+        The cell file, for error messages and relative paths.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    ConfigError
+        The file does not exist.
+    """
+    if spec.startswith("builtin:"):
+        path = Path(str(importlib.resources.files("urdf"))) / spec[len("builtin:"):]
+    elif spec.startswith("pybullet_data:"):
+        import pybullet_data
+
+        path = Path(pybullet_data.getDataPath()) / spec[len("pybullet_data:"):]
+    else:
+        path = Path(spec)
+        if not path.is_absolute() and cell_file is not None:
+            path = Path(cell_file).parent / path
+    if not path.is_file():
+        raise ConfigError(f"URDF file {str(path)!r} not found (from {spec!r})",
+                          file=cell_file, field="arm.urdf")
+    return path
+
+
+class Scene:
+    """A pybullet world holding one sewing cell.
+
+    Parameters
+    ----------
+    cell : twin.cell.Cell
+    gui : bool
+        Open the pybullet GUI (falls back to DIRECT with a warning when no display exists).
+    time_step : float, s
+        Physics step (1 kHz by default).
+
+    Raises
+    ------
+    ConfigError
+        Missing or invalid arm URDF, flange link not found, fewer than 6 revolute joints on
+        the way to the flange, or a built-in head that disagrees with the cell's tool.
+    """
+
+    def __init__(self, cell, gui: bool = False, *, time_step: float = 1e-3) -> None:
+        import pybullet as p
+
+        self._p = p
+        self.cell = cell
+        self.time_step = float(time_step)
+        self._tmp = tempfile.TemporaryDirectory(prefix="sewtwin-scene-")
+        tmp = Path(self._tmp.name)
+        cell_file = getattr(cell, "path", None)
+        arm = cell.arm
+        self.T_world_base = np.asarray(arm.T_world_base, dtype=float)
+        self.T_flange_needle = np.asarray(arm.T_flange_needle, dtype=float)
+        self.T_world_temp = np.asarray(cell.T_world_temp, dtype=float)
+
+        # ---- arm: kinematics first (clear errors before pybullet sees the file)
+        src = resolve_urdf(arm.urdf, cell_file)
+        self.arm_urdf_source = src
+        chain = read_chain(src, arm.flange_link)
+        revolute = [j for j in chain.movable if j.kind in ("revolute", "continuous")]
+        if len(revolute) < 6:
+            raise ConfigError(
+                f"{src.name}: {len(revolute)} revolute joint(s) between the base and "
+                f"{arm.flange_link!r}; expected 6 or more", file=cell_file, field="arm.urdf")
+        if len(revolute) != chain.n:
+            raise ConfigError(f"{src.name}: prismatic joints in the arm chain are not supported",
+                              file=cell_file, field="arm.urdf")
+        self.chain: Chain = chain
+        try:
+            needle_chain = read_chain(src, "needle")
+        except ConfigError:
+            needle_chain = None
+        if needle_chain is None:
+            try:
+                load_path = urdfgen.merge_head(src, arm.flange_link, self.T_flange_needle,
+                                               tmp / "arm_with_head.urdf")
+            except ValueError as e:
+                raise ConfigError(str(e), file=src) from e
+        else:
+            q0 = np.zeros(chain.n)
+            if [j.name for j in needle_chain.movable] != chain.names:
+                raise ConfigError(f"{src.name}: the needle link does not hang on "
+                                  f"{arm.flange_link!r}", file=cell_file, field="arm.flange_link")
+            T_fn = invert_transform(chain.forward(q0)) @ needle_chain.forward(q0)
+            if np.abs(T_fn - self.T_flange_needle).max() > 1e-9:
+                raise ConfigError(
+                    f"{src.name} carries the sewing head with the needle at "
+                    f"{np.round(T_fn[:3, 3], 6).tolist()} in {arm.flange_link!r}, but the cell's "
+                    f"tool says {np.round(self.T_flange_needle[:3, 3], 6).tolist()} (and the "
+                    f"rotations must match too)", file=cell_file, field="arm.tool")
+            load_path = src
+
+        # ---- pybullet
+        mode = p.DIRECT
+        if gui:
+            if os.environ.get("DISPLAY") or os.name == "nt":
+                mode = p.GUI
+            else:
+                import warnings
+
+                warnings.warn("no display: --gui ignored, running pybullet DIRECT", stacklevel=2)
+        self.client = p.connect(mode)
+        try:
+            self._load(load_path, tmp, cell_file)
+        except BaseException:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ loading
+    def _load(self, arm_path: Path, tmp: Path, cell_file) -> None:
+        p, c = self._p, self.client
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setPhysicsEngineParameter(fixedTimeStep=self.time_step, physicsClientId=c)
+        pos, quat = pose_from_transform(self.T_world_base)
+        try:
+            self.arm_id = p.loadURDF(str(arm_path), pos.tolist(), quat.tolist(),
+                                     useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
+                                     physicsClientId=c)
+        except p.error as e:
+            raise ConfigError(f"pybullet cannot load the arm URDF ({e})", file=cell_file,
+                              field="arm.urdf") from e
+        self.arm_joint_indices, self.arm_link_names = self._joint_map(self.arm_id)
+        names = {v: k for k, v in self.arm_link_names.items()}
+        self.flange_link_index = names[self.cell.arm.flange_link]
+        self.needle_link_index = names["needle"]
+        self.head_link_indices = [names[n] for n in ("needle", "head", "head_mount")]
+        self._arm_q_index = [self.arm_joint_indices[n] for n in self.chain.names]
+        # every non-fixed joint of the multibody (calculateJacobian/IK want them all)
+        self.arm_movable = [j for j in range(p.getNumJoints(self.arm_id, physicsClientId=c))
+                            if p.getJointInfo(self.arm_id, j, physicsClientId=c)[2]
+                            != p.JOINT_FIXED]
+
+        # ---- positioner generated for this cell's DH table and template
+        tpl = self.cell.template
+        if tpl.kind == "ellipsoid_crown":
+            for name, text in urdfgen.template_meshes(tpl.semi_axes, tpl.height, tpl.brim_z,
+                                                      tpl.band_height).items():
+                (tmp / name).write_text(text)
+            mesh_dir = str(tmp)
+        else:
+            raise ConfigError(f"template kind {tpl.kind!r} is not supported by the twin yet",
+                              file=cell_file, field="template.kind")
+        ped = float(self.T_world_temp[2, 3])
+        pos_urdf = tmp / "positioner.urdf"
+        pos_urdf.write_text(urdfgen.positioner_urdf(
+            self.cell.positioner.dh, self.cell.positioner.T_last_pbase,
+            pedestal_height=max(ped, 0.01), mesh_dir=mesh_dir))
+        pos, quat = pose_from_transform(self.T_world_temp)
+        self.positioner_id = p.loadURDF(str(pos_urdf), pos.tolist(), quat.tolist(),
+                                        useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
+                                        physicsClientId=c)
+        pj, plinks = self._joint_map(self.positioner_id)
+        m = self.cell.positioner.n_joints
+        self.positioner_joint_indices = [pj[f"joint_{i + 1}"] for i in range(m)]
+        self.pbase_link_index = {v: k for k, v in plinks.items()}["pbase"]
+
+        # ---- floor slab (top face at world z = 0)
+        h = FLOOR_HALF_EXTENT
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[h, h, 0.01], physicsClientId=c)
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[h, h, 0.01],
+                                  rgbaColor=[0.8, 0.8, 0.78, 1], physicsClientId=c)
+        self.floor_id = p.createMultiBody(0, col, vis, [0, 0, -0.01], physicsClientId=c)
+        # Motors off until a run asks for them: velocity motors with zero force.
+        for body, joints in ((self.arm_id, self.arm_movable),
+                             (self.positioner_id, self.positioner_joint_indices)):
+            p.setJointMotorControlArray(body, joints, p.VELOCITY_CONTROL,
+                                        forces=[0.0] * len(joints), physicsClientId=c)
+
+    def _joint_map(self, body: int) -> tuple[dict[str, int], dict[int, str]]:
+        p = self._p
+        joints, links = {}, {-1: "__base__"}
+        for j in range(p.getNumJoints(body, physicsClientId=self.client)):
+            info = p.getJointInfo(body, j, physicsClientId=self.client)
+            joints[info[1].decode()] = j
+            links[j] = info[12].decode()
+        return joints, links
+
+    # ------------------------------------------------------------------ state
+    def set_arm(self, q) -> None:
+        """Put the arm at joint angles ``q`` (k,) in rad, chain order (no physics)."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.chain.n,):
+            raise ValueError(f"Expected arm joints with shape ({self.chain.n},), got {q.shape}")
+        for j, v in zip(self._arm_q_index, q):
+            self._p.resetJointState(self.arm_id, j, float(v), 0.0, physicsClientId=self.client)
+
+    def set_positioner(self, theta) -> None:
+        """Put the positioner at joint angles ``theta`` (m,) in rad (no physics)."""
+        th = np.asarray(theta, dtype=float)
+        if th.shape != (len(self.positioner_joint_indices),):
+            raise ValueError(f"Expected positioner joints with shape "
+                             f"({len(self.positioner_joint_indices)},), got {th.shape}")
+        for j, v in zip(self.positioner_joint_indices, th):
+            self._p.resetJointState(self.positioner_id, j, float(v), 0.0,
+                                    physicsClientId=self.client)
+
+    def arm_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Current arm joint positions (k,) rad and velocities (k,) rad/s from pybullet."""
+        st = self._p.getJointStates(self.arm_id, self._arm_q_index, physicsClientId=self.client)
+        return np.array([s[0] for s in st]), np.array([s[1] for s in st])
+
+    def positioner_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Current positioner joint positions (m,) rad and velocities (m,) rad/s."""
+        st = self._p.getJointStates(self.positioner_id, self.positioner_joint_indices,
+                                    physicsClientId=self.client)
+        return np.array([s[0] for s in st]), np.array([s[1] for s in st])
+
+    def link_pose(self, body: int, link: int) -> np.ndarray:
+        """pybullet's forward kinematics of a URDF link frame, ``T_world_link`` (4, 4).
+
+        Single precision inside pybullet's wheels (about 1e-7 relative).
+        """
+        p = self._p
+        if link == -1:
+            pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+            T = np.eye(4)
+            T[:3, :3] = np.reshape(p.getMatrixFromQuaternion(orn), (3, 3))
+            T[:3, 3] = pos
+            # the base position pybullet reports is the inertial frame's
+            dyn = p.getDynamicsInfo(body, -1, physicsClientId=self.client)
+            Ti = np.eye(4)
+            Ti[:3, :3] = np.reshape(p.getMatrixFromQuaternion(dyn[4]), (3, 3))
+            Ti[:3, 3] = dyn[3]
+            return T @ invert_transform(Ti)
+        ls = p.getLinkState(body, link, computeForwardKinematics=True,
+                            physicsClientId=self.client)
+        T = np.eye(4)
+        T[:3, :3] = np.reshape(p.getMatrixFromQuaternion(ls[5]), (3, 3))
+        T[:3, 3] = ls[4]
+        return T
+
+    def T_world_needle(self, q) -> np.ndarray:
+        """Needle pose (4, 4) in world at arm joints ``q`` (k,), double precision (m)."""
+        return self.T_world_base @ self.chain.forward(q) @ self.T_flange_needle
+
+    def pybullet_T_world_needle(self) -> np.ndarray:
+        """Needle pose (4, 4) in world from pybullet's FK of the current state (m)."""
+        return self.link_pose(self.arm_id, self.flange_link_index) @ self.T_flange_needle
+
+    def T_world_pbase(self, theta) -> np.ndarray:
+        """Template frame (4, 4) in world at positioner joints ``theta`` (m,), double (m)."""
+        from twin.positioner import forward_kinematics
+
+        pos = self.cell.positioner
+        return self.T_world_temp @ forward_kinematics(pos.dh, np.asarray(theta, dtype=float),
+                                                      pos.T_last_pbase)
+
+    # ------------------------------------------------------------------ lifetime
+    def close(self) -> None:
+        """Disconnect from pybullet and remove the generated files (safe to call twice)."""
+        client = getattr(self, "client", None)
+        if client is not None:
+            try:
+                self._p.disconnect(physicsClientId=client)
+            except self._p.error:
+                pass
+            self.client = None
+        tmp = getattr(self, "_tmp", None)
+        if tmp is not None:
+            tmp.cleanup()
+            self._tmp = None
+
+    def __enter__(self) -> "Scene":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
