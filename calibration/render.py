@@ -137,7 +137,7 @@ def _ray_map(K_bytes: bytes, dist_bytes: bytes, w: int, h: int, s: int) -> np.nd
     uu, vv = np.meshgrid(u, v)
     pts = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
-    xy = cv2.undistortPointsIter(pts, K, dist, None, None, crit)
+    xy = cv2.undistortPoints(pts, K, dist, None, None, None, crit)
     return xy.reshape(h * s, w * s, 2).astype(np.float32)
 
 

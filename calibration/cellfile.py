@@ -1,0 +1,135 @@
+"""Write a calibrated T_world_temp back into a cell file, touching nothing else.
+
+The edit is textual: only the top-level ``T_world_temp:`` block (and a
+``T_world_temp_sigma:`` block if present) is replaced, so comments and formatting elsewhere
+survive. The new text is checked by loading it with :func:`twin.cell.load_cell` before the
+original is replaced (atomically, :func:`twin.fileio.atomic_write`), and the original is
+kept as ``CELL.yaml.bak``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from twin.errors import CalibrationError, ConfigError
+from twin.fileio import atomic_write
+from twin.transforms import pose_from_transform
+
+__all__ = ["replace_T_world_temp_text", "write_T_world_temp"]
+
+_TOP = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)\s*:")
+
+
+def _block(lines, key) -> tuple[int, int] | None:
+    """[start, end) line range of the top-level block ``key:`` (its indented lines too)."""
+    start = None
+    for i, ln in enumerate(lines):
+        m = _TOP.match(ln)
+        if start is None:
+            if m and m.group(1) == key:
+                start = i
+        elif m or (ln.strip() and not ln[0].isspace() and not ln.lstrip().startswith("#")):
+            end = i
+            # Trailing blank or comment lines at column 0 belong to what follows.
+            while end > start + 1 and (not lines[end - 1].strip()
+                                       or lines[end - 1].startswith("#")):
+                end -= 1
+            return start, end
+    if start is None:
+        return None
+    end = len(lines)
+    while end > start + 1 and (not lines[end - 1].strip() or lines[end - 1].startswith("#")):
+        end -= 1
+    return start, end
+
+
+def replace_T_world_temp_text(text: str, T_world_temp, sigma_position_mm, sigma_rotation_deg,
+                              note: str = "") -> str:
+    """The cell text with new ``T_world_temp`` and ``T_world_temp_sigma`` blocks.
+
+    Parameters
+    ----------
+    text : str
+        Cell YAML.
+    T_world_temp : (4, 4) array_like
+    sigma_position_mm, sigma_rotation_deg : (3,) array_like
+        1-sigma along / about world x, y, z.
+    note : str
+        Comment put on the ``T_world_temp:`` line.
+
+    Raises
+    ------
+    twin.errors.ConfigError
+        No top-level ``T_world_temp:`` block in the text.
+    """
+    lines = text.splitlines(keepends=True)
+    old = _block(lines, "T_world_temp_sigma")
+    if old is not None:          # replaced below, next to T_world_temp
+        lines = lines[:old[0]] + lines[old[1]:]
+    blk = _block(lines, "T_world_temp")
+    if blk is None:
+        raise ConfigError("no top-level T_world_temp block to replace", field="T_world_temp")
+    p, q = pose_from_transform(np.asarray(T_world_temp, float))
+    sp = [float(v) for v in np.ravel(sigma_position_mm)]
+    sr = [float(v) for v in np.ravel(sigma_rotation_deg)]
+    nl = "\r\n" if lines[blk[0]].endswith("\r\n") else "\n"
+    comment = "# paper eq. 15 (T_world2temp)" + (f"; {note}" if note else "")
+    new = [f"{'T_world_temp:':<38}{comment}{nl}",
+           f"  position_m: [{p[0]:.7f}, {p[1]:.7f}, {p[2]:.7f}]{nl}",
+           f"  quaternion_xyzw: [{q[0]:.9f}, {q[1]:.9f}, {q[2]:.9f}, {q[3]:.9f}]{nl}",
+           f"{'T_world_temp_sigma:':<38}# 1-sigma along/about world x, y, z{nl}",
+           f"  position_mm: [{sp[0]:.4f}, {sp[1]:.4f}, {sp[2]:.4f}]{nl}",
+           f"  rotation_deg: [{sr[0]:.5f}, {sr[1]:.5f}, {sr[2]:.5f}]{nl}"]
+    return "".join(lines[:blk[0]] + new + lines[blk[1]:])
+
+
+def write_T_world_temp(cell_path, T_world_temp, sigma_position_mm, sigma_rotation_deg,
+                       note: str = "") -> Path:
+    """Replace T_world_temp in a cell file (backup ``.bak``, verified, atomic).
+
+    Returns
+    -------
+    Path
+        The backup file.
+
+    Raises
+    ------
+    twin.errors.ConfigError
+        The file cannot be read, has no T_world_temp block, or the edited file does not
+        load back with the new pose (then nothing is written).
+    """
+    from twin.cell import load_cell
+
+    path = Path(cell_path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"cannot read cell file: {e.strerror}", file=path) from None
+    try:
+        new = replace_T_world_temp_text(text, T_world_temp, sigma_position_mm,
+                                        sigma_rotation_deg, note)
+    except ConfigError as e:
+        raise ConfigError(e.message, file=path, field=e.field) from None
+    check = path.with_name(f".{path.stem}.calibcheck{path.suffix}")
+    try:
+        check.write_text(new)
+        cell = load_cell(check)
+    except ConfigError as e:
+        raise ConfigError(f"the edited cell file would not load ({e.one_line()}); nothing "
+                          f"was written", file=path) from None
+    finally:
+        if check.exists():
+            os.unlink(check)
+    if not np.allclose(cell.T_world_temp, T_world_temp, atol=1e-6):
+        raise CalibrationError("the edited cell file loads with a different T_world_temp; "
+                               "nothing was written", file=path)
+    bak = path.with_name(path.name + ".bak")
+    shutil.copy2(path, bak)
+    with atomic_write(path, newline="") as f:
+        f.write(new)
+    return bak

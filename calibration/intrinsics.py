@@ -1,0 +1,228 @@
+"""Camera intrinsics from ChArUco board images, and the camera YAML file.
+
+:func:`calibrate_intrinsics` detects the board in every image
+(:meth:`cv2.aruco.CharucoDetector.detectBoard`), pairs corners with board points
+(:meth:`cv2.aruco.CharucoBoard.matchImagePoints`), runs :func:`cv2.calibrateCamera`, and
+rejects views with a reason (unreadable, wrong size, too few or collinear corners, a
+reprojection RMS far above the others), re-calibrating without them.
+
+The camera file (YAML) stores ``image_size_px``, ``camera_matrix_px`` (3 x 3 rows),
+``dist_coeffs`` (OpenCV order k1 k2 p1 p2 k3 ...), ``rms_px`` and per-view errors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from calibration.layout import BoardSpec
+from twin.errors import CalibrationError, ConfigError
+from twin.fileio import atomic_write
+
+__all__ = ["CameraIntrinsics", "calibrate_intrinsics", "save_intrinsics", "load_intrinsics",
+           "read_image", "default_intrinsics_board"]
+
+
+def default_intrinsics_board() -> BoardSpec:
+    """An 11 x 7 ChArUco board, 20 mm squares, 15 mm DICT_5X5_100 markers (A4 printable)."""
+    return BoardSpec("intrinsics", "DICT_5X5_100", (11, 7), 0.020, 0.015, 0, np.eye(4), 0.01)
+
+
+@dataclass
+class CameraIntrinsics:
+    """Calibrated intrinsics.
+
+    Attributes
+    ----------
+    K : (3, 3) ndarray, px
+    dist : (k,) ndarray
+        OpenCV distortion coefficients.
+    size : (int, int)
+        Width, height, px.
+    rms_px : float
+        RMS reprojection error of calibrateCamera over the kept views, px.
+    per_view : list of dict
+        ``{name, n_corners, rms_px, used, reason}``.
+    """
+
+    K: np.ndarray
+    dist: np.ndarray
+    size: tuple[int, int]
+    rms_px: float = float("nan")
+    per_view: list = field(default_factory=list)
+
+
+def read_image(path) -> np.ndarray:
+    """Read an image file as grey uint8 (h, w).
+
+    Raises
+    ------
+    twin.errors.CalibrationError
+        Missing or unreadable file.
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationError("image file not found", file=path)
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise CalibrationError("unreadable image (not a format OpenCV can decode)", file=path)
+    return img
+
+
+def calibrate_intrinsics(images, board: BoardSpec | None = None, *, min_corners: int = 10,
+                         max_view_rms_factor: float = 3.0, max_view_rms_px: float = 1.0,
+                         min_views: int = 4, flags: int = 0) -> CameraIntrinsics:
+    """Calibrate a camera from ChArUco board images.
+
+    Parameters
+    ----------
+    images : sequence of (name, (h, w) uint8 ndarray or path)
+    board : BoardSpec, optional
+        Default :func:`default_intrinsics_board`.
+    min_corners : int
+        Views with fewer ChArUco corners are rejected.
+    max_view_rms_factor, max_view_rms_px : float
+        A view is rejected when its RMS exceeds both ``factor * median`` and the px limit.
+    min_views : int
+    flags : int
+        :func:`cv2.calibrateCamera` flags.
+
+    Returns
+    -------
+    CameraIntrinsics
+
+    Raises
+    ------
+    twin.errors.CalibrationError
+        Fewer than ``min_views`` usable views, or images of different sizes.
+    """
+    import cv2
+
+    board = board or default_intrinsics_board()
+    cvb = board.cv_board()
+    det = cv2.aruco.CharucoDetector(cvb)
+    per_view, obj, img_pts, names, size = [], [], [], [], None
+    for name, im in images:
+        entry = {"name": str(name), "n_corners": 0, "rms_px": float("nan"), "used": False,
+                 "reason": ""}
+        per_view.append(entry)
+        if not isinstance(im, np.ndarray):
+            try:
+                im = read_image(im)
+            except CalibrationError as e:
+                entry["reason"] = e.message
+                continue
+        if im.ndim == 3:
+            im = cv2.cvtColor(im, cv2.COLOR_BGR2GRAY)
+        sz = (int(im.shape[1]), int(im.shape[0]))
+        if size is None:
+            size = sz
+        elif sz != size:
+            raise CalibrationError(f"images of different sizes: {name} is {sz[0]}x{sz[1]} px, "
+                                   f"the first image is {size[0]}x{size[1]} px")
+        cc, ci, _, _ = det.detectBoard(im)
+        n = 0 if ci is None else len(ci)
+        entry["n_corners"] = n
+        if n < min_corners:
+            entry["reason"] = f"only {n} ChArUco corners found (need {min_corners})"
+            continue
+        if cvb.checkCharucoCornersCollinear(ci):
+            entry["reason"] = "corners are collinear (board seen edge on or one row only)"
+            continue
+        o, p = cvb.matchImagePoints(cc, ci)
+        obj.append(o.astype(np.float32))
+        img_pts.append(p.astype(np.float32))
+        names.append(len(per_view) - 1)
+    if len(obj) < min_views:
+        raise CalibrationError(f"too few usable board views for intrinsics: {len(obj)}, need "
+                               f"{min_views}; " + "; ".join(
+                                   f"{e['name']}: {e['reason']}" for e in per_view if e['reason']))
+    keep = list(range(len(obj)))
+    for _ in range(3):
+        rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
+            [obj[i] for i in keep], [img_pts[i] for i in keep], size, None, None, flags=flags)
+        errs = {}
+        for j, i in enumerate(keep):
+            uv, _ = cv2.projectPoints(obj[i], rvecs[j], tvecs[j], K, dist)
+            errs[i] = float(np.sqrt(np.mean(np.sum((uv.reshape(-1, 2)
+                                                    - img_pts[i].reshape(-1, 2)) ** 2, axis=1))))
+        med = float(np.median(list(errs.values())))
+        lim = max(max_view_rms_factor * med, max_view_rms_px)
+        bad = [i for i in keep if errs[i] > lim]
+        for i in keep:
+            e = per_view[names[i]]
+            e["rms_px"] = errs[i]
+        if not bad or len(keep) - len(bad) < min_views:
+            break
+        for i in bad:
+            per_view[names[i]]["reason"] = (f"reprojection RMS {errs[i]:.2f} px > {lim:.2f} px "
+                                            f"({max_view_rms_factor:g} x median)")
+        keep = [i for i in keep if i not in bad]
+    for i in keep:
+        per_view[names[i]]["used"] = True
+        per_view[names[i]]["reason"] = ""
+    return CameraIntrinsics(K=np.asarray(K, float), dist=np.asarray(dist, float).ravel(),
+                            size=size, rms_px=float(rms), per_view=per_view)
+
+
+def save_intrinsics(path, intr: CameraIntrinsics) -> None:
+    """Write a camera YAML file atomically (see module doc for the fields)."""
+    doc = {
+        "image_size_px": [int(intr.size[0]), int(intr.size[1])],
+        "camera_matrix_px": [[float(v) for v in row] for row in np.asarray(intr.K)],
+        "dist_coeffs": [float(v) for v in np.ravel(intr.dist)],
+        "rms_px": float(intr.rms_px),
+        "views": [{k: (float(v) if isinstance(v, (float, np.floating)) else v)
+                   for k, v in e.items()} for e in intr.per_view],
+    }
+    text = ("# sewtwin camera intrinsics (OpenCV pinhole + distortion k1 k2 p1 p2 k3 ...)\n"
+            + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
+    with atomic_write(path) as f:
+        f.write(text)
+
+
+def load_intrinsics(path) -> CameraIntrinsics:
+    """Read a camera YAML file.
+
+    Raises
+    ------
+    twin.errors.ConfigError
+        Missing file or malformed fields (names the field).
+    """
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise ConfigError(f"cannot read camera intrinsics: {e.strerror}", file=path) from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"not valid YAML: {e}", file=path) from None
+    if not isinstance(doc, dict):
+        raise ConfigError("expected a mapping with image_size_px, camera_matrix_px, "
+                          "dist_coeffs", file=path)
+    try:
+        K = np.asarray(doc["camera_matrix_px"], float)
+    except (KeyError, TypeError, ValueError):
+        raise ConfigError("expected a 3 x 3 list of numbers", file=path,
+                          field="camera_matrix_px") from None
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ConfigError("expected a 3 x 3 camera matrix with positive focal lengths",
+                          file=path, field="camera_matrix_px")
+    try:
+        dist = np.asarray(doc.get("dist_coeffs", [0, 0, 0, 0, 0]), float).ravel()
+        size = tuple(int(v) for v in doc["image_size_px"])
+    except (KeyError, TypeError, ValueError):
+        raise ConfigError("expected image_size_px: [width, height] and dist_coeffs: a list of "
+                          "numbers", file=path, field="image_size_px") from None
+    if len(size) != 2 or min(size) <= 0:
+        raise ConfigError("expected [width, height] > 0", file=path, field="image_size_px")
+    if len(dist) not in (4, 5, 8, 12, 14):
+        raise ConfigError(f"expected 4, 5, 8, 12 or 14 coefficients, got {len(dist)}",
+                          file=path, field="dist_coeffs")
+    return CameraIntrinsics(K=K, dist=dist, size=size,
+                            rms_px=float(doc.get("rms_px", float("nan"))),
+                            per_view=list(doc.get("views") or []))
