@@ -309,17 +309,32 @@ class Streamer:
                 if rem <= 0:
                     return events
                 continue
-            self._frames_received += 1
-            if self.log is not None:
-                self.log.rx(msg)
-            for ev in self.protocol.decode(msg):
-                events.append(ev)
-                self._absorb(ev)
+            events += self.received(msg)
 
-    def _exchange(self, frames, wait_s: float) -> list:
+    # The link a protocol uses during set-up (see Protocol.bring_up).
+    def send(self, msg: can.Message) -> None:
+        """Send one frame and log it (for protocols' set-up)."""
+        self._send(msg)
+
+    def received(self, msg: can.Message) -> list:
+        """Log, count and decode one received frame; return its events."""
+        self._frames_received += 1
+        if self.log is not None:
+            self.log.rx(msg)
+        events = self.protocol.decode(msg)
+        for ev in events:
+            self._absorb(ev)
+        return events
+
+    def exchange(self, frames, wait_s: float) -> list:
+        """Send ``frames`` (logged), then collect events for ``wait_s`` seconds."""
         for f in frames:
             self._send(f)
         return self._drain(wait_s)
+
+    @property
+    def feedback_divider(self) -> int:
+        return self.config.feedback_divider
 
     def _wait_until(self, deadline: float) -> None:
         spin = self.config.spin_s
@@ -382,6 +397,14 @@ class Streamer:
                                            f"(timeout {1e3 * cfg.heartbeat_timeout:.0f} ms)")
         if not streaming or not self._sent_hist:
             return
+        missing = self.protocol.missing_feedback()
+        if missing:
+            self._drain(0.5 * cfg.period)
+            if self._pending:
+                raise self._pending[0]
+            missing = self.protocol.missing_feedback()
+            if missing:
+                raise _Fault("feedback-timeout", missing)
         allowed = cfg.max_ack_lag + cfg.feedback_divider - 1
         lag = (self._seq - 1) - self._last_acked_seq
         if lag > allowed:
@@ -483,8 +506,10 @@ class Streamer:
         self._reset_watch()
         self._sent_hist.clear()
         self._seq = 0
-        self.protocol.bring_up(self.bus, self.config.period, self._exchange,
-                               self.config.bringup_timeout)
+        initial = self.protocol.bring_up(self.bus, self.config.period, self,
+                                         self.config.bringup_timeout)
+        if initial is not None:
+            self._absorb(initial)
         deadline = time.monotonic() + self.config.bringup_timeout
         while self._last_fb is None and time.monotonic() < deadline:
             self._drain(0.01)

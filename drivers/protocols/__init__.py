@@ -149,11 +149,16 @@ class Protocol(ABC):
         """Value count, quantisation and ack numbering."""
 
     @abstractmethod
-    def bring_up(self, bus: can.BusABC, period: float, exchange, timeout: float) -> None:
+    def bring_up(self, bus: can.BusABC, period: float, link, timeout: float) -> "Feedback | None":
         """Take the controller to the state in which it follows cyclic commands.
 
-        ``exchange(frames, wait_s)`` sends the frames (logged) and returns the events
-        decoded during ``wait_s`` seconds.
+        Returns the actual position read during set-up, if the protocol reads it there (else
+        the streamer waits for the first feedback frame).
+
+        ``link`` is the streamer: ``link.exchange(frames, wait_s)`` sends frames (logged) and
+        returns the events decoded during ``wait_s`` s; ``link.send(msg)`` sends one frame;
+        ``link.received(msg)`` logs and decodes a frame received by another thread (returns
+        its events); ``link.feedback_divider`` is the feedback decimation.
         """
 
     @abstractmethod
@@ -179,6 +184,10 @@ class Protocol(ABC):
     def ack_of(self, sample: int) -> int:
         """The ack value the controller reports after applying ``sample``."""
         return sample % self.capabilities.ack_modulus
+
+    def missing_feedback(self) -> str | None:
+        """Why the feedback of the last period is incomplete, or None (checked before sending)."""
+        return None
 
     def resume_frames(self) -> list[can.Message]:
         """Frames that clear a stop so streaming may resume (default none)."""

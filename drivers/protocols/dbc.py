@@ -192,7 +192,7 @@ class DbcProtocol(Protocol):
         self._ctl_counter = (self._ctl_counter + 1) & 0xF
         return can.Message(arbitration_id=HOST_CONTROL, data=data, is_extended_id=False)
 
-    def bring_up(self, bus, period, exchange, timeout):
+    def bring_up(self, bus, period, link, timeout):
         from twin.errors import HardwareInitError, HardwareTimeoutError
 
         self._period_us = int(round(period * 1e6))
@@ -208,7 +208,7 @@ class DbcProtocol(Protocol):
             if state in ("FAULT", "ESTOP", "HOLDING") and resets < 3:
                 cmd = 3
                 resets += 1
-            for ev in exchange([self._control(cmd)], min(0.05, self.heartbeat_period)):
+            for ev in link.exchange([self._control(cmd)], min(0.05, self.heartbeat_period)):
                 if isinstance(ev, Status):
                     state = ev.state
                 elif isinstance(ev, Feedback):

@@ -1,0 +1,349 @@
+"""The ``cia402`` protocol: CiA 402 cyclic synchronous position (CSP) through ``canopen``.
+
+Set-up (:meth:`Cia402Protocol.bring_up`) uses the canopen package for every service, one
+drive (node) per axis, node ids ``1..n`` by default, object dictionary ``cia402_drive.eds``:
+
+1. NMT pre-operational; SDO: modes of operation 0x6060 = 8 (CSP), interpolation time period
+   0x60C2 (value, 10^index s), communication cycle period 0x1006 (us), SYNC counter overflow
+   0x1019 = 240, producer heartbeat 0x1017.
+2. PDO mapping through canopen's PDO maps: RPDO1 = controlword 0x6040 + target position 0x607A
+   (applied on SYNC, transmission type 1), TPDO1 = statusword 0x6041 + position actual value
+   0x6064 (sent after every ``feedback_divider``-th SYNC).
+3. NMT operational; the CiA 402 state machine through the controlword (fault reset, shutdown,
+   switch on, enable operation) until every statusword reads "operation enabled", with the
+   target position first set to the actual position so that enabling does not move the joint.
+
+Cyclic traffic (hot path, precompiled ``struct`` codecs): per period one RPDO per drive, then
+SYNC with a counter (1..240). The SYNC counter serves as the acknowledgement: a complete TPDO
+set received after SYNC c acknowledges the command applied on SYNC c. Heartbeats (0x700 + id,
+consumer side here), boot-up messages and EMCY (0x080 + id) are decoded into events. Positions
+travel in drive increments, ``counts_per_rad`` per radian (default 1e7: 1e-7 rad resolution).
+"""
+
+from __future__ import annotations
+
+import struct
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+from drivers.bus import FrameSpec
+from drivers.protocols import Capabilities, Feedback, Protocol, ProtocolFault, Status
+
+__all__ = ["EDS_PATH", "Cia402Protocol", "CW", "SW_MASK", "SW_STATES", "sw_state",
+           "NMT_HEARTBEAT_STATES"]
+
+EDS_PATH = Path(__file__).resolve().parent.parent / "cia402_drive.eds"
+
+#: Controlword commands (CiA 402).
+CW = {"shutdown": 0x0006, "switch_on": 0x0007, "enable_operation": 0x000F,
+      "disable_voltage": 0x0000, "quick_stop": 0x0002, "disable_operation": 0x0007,
+      "fault_reset": 0x0080}
+SW_MASK = 0x006F
+#: Statusword (masked with 0x6F; "switch on disabled" and "not ready" use mask 0x4F).
+SW_STATES = {0x0021: "READY TO SWITCH ON", 0x0023: "SWITCHED ON", 0x0027: "OPERATION ENABLED",
+             0x0007: "QUICK STOP ACTIVE", 0x000F: "FAULT REACTION ACTIVE", 0x0008: "FAULT"}
+NMT_HEARTBEAT_STATES = {0x00: "BOOT-UP", 0x04: "STOPPED", 0x05: "OPERATIONAL",
+                        0x7F: "PRE-OPERATIONAL"}
+_PDO = struct.Struct("<Hi")
+SYNC_ID = 0x080
+#: EMCY error codes (CiA 301/402) with a fault kind of their own; others are "emcy".
+EMCY_KINDS = {0x8611: ("following-error", "following error"),
+              0x8612: ("limit-violation", "reference limit"),
+              0x8250: ("controller-fault", "RPDO timeout"),
+              0x8130: ("heartbeat-loss", "life guard / heartbeat error"),
+              0x9000: ("estop", "external error (e-stop input)")}
+
+
+def sw_state(sw: int) -> str:
+    """Name of the CiA 402 state a statusword reports."""
+    if sw & 0x004F == 0x0040:
+        return "SWITCH ON DISABLED"
+    if sw & 0x004F == 0x0000:
+        return "NOT READY TO SWITCH ON"
+    if sw & 0x004F == 0x0008:
+        return "FAULT"
+    return SW_STATES.get(sw & SW_MASK, f"UNKNOWN 0x{sw:04X}")
+
+
+class _HookBus:
+    """What canopen sees as its bus: sends go through the streamer (logged, counted)."""
+
+    def __init__(self, bus, send) -> None:
+        self._bus = bus
+        self._send = send
+
+    def send(self, msg, timeout=None) -> None:
+        self._send(msg)
+
+    def __getattr__(self, name):
+        return getattr(self._bus, name)
+
+
+class _Listener(can.Listener):
+    def __init__(self, network, on_frame) -> None:
+        self.network = network
+        self.on_frame = on_frame
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.on_frame(msg)
+        if not (msg.is_error_frame or msg.is_remote_frame):
+            self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+
+
+class Cia402Protocol(Protocol):
+    """Host side of CiA 402 CSP streaming (one drive per joint).
+
+    Parameters
+    ----------
+    n_axes : int
+        Number of drives.
+    space : {"joint"}
+        CiA 402 drives take joint positions only.
+    node_ids : sequence of int, optional
+        CANopen node ids, default ``1..n_axes``.
+    counts_per_rad : float
+        Drive position increments per radian.
+    heartbeat_period : float, s
+        Producer heartbeat time written to each drive (0x1017).
+    eds : path, optional
+        Object dictionary (default the shipped ``cia402_drive.eds``).
+    """
+
+    name = "cia402"
+
+    def __init__(self, n_axes: int, space: str = "joint", node_ids=None,
+                 counts_per_rad: float = 1e7, heartbeat_period: float = 0.05,
+                 eds=None) -> None:
+        if space != "joint":
+            raise ValueError("cia402 streams joint positions only; use the dbc protocol for "
+                             "Cartesian needle poses")
+        super().__init__(n_axes, space)
+        self.node_ids = list(node_ids) if node_ids is not None else list(range(1, self.n_axes + 1))
+        if len(self.node_ids) != self.n_axes or not all(1 <= i <= 127 for i in self.node_ids):
+            raise ValueError(f"Expected {self.n_axes} node ids in 1..127, got {self.node_ids}")
+        self.counts_per_rad = float(counts_per_rad)
+        self.heartbeat_period = float(heartbeat_period)
+        self.eds = Path(eds) if eds is not None else EDS_PATH
+        self._rpdo_ids = [0x200 + i for i in self.node_ids]
+        self._tpdo_index = {0x180 + i: k for k, i in enumerate(self.node_ids)}
+        self._hb_index = {0x700 + i: k for k, i in enumerate(self.node_ids)}
+        self._emcy_index = {0x080 + i: k for k, i in enumerate(self.node_ids)}
+        self._sync = 0
+        self._cycle: dict[int, int] = {}
+        self._cycle_expected = False
+        self._hb_seen: set[int] = set()
+        self._last_targets = [0] * self.n_axes
+        self._feedback_divider = 1
+        self._sent_syncs = 0
+        self.network = None
+        self.nodes: list = []
+
+    @property
+    def capabilities(self) -> Capabilities:
+        return Capabilities("joint", self.n_axes, np.full(self.n_axes, 1.0 / self.counts_per_rad), 240)
+
+    def ack_of(self, sample: int) -> int:
+        return sample % 240 + 1
+
+    # ------------------------------------------------------------------ set-up
+    def bring_up(self, bus, period, link, timeout):
+        import canopen
+        from twin.errors import HardwareInitError, HardwareTimeoutError
+
+        self._sync = 0
+        self._sent_syncs = 0
+        self._cycle = {}
+        self._cycle_expected = False
+        self._hb_seen = set()
+        self._feedback_divider = getattr(link, "feedback_divider", 1)
+        network = canopen.Network(_HookBus(bus, link.send))
+        listener = _Listener(network, link.received)
+        notifier = can.Notifier(bus, [listener], timeout=0.01)
+        self.network = network
+        try:
+            od = canopen.import_od(str(self.eds))
+            self.nodes = []
+            for nid in self.node_ids:
+                node = canopen.RemoteNode(nid, canopen.import_od(str(self.eds), nid))
+                node.sdo.RESPONSE_TIMEOUT = min(timeout, 0.5)
+                network.add_node(node)
+                self.nodes.append(node)
+            del od
+            for node in self.nodes:
+                self._configure(node, period)
+            for node in self.nodes:
+                node.nmt.state = "OPERATIONAL"
+            for node in self.nodes:
+                self._enable(node, timeout)
+            actual = np.array(self._last_targets, dtype=float) / self.counts_per_rad
+            return Feedback(actual, -1, time.time())
+        except canopen.SdoAbortedError as e:
+            raise HardwareInitError(f"cia402 set-up refused by a drive: {e}") from e
+        except canopen.SdoCommunicationError as e:
+            raise HardwareTimeoutError(f"cia402 set-up: no SDO answer ({e}); is every drive "
+                                       f"(node ids {self.node_ids}) powered and on the bus?") from e
+        finally:
+            notifier.stop()
+
+    def _configure(self, node, period: float) -> None:
+        node.nmt.state = "PRE-OPERATIONAL"
+        node.sdo[0x6060].raw = 8                          # cyclic synchronous position
+        # Interpolation period = value * 10^index s; choose the coarsest exact index.
+        us = int(round(period * 1e6))
+        for index, unit in ((-3, 1000), (-4, 100), (-5, 10), (-6, 1)):
+            if us % unit == 0 and us // unit <= 255:
+                node.sdo[0x60C2][1].raw = us // unit
+                node.sdo[0x60C2][2].raw = index
+                break
+        node.sdo[0x1006].raw = us
+        node.sdo[0x1019].raw = 240
+        node.sdo[0x1017].raw = int(round(self.heartbeat_period * 1000))
+        rpdo = node.rpdo[1]
+        rpdo.clear()
+        rpdo.add_variable(0x6040)
+        rpdo.add_variable(0x607A)
+        rpdo.cob_id = 0x200 + node.id
+        rpdo.trans_type = 1
+        rpdo.enabled = True
+        rpdo.save()
+        tpdo = node.tpdo[1]
+        tpdo.clear()
+        tpdo.add_variable(0x6041)
+        tpdo.add_variable(0x6064)
+        tpdo.cob_id = 0x180 + node.id
+        tpdo.trans_type = self._feedback_divider
+        tpdo.enabled = True
+        tpdo.save()
+
+    def _wait_state(self, node, want: str, timeout: float) -> int:
+        from twin.errors import HardwareTimeoutError
+        end = time.monotonic() + timeout
+        while True:
+            sw = node.sdo[0x6041].raw
+            if sw_state(sw) == want:
+                return sw
+            if time.monotonic() > end:
+                raise HardwareTimeoutError(f"drive {node.id} stays in {sw_state(sw)} "
+                                           f"(statusword 0x{sw:04X}), expected {want}")
+            time.sleep(0.002)
+
+    def _enable(self, node, timeout: float) -> None:
+        sw = node.sdo[0x6041].raw
+        if sw_state(sw) in ("FAULT", "FAULT REACTION ACTIVE"):
+            node.sdo[0x6040].raw = 0
+            node.sdo[0x6040].raw = CW["fault_reset"]
+        if sw_state(sw) in ("OPERATION ENABLED", "QUICK STOP ACTIVE"):
+            node.sdo[0x6040].raw = CW["disable_voltage"]
+        self._wait_state(node, "SWITCH ON DISABLED", timeout)
+        node.sdo[0x6040].raw = CW["shutdown"]
+        self._wait_state(node, "READY TO SWITCH ON", timeout)
+        node.sdo[0x6040].raw = CW["switch_on"]
+        self._wait_state(node, "SWITCHED ON", timeout)
+        actual = node.sdo[0x6064].raw
+        node.sdo[0x607A].raw = actual                 # enabling must not move the joint
+        self._last_targets[self.node_ids.index(node.id)] = actual
+        node.sdo[0x6040].raw = CW["enable_operation"]
+        self._wait_state(node, "OPERATION ENABLED", timeout)
+
+    def shutdown(self) -> None:
+        self.network = None
+        self.nodes = []
+
+    # ------------------------------------------------------------------ cyclic frames
+    def _sync_frame(self) -> can.Message:
+        return can.Message(arbitration_id=SYNC_ID, data=bytes((self._sync,)), is_extended_id=False)
+
+    def command_frames(self, sample, values, hold=False):
+        counts = np.rint(np.asarray(values, dtype=float) * self.counts_per_rad).astype(np.int64)
+        out = []
+        for k, fid in enumerate(self._rpdo_ids):
+            c = int(counts[k])
+            self._last_targets[k] = c
+            out.append(can.Message(arbitration_id=fid, is_extended_id=False,
+                                   data=_PDO.pack(CW["enable_operation"], c)))
+        self._sync = self.ack_of(sample)
+        self._sent_syncs += 1
+        self._cycle = {}
+        self._cycle_expected = self._sent_syncs % self._feedback_divider == 0
+        out.append(self._sync_frame())
+        return out
+
+    def missing_feedback(self) -> str | None:
+        if self._cycle_expected and len(self._cycle) < self.n_axes:
+            miss = [self.node_ids[k] for k in range(self.n_axes) if k not in self._cycle]
+            return f"no TPDO from drive(s) {miss} after SYNC {self._sync}"
+        return None
+
+    def stop_frames(self, reason):
+        cw = CW["quick_stop"] if reason == "fault" else CW["disable_operation"]
+        out = [can.Message(arbitration_id=fid, is_extended_id=False,
+                           data=_PDO.pack(cw, self._last_targets[k]))
+               for k, fid in enumerate(self._rpdo_ids)]
+        self._sync = self._sync % 240 + 1
+        out.append(self._sync_frame())
+        self._cycle_expected = False
+        return out
+
+    def keepalive_frames(self, now):
+        return []
+
+    # ------------------------------------------------------------------ decoding
+    def decode(self, msg):
+        fid = msg.arbitration_id
+        if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+            return []
+        k = self._tpdo_index.get(fid)
+        if k is not None:
+            if len(msg.data) != 6:
+                return [ProtocolFault("e2e", f"TPDO 0x{fid:03X}: {len(msg.data)} bytes, expected 6")]
+            sw, pos = _PDO.unpack(bytes(msg.data))
+            nid = self.node_ids[k]
+            if k in self._cycle:
+                return [ProtocolFault("e2e", f"drive {nid}: second TPDO after SYNC {self._sync} "
+                                             f"(duplicated or reordered)")]
+            self._cycle[k] = pos
+            if sw & 0x0008:
+                return [ProtocolFault("controller-fault", f"drive {nid} in FAULT (statusword 0x{sw:04X})")]
+            if sw & 0x2000:
+                return [ProtocolFault("following-error", f"drive {nid} reports a following error "
+                                                         f"(statusword bit 13, 0x{sw:04X})")]
+            if sw & 0x0800:
+                return [ProtocolFault("limit-violation", f"drive {nid} reports an internal limit "
+                                                         f"active (statusword bit 11, 0x{sw:04X})")]
+            if sw & SW_MASK != 0x0027:
+                return [ProtocolFault("controller-fault", f"drive {nid} left OPERATION ENABLED: "
+                                                          f"{sw_state(sw)} (0x{sw:04X})")]
+            if len(self._cycle) == self.n_axes:
+                vals = np.array([self._cycle[j] for j in range(self.n_axes)], dtype=float)
+                return [Feedback(vals / self.counts_per_rad, self._sync, msg.timestamp)]
+            return []
+        k = self._hb_index.get(fid)
+        if k is not None and len(msg.data) >= 1:
+            nid = self.node_ids[k]
+            state = msg.data[0] & 0x7F
+            if state == 0:
+                return [ProtocolFault("reboot", f"drive {nid} sent a boot-up message (restarted)")]
+            self._hb_seen.add(k)
+            if len(self._hb_seen) == self.n_axes:
+                self._hb_seen = set()
+                return [Status("TRACKING", "NONE", 0, msg.timestamp)]
+            return []
+        k = self._emcy_index.get(fid)
+        if k is not None and len(msg.data) >= 3:
+            code, reg = struct.unpack_from("<HB", bytes(msg.data))
+            if code == 0:
+                return []
+            kind, what = EMCY_KINDS.get(code, ("emcy", "error"))
+            return [ProtocolFault(kind, f"drive {self.node_ids[k]} EMCY 0x{code:04X} {what} "
+                                        f"(error register 0x{reg:02X})")]
+        return []
+
+    def frame_set(self, rate_hz, feedback_divider):
+        n = self.n_axes
+        return [FrameSpec("RPDO", 6, rate_hz * n), FrameSpec("SYNC", 1, rate_hz),
+                FrameSpec("TPDO", 6, rate_hz * n / feedback_divider),
+                FrameSpec("heartbeat", 1, n / self.heartbeat_period)]
