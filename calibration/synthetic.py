@@ -288,3 +288,94 @@ def corrupt_views(session: Session, layout: MarkerLayout, rng: np.random.Generat
         views[k] = View(v.name, nd, v.theta, v.T_world_cam, v.T_world_flange)
         kinds[k] = kind
     return views, kinds
+
+
+def _facing_points(layout, T_cam_pbase, camera, min_cos: float = 0.35) -> np.ndarray:
+    """Indices of layout points on boards/markers facing the camera and inside the image."""
+    idx = []
+    items = [(b.T_pbase_board, off, len(b.corners_board()))
+             for b, off in zip(layout.boards, layout.board_offsets)]
+    items += [(m.T_pbase_marker, off, 4) for m, off in zip(layout.markers, layout.marker_offsets)]
+    for T_pp, off, n in items:
+        T = T_cam_pbase @ T_pp
+        ray = T[:3, 3] / np.linalg.norm(T[:3, 3])
+        if ray @ T[:3, 2] > min_cos:
+            idx.extend(range(off, off + n))
+    idx = np.array(idx, int)
+    if len(idx) == 0:
+        return idx
+    uv = project_points(camera, T_cam_pbase, layout.points_pbase[idx])
+    w, h = camera.size
+    ok = (uv[:, 0] > 5) & (uv[:, 0] < w - 5) & (uv[:, 1] > 5) & (uv[:, 1] < h - 5)
+    return idx[ok]
+
+
+def make_point_session(layout: MarkerLayout, dh_rows, rng: np.random.Generator, *,
+                       n_views: int = 12, sigma_px: float = 0.08, T_world_temp=None,
+                       T_last_pbase=None, camera: PinholeCamera | None = None,
+                       camera_sigma_m: float = 0.0, camera_sigma_rad: float = 0.0,
+                       eye_in_hand: bool = False, T_flange_cam=None,
+                       theta_lower=(-np.pi, -0.9), theta_upper=(np.pi, 0.9)) -> Session:
+    """Like :func:`make_session` but without images: detections are the true projections
+    plus Gaussian noise of ``sigma_px`` per coordinate (fast; for statistics of the solver).
+
+    With ``eye_in_hand`` the camera rides on the flange at ``T_flange_cam`` (default: 0.1 m
+    ahead of the flange, looking along flange z) and every view has its own arm pose; the
+    solver is told ``T_world_flange`` perturbed by ``camera_sigma_*``.
+    """
+    camera = camera or PinholeCamera.simple()
+    T_last_pbase = np.eye(4) if T_last_pbase is None else np.asarray(T_last_pbase, float)
+    if T_world_temp is None:
+        T0 = np.eye(4)
+        T0[:3, 3] = [0.55, 0.0, 0.25]
+        T_world_temp = perturb_transform(T0, rng, 0.005, np.radians(2.0))
+    T_world_temp = np.asarray(T_world_temp, float)
+    centre = apply_transform(T_world_temp, [0.0, 0.0, 0.1])
+    if T_flange_cam is None:
+        T_flange_cam = np.eye(4)
+        T_flange_cam[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+        T_flange_cam[:3, 3] = [0.03, -0.02, 0.10]
+    T_flange_cam = np.asarray(T_flange_cam, float)
+    eye0 = centre + np.array([0.08, -0.33, 0.45]) + rng.normal(0, 0.02, 3)
+    T_world_cam0 = look_at(eye0, centre)
+    told0 = perturb_transform(T_world_cam0, rng, camera_sigma_m, camera_sigma_rad)
+    lo, hi = np.asarray(theta_lower, float), np.asarray(theta_upper, float)
+    views, thetas, dists = [], [], []
+    tries = 0
+    while len(views) < n_views:
+        tries += 1
+        if tries > 2000:
+            raise RuntimeError(f"could only place {len(views)} of {n_views} views")
+        th = lo + (hi - lo) * rng.uniform(size=len(lo))
+        th[0] = lo[0] + (hi[0] - lo[0]) * ((len(views) + rng.uniform()) / n_views)
+        if eye_in_hand:
+            az = rng.uniform(-np.pi, np.pi)
+            eye = centre + np.array([0.35 * np.cos(az), 0.35 * np.sin(az), 0.42])
+            T_wc = look_at(eye, centre + rng.normal(0, 0.02, 3))
+            T_wc[:3, :3] = T_wc[:3, :3] @ Rotation.from_euler(
+                "z", rng.uniform(-40, 40), degrees=True).as_matrix()
+        else:
+            T_wc = T_world_cam0
+        T_cam_pbase = invert_transform(T_wc) @ T_world_temp @ forward_kinematics(
+            dh_rows, th, T_last_pbase)
+        ok, d = _visible_ok(layout, camera, T_cam_pbase, np.cos(np.radians(55)), (0.3, 0.9))
+        if not ok:
+            continue
+        idx = _facing_points(layout, T_cam_pbase, camera)
+        if len(idx) < 20:
+            continue
+        uv = project_points(camera, T_cam_pbase, layout.points_pbase[idx])
+        uv = uv + rng.normal(0, sigma_px, uv.shape)
+        det = Detection(idx, uv, {}, camera.size)
+        if eye_in_hand:
+            T_wf = T_wc @ invert_transform(T_flange_cam)
+            told = perturb_transform(T_wf, rng, camera_sigma_m, camera_sigma_rad)
+            views.append(View(f"view{len(views):02d}", det, th, T_world_flange=told))
+        else:
+            views.append(View(f"view{len(views):02d}", det, th, T_world_cam=told0))
+        thetas.append(th)
+        dists.append(d)
+    s = Session(camera, T_world_temp, T_world_cam0, told0, np.array(thetas), [], views,
+                np.array(dists))
+    s.T_flange_cam = T_flange_cam
+    return s
