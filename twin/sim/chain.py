@@ -154,6 +154,33 @@ class Chain:
             T = T @ M[i]
         return F, T @ self._tail
 
+    def forward_batch(self, q) -> np.ndarray:
+        """``T_base_tip`` for many joint vectors at once.
+
+        Parameters
+        ----------
+        q : (N, k) array_like
+
+        Returns
+        -------
+        (N, 4, 4) ndarray
+        """
+        q = np.asarray(q, dtype=float)
+        if q.ndim != 2 or q.shape[1] != self.n:
+            raise ValueError(f"Expected joints with shape (N, {self.n}), got {q.shape}")
+        N = len(q)
+        T = np.tile(np.eye(4), (N, 1, 1))
+        M = np.tile(np.eye(4), (N, 1, 1))
+        for i, (origin, axis, prismatic) in enumerate(self._steps):
+            T = T @ origin
+            M[:] = np.eye(4)
+            if prismatic:
+                M[:, :3, 3] = axis * q[:, i:i + 1]
+            else:
+                M[:, :3, :3] = Rotation.from_rotvec(axis[None, :] * q[:, i:i + 1]).as_matrix()
+            T = T @ M
+        return T @ self._tail
+
     def jacobian(self, q, T_tip_point=None) -> tuple[np.ndarray, np.ndarray]:
         """Geometric Jacobian of a frame fixed on the tip link, in the base frame.
 

@@ -204,6 +204,11 @@ class Scene:
         self.positioner_joint_indices = [pj[f"joint_{i + 1}"] for i in range(m)]
         self.pbase_link_index = {v: k for k, v in plinks.items()}["pbase"]
 
+        # The needle goes through the fabric: no contact forces between it and the template
+        # (the clearance check leaves this pair out for the same reason).
+        p.setCollisionFilterPair(self.arm_id, self.positioner_id, self.needle_link_index,
+                                 self.pbase_link_index, 0, physicsClientId=c)
+
         # ---- floor slab (top face at world z = 0)
         h = FLOOR_HALF_EXTENT
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[h, h, 0.01], physicsClientId=c)
