@@ -145,7 +145,47 @@ class JointLimits:
                    names=tuple(names))
 
 
-def resample(t: np.ndarray, values: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
+def _ease_time(t0: float, t1: float, ease_in: float, ease_out: float,
+               period: float) -> np.ndarray:
+    """Trajectory times s(tau) on the command grid tau = i * period.
+
+    ds/dtau rises from 0 to 1 over ``ease_in`` seconds and falls back to 0 over the last
+    ``ease_out`` seconds (smoothstep 3x^2 - 2x^3, so the rate itself is C1); elsewhere it is 1.
+    The path is the same, only travelled with a smooth start and stop: a trajectory that
+    starts or ends in motion is streamed from rest to rest without leaving its samples'
+    range.
+    """
+    dur = (t1 - t0) + 0.5 * (ease_in + ease_out)    # each smoothstep ramp loses half its time
+    n = max(2, int(math.ceil(dur / period - 1e-9)) + 1)
+    tau = np.arange(n) * period
+    rate = np.ones(n)
+    if ease_in > 0:
+        x = np.clip(tau / ease_in, 0, 1)
+        rate = np.minimum(rate, x * x * (3 - 2 * x))
+    if ease_out > 0:
+        x = np.clip((tau[-1] - tau) / ease_out, 0, 1)
+        rate = np.minimum(rate, x * x * (3 - 2 * x))
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * period)])
+    return t0 + s * ((t1 - t0) / s[-1])
+
+
+def _ease_lengths(interp, t0: float, t1: float, acceleration, ease: bool) -> tuple[float, float]:
+    if not ease or acceleration is None:
+        return 0.0, 0.0
+    amax = np.asarray(acceleration, dtype=float)
+    d = interp.derivative()
+    out = []
+    for tt in (t0, t1):
+        v = np.abs(np.atleast_1d(d(tt)))[: len(amax)]
+        # smoothstep's rate changes at most 1.5 / T: keep that term within a third of amax
+        need = float(np.max(4.5 * v / amax)) if v.size else 0.0
+        out.append(0.0 if need < 1e-9 else max(0.05, need))
+    return out[0], out[1]
+
+
+def resample(t: np.ndarray, values: np.ndarray, period: float, *,
+             acceleration: np.ndarray | None = None, ease: bool = True
+             ) -> tuple[np.ndarray, np.ndarray]:
     """Resample joint trajectories to a fixed period without overshoot.
 
     Parameters
@@ -156,14 +196,21 @@ def resample(t: np.ndarray, values: np.ndarray, period: float) -> tuple[np.ndarr
         Samples (rad or m).
     period : float, s
         Controller period.
+    acceleration : (k,) ndarray, optional
+        Acceleration limits (per s^2). With ``ease`` and a trajectory that starts or ends in
+        motion, the path is travelled with a smooth speed ramp from and to rest whose length
+        keeps the ramp's own acceleration within a third of these limits.
+    ease : bool
+        Allow the ramps (see :func:`_ease_time`).
 
     Returns
     -------
-    t_out : (m,) ndarray, s
-        ``t[0] + i * period``; the last sample is ``t[-1]`` (the grid is stretched by at most
-        one period so that the final pose is reached exactly).
+    s_out : (m,) ndarray, s
+        Trajectory time of each command (``t[0] .. t[-1]``; command i is sent at
+        ``i * period``).
     v_out : (m, k) ndarray
-        Interpolated values.
+        Interpolated values, shape-preserving (PCHIP): inside each sample interval the
+        command stays between the two samples.
     """
     t = np.asarray(t, dtype=float)
     values = np.asarray(values, dtype=float)
@@ -173,25 +220,30 @@ def resample(t: np.ndarray, values: np.ndarray, period: float) -> tuple[np.ndarr
         raise ValueError("Expected finite trajectory values (found NaN or inf)")
     if period <= 0:
         raise ValueError(f"Expected a positive period, got {period}")
-    n_out = max(2, int(math.ceil((t[-1] - t[0]) / period - 1e-9)) + 1)
-    t_out = t[0] + np.arange(n_out) * period
-    t_out[-1] = min(t_out[-1], t[-1])
-    t_eval = np.minimum(t_out, t[-1])
-    return t_out, PchipInterpolator(t, values, axis=0)(t_eval)
+    interp = PchipInterpolator(t, values, axis=0)
+    e_in, e_out = _ease_lengths(interp, t[0], t[-1], acceleration, ease)
+    s = _ease_time(t[0], t[-1], e_in, e_out, period)
+    s[-1] = t[-1]
+    return s, interp(np.clip(s, t[0], t[-1]))
 
 
-def resample_poses(t: np.ndarray, poses: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
+def resample_poses(t: np.ndarray, poses: np.ndarray, period: float, *,
+                   acceleration: np.ndarray | None = None, ease: bool = True
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Resample needle poses ``(n, 7)`` ``x, y, z, qx, qy, qz, qw`` (m, 1): PCHIP + Slerp."""
     poses = np.asarray(poses, dtype=float)
     if poses.ndim != 2 or poses.shape[1] != 7:
         raise ValueError(f"Expected poses (n, 7), got {poses.shape}")
-    t_out, p = resample(t, poses[:, :3], period)
-    slerp = Slerp(np.asarray(t, dtype=float), Rotation.from_quat(poses[:, 3:]))
-    q = slerp(np.minimum(t_out, t[-1])).as_quat()
+    t = np.asarray(t, dtype=float)
+    s, p = resample(t, poses[:, :3], period,
+                    acceleration=None if acceleration is None else np.asarray(acceleration)[:3],
+                    ease=ease)
+    slerp = Slerp(t, Rotation.from_quat(poses[:, 3:]))
+    q = slerp(np.clip(s, t[0], t[-1])).as_quat()
     # keep the sign continuous (q and -q are the same rotation)
     flip = np.cumprod(np.where(np.sum(q[1:] * q[:-1], axis=1) < 0, -1.0, 1.0))
     q[1:] *= flip[:, None]
-    return t_out, np.hstack([p, q])
+    return s, np.hstack([p, q])
 
 
 def limit_violations(q: np.ndarray, period: float, limits: JointLimits,

@@ -118,6 +118,7 @@ class CommandPlan:
     Attributes
     ----------
     t : (m,) ndarray, s
+        Trajectory time of each command (command i leaves at ``i * period``).
     values : (m, k) ndarray
         Joint angles (rad) or poses ``x, y, z, qx, qy, qz, qw``.
     space : {"joint", "pose"}
@@ -234,7 +235,7 @@ class Streamer:
         self._reset_watch()
 
     # ------------------------------------------------------------------ planning
-    def prepare(self, trajectory) -> CommandPlan:
+    def prepare(self, trajectory, time_scale: float = 1.0, ease: bool = True) -> CommandPlan:
         """Resample and check a :class:`twin.trajectory.Trajectory`; nothing is sent.
 
         Raises
@@ -257,10 +258,16 @@ class Streamer:
             values = trajectory.joints
         else:
             values = np.hstack([trajectory.p_world, trajectory.q_world])
-        return self.prepare_values(trajectory.t, values)
+        return self.prepare_values(trajectory.t, values, time_scale, ease)
 
-    def prepare_values(self, t: np.ndarray, values: np.ndarray) -> CommandPlan:
-        """Like :meth:`prepare` for raw samples ``t`` (n,) s and ``values`` (n, k)."""
+    def prepare_values(self, t: np.ndarray, values: np.ndarray, time_scale: float = 1.0,
+                       ease: bool = True) -> CommandPlan:
+        """Like :meth:`prepare` for raw samples ``t`` (n,) s and ``values`` (n, k).
+
+        ``time_scale`` >= 1 slows the whole trajectory down (speed override 1/time_scale);
+        ``ease`` lets a trajectory that starts or ends in motion start and end at rest along
+        the same path (see :func:`drivers.safety.resample`).
+        """
         caps = self.protocol.capabilities
         t = np.asarray(t, dtype=float)
         values = np.asarray(values, dtype=float)
@@ -272,11 +279,15 @@ class Streamer:
             raise ConfigError(f"sample {i} is not finite (NaN or inf); nothing sent")
         if len(t) < 2 or np.any(np.diff(t) <= 0):
             raise ConfigError("expected at least 2 samples with strictly increasing time")
+        if not (time_scale >= 1.0 and math.isfinite(time_scale)):
+            raise ValueError(f"Expected time_scale >= 1, got {time_scale}")
+        t = t[0] + (t - t[0]) * time_scale
         period = self.config.period
         if caps.space == "joint":
-            tt, q = resample(t, values, period)
+            tt, q = resample(t, values, period, acceleration=self.limits.acceleration, ease=ease)
         else:
-            tt, q = resample_poses(t, values, period)
+            tt, q = resample_poses(t, values, period, acceleration=self.limits.acceleration,
+                                   ease=ease)
         check_limits(q, period, self.limits)
         load = self.bus_load()
         if load > self.config.max_bus_load:
@@ -549,6 +560,9 @@ class Streamer:
                         for f in frames:
                             self._send(f)
                     except can.CanError as e:
+                        if getattr(self.bus, "state", None) == can.BusState.ERROR:
+                            raise _Fault("bus-off", f"send failed and the CAN controller "
+                                                    f"reports bus-off ({e})") from e
                         raise _Fault("send-error", f"{e.__class__.__name__}: {e}") from e
                     res.sent.append((self._seq, idx, values, False))
                     self._sent_hist.append((self._seq, idx, values))
