@@ -1,0 +1,87 @@
+"""``sewtwin simulate``: prove a cell in the PyBullet twin and write the report."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["register", "run"]
+
+_STAGES = ("plan", "ik", "timing", "clearance")
+
+
+def register(sub) -> None:
+    """Add the ``simulate`` subcommand to an argparse subparsers object."""
+    p = sub.add_parser(
+        "simulate", help="prove a cell in the PyBullet twin: IK, limits, clearance, run, report",
+        description="Plan the cell (or read a planned trajectory), solve IK along the whole "
+                    "path, check joint speeds and torques (slowing the feed locally where a "
+                    "limit binds), check clearances, execute in pybullet (physics at 1 kHz "
+                    "or kinematic replay) and write metrics.json and PNG figures. Exit 0 when "
+                    "every check passes, 1 when one fails, 2 on bad input. With no CELL, the "
+                    "built-in hat cell.")
+    p.add_argument("cell", nargs="?", type=Path, help="cell YAML file (default: built-in hat)")
+    p.add_argument("--out", "-o", type=Path, default=Path("sewtwin-report"),
+                   help="report folder (default: ./sewtwin-report)")
+    p.add_argument("--mode", choices=("physics", "kinematic"), default="physics",
+                   help="execution: position control with physics at 1 kHz (default) or "
+                        "kinematic replay")
+    p.add_argument("--trajectory", type=Path, metavar="FILE",
+                   help="use this planned trajectory (.csv/.json) instead of planning")
+    p.add_argument("--gui", action="store_true", help="open the pybullet GUI (needs a display)")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Simulate, write the report, print the checks. Returns the exit code."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from twin.cell import load_cell
+    from twin.report import write_report
+    from twin.sim.simulate import simulate
+
+    cell = load_cell(args.cell)
+    traj = None
+    if args.trajectory is not None:
+        from twin.trajectory import read_trajectory
+
+        traj = read_trajectory(args.trajectory)
+    if traj is None:
+        from twin.plan import plan_cell
+
+        traj = plan_cell(cell)
+    # one bar step per stage, then one per executed sample (1 kHz)
+    n_samples = int(np.floor((traj.t[-1] - traj.t[0]) * 1000 + 1e-9)) + 1
+    bar = tqdm(total=len(_STAGES) + n_samples, desc="simulate", unit="step",
+               disable=args.quiet, file=sys.stderr, mininterval=0.5)
+
+    def progress(stage: str, n: int) -> None:
+        bar.set_postfix_str(f"{args.mode} run" if stage == "run" else f"{stage} done",
+                            refresh=False)
+        bar.update(n)
+
+    try:
+        result = simulate(cell, traj, mode=args.mode, gui=args.gui, progress=progress)
+    finally:
+        bar.close()
+    files = write_report(result, args.out)
+    m = result.metrics
+    print(f"cell        {cell.name} ({cell.path})")
+    print(f"arm         {cell.arm.urdf}, {len(m['arm']['joints'])} joints; mode {args.mode}")
+    print(f"nodes       {m['nodes']}, duration {m['duration_s']:.2f} s "
+          f"(planned {m['planned_duration_s']:.2f} s)")
+    for sd in m["timing"]["slowdowns"]:
+        print(f"slow-down   {sd['segment']} t={sd['t_start']:.2f}-{sd['t_end']:.2f} s x"
+              f"{sd['factor']:.2f}: {sd['joint']} {sd['reason']}")
+    for c in result.checks:
+        mark = "PASS" if c.passed else "FAIL"
+        print(f"{mark}  {c.name:17s} {c.value:.3g} {c.unit} (limit {c.limit:.3g}): {c.detail}")
+    print(f"report      {Path(args.out)}/ ({len(files)} files)")
+    if not result.passed:
+        failed = ", ".join(c.name for c in result.checks if not c.passed)
+        print(f"sewtwin simulate: checks failed: {failed}", file=sys.stderr)
+        return 1
+    return 0
