@@ -1,0 +1,217 @@
+"""sewtwin calibrate: solve from a folder, bad input (clear error, nothing written),
+intrinsics from ChArUco images, printable sheets."""
+
+import shutil
+import struct
+import zlib
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from calibration.intrinsics import (CameraIntrinsics, calibrate_intrinsics,
+                                    default_intrinsics_board, load_intrinsics, save_intrinsics)
+from calibration.layout import build_layout, load_layout
+from calibration.render import PinholeCamera, render_view
+from calibration.solve import pose_error
+from calibration.synthetic import look_at, make_session
+from calibration.viewsfile import write_views_yaml
+from twin.cell import load_cell
+from twin.cli import main
+from twin.positioner import paper_table1
+from twin.transforms import invert_transform
+from scipy.spatial.transform import Rotation
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    """A rendered 6-view session written as a calibration folder, plus its truth."""
+    cell = load_cell()
+    layout = load_layout()
+    s = make_session(layout, cell.positioner.dh, np.random.default_rng(1234), n_views=6,
+                     T_world_temp=cell.T_world_temp, supersample=2)
+    d = tmp_path_factory.mktemp("calib")
+    files = []
+    for v, img in zip(s.views, s.images):
+        cv2.imwrite(str(d / f"{v.name}.png"), img)
+        files.append(f"{v.name}.png")
+    write_views_yaml(d, files, s.thetas, T_world_cam=s.T_world_cam,
+                     sigma_position_mm=0.2, sigma_rotation_deg=0.02)
+    save_intrinsics(d / "camera.yaml", CameraIntrinsics(s.camera.K, s.camera.dist,
+                                                        s.camera.size, 0.0))
+    return d, s
+
+
+def _copy(folder, tmp_path):
+    d = tmp_path / "imgs"
+    shutil.copytree(folder, d)
+    return d
+
+
+def _cell(tmp_path):
+    c = tmp_path / "cell.yaml"
+    shutil.copy(load_cell().path, c)
+    return c, c.read_text()
+
+
+def test_solve_prints_and_writes_result(folder, tmp_path, capsys):
+    d, s = folder
+    out = tmp_path / "res.yaml"
+    rc = main(["calibrate", "--images", str(d), "--intrinsics", str(d / "camera.yaml"),
+               "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "1-sigma position" in text and "6 of 6 views" in text
+    doc = yaml.safe_load(out.read_text())
+    from twin.transforms import transform_from_pose
+    T = transform_from_pose(doc["T_world_temp"]["position_m"],
+                            doc["T_world_temp"]["quaternion_xyzw"])
+    dp, da = pose_error(T, s.T_world_temp)
+    assert dp < 0.1 and da < 0.02
+    # The stated camera uncertainty (0.2 mm per axis) is propagated into the result.
+    assert min(doc["T_world_temp_sigma"]["position_mm"]) > 0.1
+
+
+def test_solve_subcommand_form_is_the_same(folder, capsys):
+    d, _ = folder
+    assert main(["calibrate", "solve", "--images", str(d), "--intrinsics",
+                 str(d / "camera.yaml")]) == 0
+
+
+def _expect_error(args, capsys, cell, before, match):
+    rc = main(args + ["--cell", str(cell), "--write"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert match in err, err
+    assert cell.read_text() == before
+    assert not cell.with_name(cell.name + ".bak").exists()
+
+
+def test_bad_input_clear_error_nothing_written(folder, tmp_path, capsys):
+    d, _ = folder
+    cell, before = _cell(tmp_path)
+    cam = str(d / "camera.yaml")
+    # missing intrinsics
+    _expect_error(["calibrate", "--images", str(d)], capsys, cell, before,
+                  "missing camera intrinsics")
+    _expect_error(["calibrate", "--images", str(d), "--intrinsics", str(tmp_path / "no.yaml")],
+                  capsys, cell, before, "cannot read camera intrinsics")
+    # too few views
+    e = _copy(d, tmp_path / "few")
+    doc = yaml.safe_load((e / "views.yaml").read_text())
+    doc["views"] = doc["views"][:2]
+    (e / "views.yaml").write_text(yaml.safe_dump(doc))
+    _expect_error(["calibrate", "--images", str(e), "--intrinsics", cam], capsys, cell, before,
+                  "too few usable views")
+    # no markers found
+    e = _copy(d, tmp_path / "blank")
+    for f in e.glob("*.png"):
+        cv2.imwrite(str(f), np.full((960, 1280), 128, np.uint8))
+    _expect_error(["calibrate", "--images", str(e), "--intrinsics", cam], capsys, cell, before,
+                  "no markers")
+    # images of different sizes
+    e = _copy(d, tmp_path / "sizes")
+    f = sorted(e.glob("*.png"))[1]
+    cv2.imwrite(str(f), cv2.resize(cv2.imread(str(f), 0), (640, 480)))
+    _expect_error(["calibrate", "--images", str(e), "--intrinsics", cam], capsys, cell, before,
+                  "640x480")
+    # unreadable image
+    e = _copy(d, tmp_path / "broken")
+    f = sorted(e.glob("*.png"))[2]
+    f.write_bytes(b"not a png at all")
+    _expect_error(["calibrate", "--images", str(e), "--intrinsics", cam], capsys, cell, before,
+                  "unreadable image")
+    # a layout with duplicate ids
+    lay = tmp_path / "dup.yaml"
+    lay.write_text(load_layout().path.read_text().replace("first_id: 26", "first_id: 20"))
+    _expect_error(["calibrate", "--images", str(d), "--intrinsics", cam, "--layout", str(lay)],
+                  capsys, cell, before, "duplicate marker id")
+
+
+def test_write_back_keeps_backup_and_comments(folder, tmp_path, capsys):
+    d, s = folder
+    cell, before = _cell(tmp_path)
+    assert main(["calibrate", "--images", str(d), "--intrinsics", str(d / "camera.yaml"),
+                 "--cell", str(cell), "--write"]) == 0
+    assert cell.with_name("cell.yaml.bak").read_text() == before
+    new = cell.read_text()
+    assert [ln for ln in before.splitlines() if ln.lstrip().startswith("#")] == \
+        [ln for ln in new.splitlines() if ln.lstrip().startswith("#")]
+    dp, da = pose_error(load_cell(cell).T_world_temp, s.T_world_temp)
+    assert dp < 0.1 and da < 0.02
+    # A second write replaces the sigma block rather than adding another.
+    assert main(["calibrate", "--images", str(d), "--intrinsics", str(d / "camera.yaml"),
+                 "--cell", str(cell), "--write"]) == 0
+    assert cell.read_text().count("T_world_temp_sigma:") == 1
+
+
+def test_intrinsics_from_rendered_charuco_views(tmp_path, capsys):
+    rng = np.random.default_rng(1234)
+    board = default_intrinsics_board()
+    lay = build_layout("intr", [board], [])
+    truth = PinholeCamera.simple(f_px=600.0, size=(640, 480),
+                                 dist=[-0.12, 0.05, 0.0005, -0.0003, 0.0])
+    d = tmp_path / "intr"
+    d.mkdir()
+    c = np.array([0.11, 0.07, 0.0])
+    for k in range(10):
+        eye = c + np.r_[rng.uniform(-0.18, 0.18, 2), -rng.uniform(0.26, 0.4)]
+        T = look_at(eye, c + np.r_[rng.uniform(-0.03, 0.03, 2), 0], up=(0, -1, 0))
+        T[:3, :3] = T[:3, :3] @ Rotation.from_euler("z", rng.uniform(-30, 30),
+                                                    degrees=True).as_matrix()
+        img = render_view(lay, truth, invert_transform(T), supersample=2, blur_sigma_px=0.6,
+                          noise_sigma=2.0, rng=rng)
+        cv2.imwrite(str(d / f"b{k:02d}.png"), img)
+    cv2.imwrite(str(d / "z_blank.png"), np.full((480, 640), 128, np.uint8))
+    (d / "z_broken.png").write_bytes(b"garbage")
+    out = tmp_path / "cam.yaml"
+    assert main(["calibrate", "intrinsics", "--images", str(d), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "z_blank.png: 0 corners" in text and "REJECTED" in text
+    assert "z_broken.png" in text and "unreadable" in text
+    intr = load_intrinsics(out)
+    assert intr.size == (640, 480) and intr.rms_px < 0.3
+    np.testing.assert_allclose(np.diag(intr.K)[:2], [600, 600], rtol=0.01)
+    np.testing.assert_allclose(intr.K[:2, 2], truth.K[:2, 2], atol=3.0)
+    # Same distortion field: undistorting with the estimate matches the truth at the edge.
+    pts = np.array([[[20.0, 20.0]], [[620.0, 460.0]], [[320.0, 20.0]]])
+    a = cv2.undistortPoints(pts, truth.K, truth.dist, P=truth.K)
+    b = cv2.undistortPoints(pts, intr.K, intr.dist, P=truth.K)
+    assert np.abs(a - b).max() < 1.5
+
+
+def _png_dpi(path):
+    data = path.read_bytes()
+    i = data.index(b"pHYs")
+    ppx, ppy, unit = struct.unpack(">IIB", data[i + 4:i + 13])
+    assert unit == 1
+    return ppx * 0.0254
+
+
+def test_markers_sheets_at_true_scale(tmp_path, capsys):
+    out = tmp_path / "sheets"
+    assert main(["calibrate", "markers", "--out", str(out), "--dpi", "200"]) == 0
+    pdf = out / "markers.pdf"
+    assert pdf.read_bytes()[:5] == b"%PDF-"
+    pngs = sorted(out.glob("markers_p*.png"))
+    assert pngs
+    assert abs(_png_dpi(pngs[0]) - 200) < 0.5
+    img = cv2.imread(str(pngs[0]), 0)
+    # A4 at 200 dpi.
+    assert abs(img.shape[1] - 0.210 / 0.0254 * 200) <= 1
+    assert abs(img.shape[0] - 0.297 / 0.0254 * 200) <= 1
+    # The boards on the page decode, and their squares measure 20 mm.
+    layout = load_layout()
+    b = layout.boards[0]
+    cc, ci, _, _ = cv2.aruco.CharucoDetector(b.cv_board()).detectBoard(img)
+    assert ci is not None and len(ci) >= 10
+    obj = b.corners_board()[ci.ravel()]
+    H, _ = cv2.findHomography(obj[:, :2], cc.reshape(-1, 2))
+    scale = np.sqrt(abs(np.linalg.det(H[:2, :2]))) / (200 / 0.0254)
+    assert abs(scale - 1) < 0.01
+
+
+def test_rehearse_passes(capsys):
+    assert main(["calibrate", "rehearse", "--views", "10", "--seed", "3"]) == 0
+    assert "PASS" in capsys.readouterr().out
