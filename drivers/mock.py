@@ -349,7 +349,8 @@ class MockController(threading.Thread):
         if self.space == "joint":
             values = np.asarray(raw[: self.n_axes], dtype=float) * D.JOINT_SCALE
         else:
-            values = D.raw_to_pose(raw[:6])
+            values = D.raw3_to_pose(raw[:6], mode >> 2)
+            mode &= 0x3
         self._tick(values, counter, mode)
 
     def _tick(self, values: np.ndarray, counter: int, mode: int) -> None:

@@ -170,6 +170,8 @@ class StreamResult:
         The protocol's stop frames went out.
     realtime : str
         Scheduling used (``SCHED_FIFO`` or why not).
+    start_feedback : (k,) ndarray or None
+        Actual values when the run started (after set-up).
     """
 
     completed: bool = False
@@ -188,6 +190,7 @@ class StreamResult:
     sent: list = field(default_factory=list)
     stop_sent: bool = False
     realtime: str = "SCHED_OTHER"
+    start_feedback: np.ndarray | None = None
 
 
 class _Fault(Exception):
@@ -296,6 +299,16 @@ class Streamer:
                 f"and {self.config.bitrate} bit/s exceeds {100 * self.config.max_bus_load:.0f} % "
                 f"(lower --rate, raise --bitrate, or feed back less often)")
         return CommandPlan(tt, q, caps.space, period, load)
+
+    @property
+    def frames_sent(self) -> int:
+        """Frames this streamer has sent since it was made (all runs, set-up included)."""
+        return self._frames_sent
+
+    @property
+    def frames_received(self) -> int:
+        """Frames this streamer has received since it was made."""
+        return self._frames_received
 
     def bus_load(self) -> float:
         """Worst-case bus load of the protocol's frame set at the configured rate (0..1)."""
@@ -534,6 +547,8 @@ class Streamer:
         res = StreamResult(first_index=items[0][0] if items[0][0] >= 0 else
                            next(i for i, _ in items if i >= 0), seq_start=self._seq)
         res.next_index = res.first_index
+        if self._last_fb is not None:
+            res.start_feedback = self._last_fb.values.copy()
         f0 = self._frames_sent
         r0 = self._frames_received
         lateness = np.zeros(len(items) + cfg.max_ack_lag + cfg.feedback_divider + 2)

@@ -10,8 +10,9 @@ the AUTOSAR E2E data ID).
 - ``JOINT_CMD_k`` (0x100 + k): axes 2k+1, 2k+2 at 1e-6 rad (range +-8.388 rad); COUNTER is the
   sample index mod 16, the same in every frame of one sample.
 - ``JOINT_FB_k`` (0x180 + k): actual angles; ACK = COUNTER of the last command set applied.
-- ``POSE_CMD_1..3`` (0x110..0x112): needle pose in ``world``: (X, Y), (Z, QX), (QY, QZ); metres
-  at 1e-6 m, quaternion components at 1.25e-7; QW >= 0 is implied (the host flips the sign).
+- ``POSE_CMD_1..3`` (0x110..0x112): needle pose in ``world``: (X, Y), (Z, QA), (QB, QC); metres
+  at 1e-6 m; the orientation as the smallest three quaternion components at 1.25e-7, the left-out
+  (largest) one named by QDROP (bits 54-55, beside a 2-bit MODE) and sent positive.
 - ``POSE_FB_1..3`` (0x190..0x192), ``ESTOP`` (0x010), ``STOP`` (0x020), ``STATUS`` (0x1F0,
   the controller heartbeat, also sent on every state change) and ``HOST_CONTROL`` (0x1F1, the
   host heartbeat and enable/reset commands).
@@ -38,7 +39,7 @@ __all__ = [
     "DBC_PATH", "DbcProtocol", "crc8", "pack_pair", "unpack_pair", "pack_bytes",
     "JOINT_CMD", "JOINT_FB", "POSE_CMD", "POSE_FB", "ESTOP", "STOP", "STATUS", "HOST_CONTROL",
     "STATES", "FAULTS", "COMMANDS", "STOP_REASONS", "MODE_TRACK", "MODE_HOLD",
-    "JOINT_SCALE", "POSE_SCALES", "MAX_AXES",
+    "JOINT_SCALE", "POSE_SCALES", "MAX_AXES", "pose_to_raw3", "raw3_to_pose", "pose_to_raw", "raw_to_pose", "check_crc",
 ]
 
 DBC_PATH = Path(__file__).resolve().parent.parent / "sewtwin.dbc"
@@ -122,7 +123,10 @@ def check_crc(arbitration_id: int, data: bytes) -> bool:
 
 
 def pose_to_raw(pose: np.ndarray) -> list[int]:
-    """Raw integers (6,) of a pose ``x, y, z, qx, qy, qz, qw`` (m, 1), sign chosen so qw >= 0."""
+    """Raw integers (6,) of a pose ``x, y, z, qx, qy, qz, qw`` (m, 1), sign chosen so qw >= 0.
+
+    Used for feedback (POSE_FB): qw is implied, so orientation resolution degrades as qw -> 0.
+    """
     p = np.asarray(pose, dtype=float)
     q = p[3:7] * (1.0 if p[6] >= 0 else -1.0)
     vals = np.concatenate([p[:3], q[:3]]) / POSE_SCALES
@@ -130,10 +134,34 @@ def pose_to_raw(pose: np.ndarray) -> list[int]:
 
 
 def raw_to_pose(raw) -> np.ndarray:
-    """Pose ``x, y, z, qx, qy, qz, qw`` (7,) from the 6 raw integers."""
+    """Pose ``x, y, z, qx, qy, qz, qw`` (7,) from the 6 raw integers of a POSE_FB set."""
     v = np.asarray(raw, dtype=float) * POSE_SCALES
     w = math.sqrt(max(0.0, 1.0 - float(v[3] ** 2 + v[4] ** 2 + v[5] ** 2)))
     return np.concatenate([v, [w]])
+
+
+def pose_to_raw3(pose: np.ndarray) -> tuple[list[int], int]:
+    """Raw integers (6,) and QDROP of a pose command, orientation as the smallest three.
+
+    The largest-magnitude quaternion component (>= 1/2) is left out and made positive, so
+    rebuilding it from the other three costs at most ~2x their quantisation (1.25e-7).
+    """
+    p = np.asarray(pose, dtype=float)
+    q = p[3:7]
+    drop = int(np.argmax(np.abs(q)))
+    q = q * (1.0 if q[drop] >= 0 else -1.0)
+    rest = np.delete(q, drop)
+    vals = np.concatenate([p[:3], rest]) / POSE_SCALES
+    return [int(v) for v in np.rint(vals)], drop
+
+
+def raw3_to_pose(raw, drop: int) -> np.ndarray:
+    """Pose ``x, y, z, qx, qy, qz, qw`` (7,) from a POSE_CMD set (raw integers, QDROP)."""
+    v = np.asarray(raw, dtype=float) * POSE_SCALES
+    rest = v[3:6]
+    big = math.sqrt(max(0.0, 1.0 - float(np.dot(rest, rest))))
+    q = np.insert(rest, drop, big)
+    return np.concatenate([v[:3], q])
 
 
 class DbcProtocol(Protocol):
@@ -229,7 +257,8 @@ class DbcProtocol(Protocol):
             if len(raw) % 2:
                 raw.append(0)
         else:
-            raw = pose_to_raw(values)
+            raw, drop = pose_to_raw3(values)
+            mode |= drop << 2
         out = []
         for k, fid in enumerate(self._cmd_ids):
             out.append(can.Message(arbitration_id=fid, is_extended_id=False,
