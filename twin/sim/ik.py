@@ -30,6 +30,8 @@ __all__ = ["IKResult", "pose_error", "solve_path", "solve_trajectory", "solve_no
 # A step larger than this between two nodes (rad, at T = 0.1 s that is 5 rad/s) can only be
 # a branch change or a pass near a singularity; it is reported as unreachable.
 MAX_JOINT_STEP = 0.5
+# Null-space pull of a redundant arm toward mid-range per Newton iteration (rad * rad^2 / rad^2)
+NULL_SPACE_GAIN = 0.1
 
 
 @dataclass(frozen=True)
@@ -78,14 +80,19 @@ def pose_error(T_target, T) -> tuple[np.ndarray, np.ndarray]:
     return e_p, e_r
 
 
-def _step(J: np.ndarray, e: np.ndarray, damping: float) -> np.ndarray:
+def _step(J: np.ndarray, e: np.ndarray, damping: float, pull=None) -> np.ndarray:
     k = J.shape[1]
     if k == 6 and damping == 0.0:
         return np.linalg.solve(J, e)
     A = J @ J.T
     if damping:
         A = A + damping ** 2 * np.eye(6)
-    return J.T @ np.linalg.solve(A, e)
+    dq = J.T @ np.linalg.solve(A, e)
+    if pull is not None and k > 6:
+        # redundant arm: move in the null space toward mid-range (keeps joints off their
+        # limits) without changing the pose to first order
+        dq = dq + pull - J.T @ np.linalg.solve(J @ J.T + 1e-12 * np.eye(6), J @ pull)
+    return dq
 
 
 def solve_node(chain, T_base_target, q0, T_tip_tool=None, *, tol_pos: float = 1e-12,
@@ -128,10 +135,17 @@ def solve_node(chain, T_base_target, q0, T_tip_tool=None, *, tol_pos: float = 1e
             return q, ep, er, it, True
         if it == max_iter:
             break
+        pull = None
+        # first iteration only: the pull's second-order pose change (~|pull|^2) would stall
+        # the last Newton steps
+        if chain.n > 6 and it == 0:
+            lo = np.where(np.isfinite(chain.lower), chain.lower, q - np.pi)
+            hi = np.where(np.isfinite(chain.upper), chain.upper, q + np.pi)
+            pull = NULL_SPACE_GAIN * ((lo + hi) / 2 - q) / ((hi - lo) / 2) ** 2
         try:
-            dq = _step(J, np.concatenate([e_p, e_r]), damping)
+            dq = _step(J, np.concatenate([e_p, e_r]), damping, pull)
         except np.linalg.LinAlgError:
-            dq = _step(J, np.concatenate([e_p, e_r]), 1e-3)
+            dq = _step(J, np.concatenate([e_p, e_r]), 1e-3, pull)
         big = np.abs(dq).max()
         if big > max_dq:
             dq *= max_dq / big

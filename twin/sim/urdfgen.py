@@ -411,8 +411,7 @@ def positioner_urdf(dh_rows, T_last_pbase=None, *, pedestal_height: float = 0.25
 def merge_head(arm_path, flange_link: str, T_flange_needle, out_path) -> Path:
     """Write a copy of an arm URDF with the sewing head fixed on ``flange_link``.
 
-    Relative mesh file names are made absolute (the copy lives elsewhere), ``package://`` ones
-    are left to pybullet.
+    Relative and ``package://`` mesh file names are made absolute (the copy lives elsewhere).
 
     Parameters
     ----------
@@ -447,7 +446,12 @@ def merge_head(arm_path, flange_link: str, T_flange_needle, out_path) -> Path:
         raise ValueError("the URDF already has a sewing head (needle/head/head_mount link)")
     for mesh in root.iter("mesh"):
         fn = mesh.get("filename", "")
-        if fn and "://" not in fn and not Path(fn).is_absolute():
+        if fn.startswith("package://"):
+            # pybullet looks for package:// files next to the URDF; the copy lives elsewhere
+            cand = arm_path.parent / fn[len("package://"):]
+            if cand.exists():
+                mesh.set("filename", str(cand.resolve()))
+        elif fn and "://" not in fn and not Path(fn).is_absolute():
             mesh.set("filename", str((arm_path.parent / fn).resolve()))
     head = ET.fromstring(f"<r>{_materials()}{_head_links_xml(flange_link, T_flange_needle)}</r>")
     existing = {mat.get("name") for mat in root.findall("material")}
