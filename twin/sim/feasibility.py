@@ -186,8 +186,9 @@ def time_scale(scene, traj, q, *, velocity_limits=None, effort_limits=None,
     out = traj
     slowdowns = []
     if np.any(k_total > 1.0):
-        # node factor: the slower of its two intervals (feed is a node quantity)
-        kn = np.maximum(np.r_[k_total, 1.0], np.r_[1.0, k_total])
+        # a node's feed and needle rate hold until the next node (zero-order hold, as a
+        # controller applies per-sample set points): node i takes its interval's factor
+        kn = np.r_[k_total, k_total[-1]]
         out = replace(traj, t=t, feed=traj.feed / kn, needle_rate=traj.needle_rate / kn)
         i = 0
         while i < len(k_total):

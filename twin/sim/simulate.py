@@ -251,11 +251,12 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
     node_err = np.linalg.norm(P_w_nodes - ttraj.p_world, axis=1)
     # sewing intervals: both ends sewing, same segment
     iv = sew[:-1] & sew[1:] & (ttraj.segment[:-1] == ttraj.segment[1:])
-    feed_ref = 0.5 * (ttraj.feed[:-1] + ttraj.feed[1:])
+    # per-node feed and needle rate hold over the interval that starts at the node
+    feed_ref = ttraj.feed[:-1]
     V = cell.process.V
     d = cell.process.d
     feed_err = np.abs(v_rel_meas - feed_ref) / V
-    rate = 0.5 * (ttraj.needle_rate[:-1] + ttraj.needle_rate[1:])
+    rate = ttraj.needle_rate[:-1]
     stitch = np.where(rate > 0, v_rel_meas * 60.0 / np.where(rate > 0, rate, 1), np.nan)
     stitch_err = np.abs(stitch - d) / d
     # the spline's speed at a segment's first and last node averages across the kink
