@@ -236,17 +236,27 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, tol_pos: floa
     pe, re, its = np.empty(n), np.empty(n), np.zeros(n, dtype=int)
     failures: list[str] = []
     reach = _reach_estimate(chain, scene.T_flange_needle)
+    # distance from the first joint's frame: beyond the summed link offsets nothing can help
+    origin = chain.frames(np.zeros(chain.n))[0][0, :3, 3]
+    dist = np.linalg.norm((T_base_world @ T_all)[:, :3, 3] - origin, axis=1)
+    good = np.zeros(n, dtype=bool)
     for i in range(n):
         T_b = T_base_world @ T_all[i]
-        if i == 0:
-            q0 = _seed_first(scene, T_all[0], home)
-        elif i == 1:
-            q0 = Q[0]
+        if dist[i] > reach:
+            Q[i] = Q[i - 1] if i else (home if home is not None else np.zeros(chain.n))
+            pe[i], re[i] = np.nan, np.nan
+            failures.append(f"node {i} ({seg[i]}): out of reach ({dist[i]:.3f} m from the "
+                            f"first joint, reach at most {reach:.3f} m)")
+            continue
+        if i == 0 or not good[i - 1]:
+            q0 = _seed_first(scene, T_all[i], home if i == 0 else Q[i - 1])
+        elif i == 1 or not good[i - 2]:
+            q0 = Q[i - 1]
         else:
             q0 = 2 * Q[i - 1] - Q[i - 2]    # linear extrapolation: 1-2 Newton steps suffice
         q, ep, er, it, ok = solve_node(chain, T_b, q0, scene.T_flange_needle,
                                        tol_pos=tol_pos, tol_rot=tol_rot)
-        if not ok and i > 0:
+        if not ok and i > 0 and good[i - 1]:
             q, ep, er, it2, ok = solve_node(chain, T_b, Q[i - 1], scene.T_flange_needle,
                                             tol_pos=tol_pos, tol_rot=tol_rot, max_iter=200,
                                             max_dq=0.05, damping=1e-4)
@@ -256,11 +266,11 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, tol_pos: floa
             it += it2
         Q[i], pe[i], re[i], its[i] = q, ep, er, it
         if not ok:
-            dist = float(np.linalg.norm(T_b[:3, 3] - chain.frames(np.zeros(chain.n))[0][1, :3, 3]))
-            why = (f"out of reach ({dist:.3f} m from the shoulder, reach about {reach:.3f} m)"
-                   if dist > reach else "no IK solution near the previous node")
-            failures.append(f"node {i} ({seg[i]}): {why}; left error {ep:.2e} m, {er:.2e} rad")
+            failures.append(f"node {i} ({seg[i]}): no IK solution near the previous node "
+                            f"(out of reach or past a singularity); left error {ep:.2e} m, "
+                            f"{er:.2e} rad")
             continue
+        good[i] = True
         bad = np.flatnonzero((q < chain.lower - 1e-12) | (q > chain.upper + 1e-12))
         for j in bad:
             failures.append(f"node {i} ({seg[i]}): joint {chain.names[j]} at {q[j]:.4f} rad "
@@ -285,9 +295,13 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, tol_pos: floa
 
 
 def _reach_estimate(chain, T_tip_tool) -> float:
-    """Sum of the link offsets from the second joint to the tool (m): an upper bound."""
+    """Sum of the link offsets after the first movable joint, tool included (m).
+
+    An upper bound of the distance from the first joint's frame origin to the needle.
+    """
     total = 0.0
-    for j in chain.joints[1:]:
+    first = chain.joints.index(chain.movable[0])
+    for j in chain.joints[first + 1:]:
         total += float(np.linalg.norm(j.T_parent_joint[:3, 3]))
     return total + float(np.linalg.norm(np.asarray(T_tip_tool)[:3, 3]))
 

@@ -106,7 +106,12 @@ class Scene:
         # ---- arm: kinematics first (clear errors before pybullet sees the file)
         src = resolve_urdf(arm.urdf, cell_file)
         self.arm_urdf_source = src
-        chain = read_chain(src, arm.flange_link)
+        try:
+            chain = read_chain(src, arm.flange_link)
+        except ConfigError as e:
+            # name the cell file and its field; the URDF goes into the message
+            field = "arm.flange_link" if e.field == "arm.flange_link" else "arm.urdf"
+            raise ConfigError(f"{src}: {e.message}", file=cell_file, field=field) from e
         revolute = [j for j in chain.movable if j.kind in ("revolute", "continuous")]
         if len(revolute) < 6:
             raise ConfigError(
