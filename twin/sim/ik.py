@@ -165,8 +165,8 @@ def _seed_first(scene, T_world_target, home) -> np.ndarray:
     for s in starts:
         if s is None:
             s = _pybullet_seed(scene, T_world_target)
-        q, ep, er, _, ok = solve_node(chain, T_base, s, scene.T_flange_needle,
-                                      max_iter=400, max_dq=0.1, damping=1e-3)
+        q, ep, er, _, ok = solve_node(chain, T_base, s, scene.T_flange_needle, tol_pos=1e-4,
+                                      tol_rot=1e-3, max_iter=400, max_dq=0.1, damping=1e-3)
         # damped steps stall a little above the target; Newton finishes from there
         q, ep, er, _, ok = solve_node(chain, T_base, q, scene.T_flange_needle, max_iter=40)
         if ok and np.all(q >= chain.lower - 1e-12) and np.all(q <= chain.upper + 1e-12):
