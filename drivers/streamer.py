@@ -323,10 +323,13 @@ class Streamer:
         if self.log is not None:
             self.log.tx(msg, msg.timestamp)
 
-    def _drain(self, timeout: float = 0.0) -> list:
+    def _drain(self, timeout: float = 0.0, until: Callable[[], bool] | None = None) -> list:
+        """Receive for ``timeout`` s (0: what is queued), or until ``until()`` holds."""
         events = []
         end = time.perf_counter() + timeout
         while True:
+            if until is not None and until():
+                return events
             rem = end - time.perf_counter()
             msg = self.bus.recv(timeout=max(0.0, rem))
             if msg is None:
@@ -372,7 +375,7 @@ class Streamer:
     def _reset_watch(self) -> None:
         self._last_acked_seq = -1
         self._last_fb: Feedback | None = None
-        self._last_hb = None
+        self._last_hb: dict[int, float] = {}
         self._boot_id = None
         self._pending: list[_Fault] = []
 
@@ -385,7 +388,7 @@ class Streamer:
                 self._last_acked_seq = max(self._last_acked_seq, seq)
         elif isinstance(ev, Status):
             if ev.heartbeat:
-                self._last_hb = time.perf_counter()
+                self._last_hb[ev.source] = time.perf_counter()
             if self._boot_id is not None and ev.boot_id != self._boot_id:
                 self._pending.append(_Fault("reboot", f"controller restarted (boot id "
                                                       f"{self._boot_id} -> {ev.boot_id})"))
@@ -415,15 +418,20 @@ class Streamer:
         state = getattr(self.bus, "state", can.BusState.ACTIVE)
         if state == can.BusState.ERROR:
             raise _Fault("bus-off", "the CAN controller reports bus-off (BusState.ERROR)")
-        if self._last_hb is not None and now - self._last_hb > cfg.heartbeat_timeout:
-            raise _Fault("heartbeat-loss", f"no controller heartbeat for "
-                                           f"{1e3 * (now - self._last_hb):.0f} ms "
-                                           f"(timeout {1e3 * cfg.heartbeat_timeout:.0f} ms)")
+        if self._last_hb:
+            src, last = min(self._last_hb.items(), key=lambda kv: kv[1])
+            if now - last > cfg.heartbeat_timeout:
+                who = "controller" if src < 0 else f"drive {src + 1}"
+                raise _Fault("heartbeat-loss", f"no {who} heartbeat for "
+                                               f"{1e3 * (now - last):.0f} ms "
+                                               f"(timeout {1e3 * cfg.heartbeat_timeout:.0f} ms)")
         if not streaming or not self._sent_hist:
             return
         missing = self.protocol.missing_feedback()
         if missing:
-            self._drain(0.5 * cfg.period)
+            # Give a starved controller thread/process up to one period before calling it lost.
+            self._drain(cfg.period, until=lambda: bool(self._pending)
+                        or self.protocol.missing_feedback() is None)
             if self._pending:
                 raise self._pending[0]
             missing = self.protocol.missing_feedback()
@@ -432,8 +440,8 @@ class Streamer:
         allowed = cfg.max_ack_lag + cfg.feedback_divider - 1
         lag = (self._seq - 1) - self._last_acked_seq
         if lag > allowed:
-            # Give a starved controller thread/process half a period before calling it lost.
-            self._drain(0.5 * cfg.period)
+            self._drain(cfg.period, until=lambda: bool(self._pending) or
+                        (self._seq - 1) - self._last_acked_seq <= allowed)
             if self._pending:
                 raise self._pending[0]
             lag = (self._seq - 1) - self._last_acked_seq
@@ -587,16 +595,11 @@ class Streamer:
                         res.next_index = idx + 1
                     if progress is not None and c % 25 == 0:
                         progress(idx, len(plan), float(lateness[c - 1]))
-                # Wait for the last acknowledgement, still watching.
-                for _ in range(cfg.max_ack_lag + cfg.feedback_divider + 1):
-                    if self._last_acked_seq >= self._seq - 1:
-                        break
-                    deadline = t0 + c * P
-                    self._wait_until(deadline)
-                    lateness[c] = time.perf_counter() - deadline
-                    c += 1
-                    self._drain()
-                    self._check(time.perf_counter(), streaming=False)
+                # Wait for the last acknowledgement (wall time: the loop may run late).
+                self._drain((cfg.max_ack_lag + cfg.feedback_divider + 1) * P,
+                            until=lambda: bool(self._pending) or
+                            self._last_acked_seq >= self._seq - 1)
+                self._check(time.perf_counter(), streaming=False)
                 if self._last_acked_seq < self._seq - 1:
                     raise _Fault("feedback-timeout", "last command never acknowledged")
                 self._send_stop(res, "end")

@@ -86,6 +86,11 @@ class Status:
         Receive time (s).
     axis : int
         Axis index the fault is about (-1 if none).
+    heartbeat : bool
+        This event is a heartbeat (resets the heartbeat timeout of ``source``).
+    source : int
+        Which heartbeat producer (drive index; -1 for a single controller). Each producer has
+        its own timeout.
     """
 
     state: str
@@ -94,6 +99,7 @@ class Status:
     timestamp: float
     axis: int = -1
     heartbeat: bool = True
+    source: int = -1
 
 
 @dataclass

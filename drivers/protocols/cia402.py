@@ -135,7 +135,6 @@ class Cia402Protocol(Protocol):
         self._sync = 0
         self._cycle: dict[int, int] = {}
         self._cycle_expected = False
-        self._hb_seen: set[int] = set()
         self._last_targets = [0] * self.n_axes
         self._feedback_divider = 1
         self._sent_syncs = 0
@@ -158,7 +157,6 @@ class Cia402Protocol(Protocol):
         self._sent_syncs = 0
         self._cycle = {}
         self._cycle_expected = False
-        self._hb_seen = set()
         self._feedback_divider = getattr(link, "feedback_divider", 1)
         network = canopen.Network(_HookBus(bus, link.send))
         listener = _Listener(network, link.received)
@@ -327,11 +325,7 @@ class Cia402Protocol(Protocol):
             state = msg.data[0] & 0x7F
             if state == 0:
                 return [ProtocolFault("reboot", f"drive {nid} sent a boot-up message (restarted)")]
-            self._hb_seen.add(k)
-            if len(self._hb_seen) == self.n_axes:
-                self._hb_seen = set()
-                return [Status("TRACKING", "NONE", 0, msg.timestamp)]
-            return []
+            return [Status("TRACKING", "NONE", 0, msg.timestamp, source=k)]
         k = self._emcy_index.get(fid)
         if k is not None and len(msg.data) >= 3:
             code, reg = struct.unpack_from("<HB", bytes(msg.data))
