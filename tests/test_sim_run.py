@@ -41,8 +41,6 @@ def test_measured_relative_speed_recomputed_independently(physics, hat):
 
     Independent of the twin's own chain: pybullet computes the needle and pbase poses.
     """
-    import pybullet as p
-
     from twin.sim.scene import Scene
 
     r = physics
@@ -55,7 +53,6 @@ def test_measured_relative_speed_recomputed_independently(physics, hat):
             T_wn = sc.pybullet_T_world_needle()
             T_wp = sc.link_pose(sc.positioner_id, sc.pbase_link_index)
             rel.append(np.linalg.solve(T_wp, T_wn)[:3, 3])
-        del p
     rel = np.array(rel)
     ts = rec.t[rec.node_sample]
     iv = tr.sewing[:-1] & tr.sewing[1:] & (tr.segment[:-1] == tr.segment[1:])
