@@ -1,0 +1,152 @@
+"""End to end on python-can's virtual bus: what the controller receives is the resampled plan.
+
+Oracles: cantools decodes the logged dbc frames with drivers/sewtwin.dbc; for CiA 402, canopen's
+own LocalNode (SDO server, PDO maps read from what the host configured) decodes every RPDO.
+"""
+
+import can
+import canopen
+import cantools
+import numpy as np
+import pytest
+
+from drivers.bus import open_bus
+from drivers.framelog import FrameLog
+from drivers.mock import MockController
+from drivers.mock_cia402 import MockCia402Controller
+from drivers.protocols import dbc as D
+from drivers.protocols.cia402 import Cia402Protocol
+from drivers.streamer import StreamConfig, Streamer
+from drivers.testing import sine_trajectory
+from twin.cli import main
+
+
+def _run(channel, proto, mock_cls, traj, log_path, space="joint", rate=250.0):
+    bus = open_bus("virtual", channel)
+    log = FrameLog(log_path)
+    st = Streamer(bus, proto, None, StreamConfig(rate_hz=rate), log)
+    plan = st.prepare(traj)
+    mock = mock_cls(channel, n_axes=6, space=space, initial=plan.values[0], rate_hz=rate)
+    mock.start()
+    try:
+        res = st.run(plan)
+    finally:
+        log.close()
+        mock.close()
+        bus.shutdown()
+    return st, plan, res, mock
+
+
+def test_dbc_joint_stream_arrives_complete_and_equal_within_quantisation(tmp_path):
+    traj = sine_trajectory(1.5, amplitude=0.1)
+    st, plan, res, mock = _run("stream-dbc", D.DbcProtocol(6), MockController, traj,
+                               tmp_path / "s.log")
+    assert res.completed, res.reason
+    got = np.array([r[3] for r in mock.received])
+    assert len(got) == len(plan)                          # no command set lost
+    assert [r[1] for r in mock.received] == [i % 16 for i in range(len(plan))]
+    assert np.max(np.abs(got - plan.values)) <= 0.5e-6 + 1e-12
+    # The candump log replays with python-can, and cantools decodes the same commands.
+    db = cantools.database.load_file(str(D.DBC_PATH))
+    frames = list(can.LogReader(str(tmp_path / "s.log")))
+    sent = [m for m in frames if not m.is_rx]
+    assert len(sent) == st.frames_sent and len(frames) - len(sent) == st.frames_received
+    cmds = [db.decode_message(m.arbitration_id, m.data) for m in sent
+            if D.JOINT_CMD <= m.arbitration_id < D.JOINT_CMD + 3]
+    assert len(cmds) == 3 * len(plan)
+    merged = [{**cmds[i], **cmds[i + 1], **cmds[i + 2]} for i in range(0, len(cmds), 3)]
+    q = np.array([[m[f"Q{j + 1}"] for j in range(6)] for m in merged])
+    assert np.max(np.abs(q - plan.values)) <= 0.5e-6 + 1e-12
+    stops = [db.decode_message(m.arbitration_id, m.data) for m in sent if m.arbitration_id == D.STOP]
+    assert [s["REASON"] for s in stops] == ["END"]
+
+
+def test_dbc_pose_stream_for_controllers_with_their_own_ik(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    traj = sine_trajectory(1.0)
+    st, plan, res, mock = _run("stream-pose", D.DbcProtocol(6, space="pose"), MockController,
+                               traj, tmp_path / "p.blf", space="pose")
+    assert res.completed, res.reason
+    got = np.array([r[3] for r in mock.received])
+    assert len(got) == len(plan)
+    assert np.max(np.abs(got[:, :3] - plan.values[:, :3])) <= 0.5e-6 + 1e-12
+    ang = (Rotation.from_quat(got[:, 3:]).inv() * Rotation.from_quat(plan.values[:, 3:])).magnitude()
+    assert np.max(ang) < 2e-6
+    assert sum(1 for _ in can.LogReader(str(tmp_path / "p.blf"))) == st.frames_sent + st.frames_received
+
+
+def test_cia402_stream_decoded_by_canopen_drives(tmp_path):
+    traj = sine_trajectory(1.0, amplitude=0.05)
+    proto = Cia402Protocol(6)
+    st, plan, res, mock = _run("stream-402", proto, MockCia402Controller, traj, tmp_path / "c.log")
+    assert res.completed, res.reason
+    got = np.array([r[3] for r in mock.received])
+    assert len(got) == len(plan)
+    assert np.max(np.abs(got - plan.values)) <= 0.5e-7 + 1e-12
+    period_us = round(1e6 / 250)
+    for d in mock.drives:
+        sdo = d.node.sdo
+        assert sdo[0x6060].raw == 8                                  # CSP
+        assert sdo[0x60C2][1].raw * 10.0 ** sdo[0x60C2][2].raw == pytest.approx(period_us * 1e-6)
+        assert sdo[0x1006].raw == period_us
+        assert [sdo[0x1600][i].raw for i in (1, 2)] == [0x60400010, 0x607A0020]
+        assert [sdo[0x1A00][i].raw for i in (1, 2)] == [0x60410010, 0x60640020]
+        assert d.node.nmt.state == "OPERATIONAL"
+        assert d.state == "SWITCHED ON"                              # disable operation at the end
+    # The SYNC counter runs 1..240 as configured (0x1019).
+    sent = [m for m in can.LogReader(str(tmp_path / "c.log")) if not m.is_rx]
+    syncs = [m.data[0] for m in sent if m.arbitration_id == 0x080]
+    assert syncs[: len(plan)] == [i % 240 + 1 for i in range(len(plan))]
+
+
+def test_cia402_rpdo_bytes_decode_with_canopen_pdo_map():
+    # A canopen PDO map configured like the drive's RPDO1 decodes our hot-path bytes.
+    rng = np.random.default_rng(1234)
+    node = canopen.LocalNode(3, canopen.import_od(str(Cia402Protocol(1).eds), 3))
+    canopen.Network().add_node(node)                     # no bus: only for subscriptions
+    rpdo = node.rpdo[1]
+    rpdo.read(from_od=True)
+    proto = Cia402Protocol(3)
+    q = rng.uniform(-3, 3, 3)
+    frame = proto.command_frames(5, q)[2]                            # drive 3
+    rpdo.on_message(frame.arbitration_id, frame.data, 0.0)
+    assert rpdo[0x6040].raw == 0x000F
+    assert rpdo[0x607A].raw == int(np.rint(q[2] * 1e7))
+
+
+def test_cli_streams_a_trajectory_to_the_mock(tmp_path, capsys):
+    path = tmp_path / "t.csv"
+    sine_trajectory(1.0, amplitude=0.05).write(path)
+    log = tmp_path / "cli.log"
+    assert main(["stream", str(path), "--mock", "--no-progress", "--log", str(log)]) == 0
+    out = capsys.readouterr().out
+    assert "completed" in out and "frames lost 0" in out and "replayed with can.LogReader" in out
+    assert main(["stream", str(path), "--mock", "--no-progress", "--fault", "estop"]) == 1
+    out = capsys.readouterr().out
+    assert "STOPPED       estop" in out
+
+
+def test_cli_bad_input_exits_2_and_sends_nothing(tmp_path, capsys):
+    good = tmp_path / "t.csv"
+    sine_trajectory(1.0, amplitude=0.05).write(good)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,u\n0,0\n")
+    with can.Bus(interface="virtual", channel="cli-bad", receive_own_messages=False) as ear:
+        assert main(["stream", str(bad), "--interface", "virtual", "--channel", "cli-bad",
+                     "--no-progress"]) == 2
+        assert "missing column" in capsys.readouterr().err
+        assert main(["stream", str(good), "--interface", "no_such_if", "--channel", "x",
+                     "--no-progress"]) == 2
+        assert "no_such_if" in capsys.readouterr().err
+        assert main(["stream", str(good), "--interface", "socketcan", "--channel",
+                     "sewtwin_nosuch0", "--no-progress"]) == 2
+        assert "cannot open CAN bus" in capsys.readouterr().err
+        slow = tmp_path / "lim.yaml"
+        slow.write_text("joints:\n" + "".join(
+            f"  - {{name: j{i}, lower_rad: -0.01, upper_rad: 0.01, max_velocity_rad_s: 1, "
+            f"max_acceleration_rad_s2: 10}}\n" for i in range(6)))
+        assert main(["stream", str(good), "--interface", "virtual", "--channel", "cli-bad",
+                     "--limits", str(slow), "--no-progress"]) == 2
+        assert "refused before the first frame" in capsys.readouterr().err
+        assert ear.recv(timeout=0.05) is None
