@@ -167,7 +167,8 @@ class MockController(threading.Thread):
         Expected command rate (tick length for the dynamics; HOST_CONTROL may override).
     heartbeat_period : float, s
     watchdog_periods : int
-        Commands may pause this many periods while tracking before a WATCHDOG fault.
+        Commands may pause this many periods (at least 20 ms: Python threads jitter) while
+        tracking before a WATCHDOG fault.
     feedback_divider : int
         Feedback after every this many command sets.
     fault : FaultSpec, optional
@@ -436,7 +437,7 @@ class MockController(threading.Thread):
                         self._on_stop(msg)
                 if self.state != "TRACKING":
                     self.servo.brake(now - last)
-                elif now - self._last_cmd_time > self.watchdog_periods * self.period:
+                elif now - self._last_cmd_time > max(self.watchdog_periods * self.period, 0.02):
                     self._set_state("FAULT", "WATCHDOG")
                 if now >= self._next_hb:
                     self._next_hb = now + self.heartbeat_period

@@ -595,12 +595,14 @@ class Streamer:
                         res.next_index = idx + 1
                     if progress is not None and c % 25 == 0:
                         progress(idx, len(plan), float(lateness[c - 1]))
-                # Wait for the last acknowledgement (wall time: the loop may run late).
+                # Wait for the last acknowledgement (wall time: the loop may run late). With
+                # feedback every d commands, the last one answered may be up to d - 1 earlier.
+                last_fb = self._seq - cfg.feedback_divider
                 self._drain((cfg.max_ack_lag + cfg.feedback_divider + 1) * P,
                             until=lambda: bool(self._pending) or
-                            self._last_acked_seq >= self._seq - 1)
+                            self._last_acked_seq >= last_fb)
                 self._check(time.perf_counter(), streaming=False)
-                if self._last_acked_seq < self._seq - 1:
+                if self._last_acked_seq < last_fb:
                     raise _Fault("feedback-timeout", "last command never acknowledged")
                 self._send_stop(res, "end")
                 res.completed = True
