@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from twin.errors import ConfigError, SafetyError
 
 __all__ = ["JointLimits", "resample", "resample_poses", "check_limits", "limit_violations",
-           "approach", "stop_ramp"]
+           "approach", "stop_ramp", "retime"]
 
 
 @dataclass(frozen=True)
@@ -358,3 +358,70 @@ def approach(q_from: np.ndarray, q_to: np.ndarray, v_to: np.ndarray, a_to: np.nd
             return q
         dur *= 1.25
     raise SafetyError(f"no move within the joint limits reaches the resume sample in {max_duration:g} s")
+
+
+def _violation_peaks(q: np.ndarray, period: float, limits: JointLimits) -> list[tuple[int, float]]:
+    """(command index, ratio needed) of each velocity/acceleration violation cluster."""
+    v = np.diff(q, axis=0) / period
+    a = np.diff(np.vstack([np.zeros(q.shape[1]), v]), axis=0) / period
+    rv = np.max(np.abs(v) / limits.velocity, axis=1)
+    ra = np.max(np.abs(a) / limits.acceleration, axis=1)
+    # Slowing by m scales velocity by m and acceleration by about m^2.
+    need = np.maximum(rv, np.sqrt(ra))            # row i: command i + 1
+    bad = np.flatnonzero(need > 1.0)
+    peaks = []
+    for cluster in np.split(bad, np.flatnonzero(np.diff(bad) > 3) + 1) if bad.size else []:
+        i = int(cluster[np.argmax(need[cluster])])
+        peaks.append((i + 1, float(need[i])))
+    return peaks
+
+
+def retime(t: np.ndarray, values: np.ndarray, period: float, limits: JointLimits, *,
+           width: float = 0.25, max_iter: int = 30, ease: bool = True
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Slow a joint trajectory down locally until velocity and acceleration are within limits.
+
+    The samples keep their values (the same path, still PCHIP-interpolated, so no overshoot);
+    only their times are stretched around each violation by a smooth dip of the speed
+    (``(1 - x^2)^2`` bump of half-width ``width`` seconds), deepened until the commands pass.
+    Position-limit violations cannot be retimed away and are left for :func:`check_limits`.
+
+    Parameters
+    ----------
+    t : (n,) ndarray, s
+    values : (n, k) ndarray, rad
+    period : float, s
+    limits : JointLimits
+    width : float, s
+        Half-width of each slowdown in trajectory time.
+    max_iter : int
+
+    Returns
+    -------
+    s_out : (m,) ndarray, s
+        Original trajectory time of each command.
+    q_out : (m, k) ndarray, rad
+        Commands.
+    speed : (m,) ndarray
+        Speed factor (1 = as planned) at each command, for reports.
+    """
+    t = np.asarray(t, dtype=float)
+    fine = np.linspace(t[0], t[-1], max(2, int((t[-1] - t[0]) / 1e-3) + 1))
+    m = np.ones_like(fine)
+    for _ in range(max_iter):
+        # Warped sample times: dt' = dt / m.
+        w = np.concatenate([[0.0], np.cumsum(0.5 * (1 / m[1:] + 1 / m[:-1]) * np.diff(fine))])
+        t_warp = t[0] + np.interp(t, fine, w)
+        s_w, q = resample(t_warp, values, period, acceleration=limits.acceleration, ease=ease)
+        peaks = _violation_peaks(q, period, limits)
+        s_orig = np.interp(s_w, t_warp, t)
+        if not peaks:
+            speed = np.interp(s_orig, fine, m)
+            return s_orig, q, speed
+        for i, need in peaks:
+            tc = s_orig[min(i, len(s_orig) - 1)]
+            x = (fine - tc) / width
+            bump = np.where(np.abs(x) < 1, (1 - x * x) ** 2, 0.0)
+            m = m * (1 - (1 - 1 / (1.15 * need)) * bump)
+    speed = np.interp(s_orig, fine, m)
+    return s_orig, q, speed

@@ -37,7 +37,9 @@ import numpy as np
 from drivers.bus import bus_load
 from drivers.framelog import FrameLog
 from drivers.protocols import Feedback, Protocol, ProtocolFault, Status
-from drivers.safety import JointLimits, approach, check_limits, resample, resample_poses, stop_ramp
+from drivers.safety import (JointLimits, approach, check_limits, resample, resample_poses,
+                            stop_ramp)
+from drivers.safety import retime as retime_fn
 from twin.errors import ConfigError, HardwareInitError, SafetyError
 
 __all__ = ["StreamConfig", "CommandPlan", "StreamResult", "Streamer", "POSE_LIMITS"]
@@ -125,6 +127,8 @@ class CommandPlan:
     period : float, s
     bus_load : float
         Worst-case fraction of the bus.
+    speed : (m,) ndarray
+        Speed factor against the plan (1; less where retimed).
     """
 
     t: np.ndarray
@@ -132,6 +136,7 @@ class CommandPlan:
     space: str
     period: float
     bus_load: float
+    speed: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -238,7 +243,8 @@ class Streamer:
         self._reset_watch()
 
     # ------------------------------------------------------------------ planning
-    def prepare(self, trajectory, time_scale: float = 1.0, ease: bool = True) -> CommandPlan:
+    def prepare(self, trajectory, time_scale: float = 1.0, ease: bool = True,
+                retime: bool = False) -> CommandPlan:
         """Resample and check a :class:`twin.trajectory.Trajectory`; nothing is sent.
 
         Raises
@@ -261,15 +267,17 @@ class Streamer:
             values = trajectory.joints
         else:
             values = np.hstack([trajectory.p_world, trajectory.q_world])
-        return self.prepare_values(trajectory.t, values, time_scale, ease)
+        return self.prepare_values(trajectory.t, values, time_scale, ease, retime)
 
     def prepare_values(self, t: np.ndarray, values: np.ndarray, time_scale: float = 1.0,
-                       ease: bool = True) -> CommandPlan:
+                       ease: bool = True, retime: bool = False) -> CommandPlan:
         """Like :meth:`prepare` for raw samples ``t`` (n,) s and ``values`` (n, k).
 
         ``time_scale`` >= 1 slows the whole trajectory down (speed override 1/time_scale);
         ``ease`` lets a trajectory that starts or ends in motion start and end at rest along
-        the same path (see :func:`drivers.safety.resample`).
+        the same path (see :func:`drivers.safety.resample`); ``retime`` (joint space) slows the
+        trajectory down locally where it would exceed a velocity or acceleration limit
+        (:func:`drivers.safety.retime`) instead of refusing it.
         """
         caps = self.protocol.capabilities
         t = np.asarray(t, dtype=float)
@@ -286,7 +294,10 @@ class Streamer:
             raise ValueError(f"Expected time_scale >= 1, got {time_scale}")
         t = t[0] + (t - t[0]) * time_scale
         period = self.config.period
-        if caps.space == "joint":
+        speed = None
+        if caps.space == "joint" and retime:
+            tt, q, speed = retime_fn(t, values, period, self.limits, ease=ease)
+        elif caps.space == "joint":
             tt, q = resample(t, values, period, acceleration=self.limits.acceleration, ease=ease)
         else:
             tt, q = resample_poses(t, values, period, acceleration=self.limits.acceleration,
@@ -298,7 +309,9 @@ class Streamer:
                 f"refused: worst-case bus load {100 * load:.1f} % at {self.config.rate_hz:g} Hz "
                 f"and {self.config.bitrate} bit/s exceeds {100 * self.config.max_bus_load:.0f} % "
                 f"(lower --rate, raise --bitrate, or feed back less often)")
-        return CommandPlan(tt, q, caps.space, period, load)
+        plan = CommandPlan(tt, q, caps.space, period, load)
+        plan.speed = np.ones(len(tt)) if speed is None else speed
+        return plan
 
     @property
     def frames_sent(self) -> int:

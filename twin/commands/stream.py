@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from twin.errors import ConfigError
+from twin.errors import ConfigError, SafetyError
 
 __all__ = ["register", "run"]
 
@@ -51,6 +51,9 @@ def register(sub) -> None:
                    help="joint acceleration limit, rad/s^2, where the URDF or defaults give none")
     p.add_argument("--time-scale", type=float, default=1.0,
                    help="slow the trajectory down by this factor (>= 1)")
+    p.add_argument("--retime", action="store_true",
+                   help="slow down locally where a velocity/acceleration limit would be "
+                        "exceeded (same path) instead of refusing")
     p.add_argument("--feedback-divider", type=int, default=1,
                    help="controller feedback every N commands (lowers the bus load)")
     p.add_argument("--max-bus-load", type=float, default=0.70, help="refuse above this fraction")
@@ -150,11 +153,19 @@ def run(args: argparse.Namespace) -> int:
 
     # Plan and check before any bus is opened: a refused plan sends nothing.
     planner = Streamer(_NullBus(), protocol, limits if space == "joint" else None, cfg)
-    plan = planner.prepare(traj, time_scale=args.time_scale)
+    try:
+        plan = planner.prepare(traj, time_scale=args.time_scale, retime=args.retime)
+    except SafetyError as e:
+        hint = "" if args.retime or space != "joint" else " (--retime slows down locally instead)"
+        raise SafetyError(e.message + hint) from e
     print(f"source        {note}")
     print(f"plan          {len(plan)} commands at {args.rate:g} Hz ({plan.t[-1] - plan.t[0]:.3f} s "
           f"of trajectory, {len(plan) / args.rate:.3f} s streamed), {space} space, "
           f"{args.protocol}; limits checked")
+    if args.retime:
+        i = int(np.argmin(plan.speed))
+        print(f"retimed       slowest {100 * plan.speed[i]:.0f} % of planned speed at trajectory "
+              f"t = {plan.t[i]:.3f} s; {np.count_nonzero(plan.speed < 0.999)} commands slowed")
     print(f"bus load      {100 * plan.bus_load:.1f} % worst case at {cfg.bitrate} bit/s "
           f"(limit {100 * cfg.max_bus_load:.0f} %)")
 
