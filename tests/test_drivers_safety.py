@@ -190,3 +190,25 @@ def test_approach_joins_the_plan_state_without_a_jump():
         assert limit_violations(full, P, lim) == []
         assert np.allclose((after[1] - after[0]) / P, v1)
         assert np.max(np.abs(move[0] - q0)) < 1e-3
+
+
+def test_retime_slows_down_locally_until_within_limits_without_overshoot():
+    from drivers.safety import retime
+
+    # A corner: joint 1 reverses sharply after a short last interval (as at a seam junction).
+    t = np.array([0.0, 0.1, 0.2, 0.3, 0.3126, 0.4126, 0.5126, 0.7])
+    q1 = np.array([0.0, 0.0, 0.03, 0.09, 0.096, 0.06, 0.03, 0.03])
+    q = np.column_stack([q1, 0.5 * q1])
+    lim = JointLimits(np.full(2, -1.0), np.full(2, 1.0), np.full(2, 2.0), np.full(2, 10.0))
+    P = 0.004
+    _, plain = resample(t, q, P, acceleration=lim.acceleration)
+    assert limit_violations(plain, P, lim)                     # refused as planned
+    s, qr, speed = retime(t, q, P, lim)
+    assert limit_violations(qr, P, lim) == []
+    assert len(qr) > len(plain) and np.all(speed <= 1 + 1e-12) and speed.min() < 0.9
+    assert np.all(np.diff(s) >= -1e-12) and s[0] == t[0] and np.isclose(s[-1], t[-1])
+    k = np.clip(np.searchsorted(t, s, side="right") - 1, 0, len(t) - 2)
+    lo = np.minimum(q[k], q[k + 1]) - 1e-9
+    hi = np.maximum(q[k], q[k + 1]) + 1e-9
+    assert np.all((qr >= lo) & (qr <= hi))                     # same path, no overshoot
+    assert np.allclose(qr[-1], q[-1]) and np.allclose(qr[0], q[0])

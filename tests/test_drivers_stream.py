@@ -150,3 +150,26 @@ def test_cli_bad_input_exits_2_and_sends_nothing(tmp_path, capsys):
                      "--limits", str(slow), "--no-progress"]) == 2
         assert "refused before the first frame" in capsys.readouterr().err
         assert ear.recv(timeout=0.05) is None
+
+
+def test_builtin_hat_is_checked_against_the_urdf_limits_and_retimed():
+    # The built-in hat, planned and solved by the twin as `sewtwin stream` does it.
+    from twin.cell import load_cell
+    from twin.plan import plan_cell
+    from twin.sim.ik import solve_trajectory
+    from twin.sim.scene import resolve_urdf
+    from drivers.safety import JointLimits, limit_violations
+    from twin.errors import SafetyError
+
+    cell = load_cell()
+    traj = solve_trajectory(cell, plan_cell(cell))
+    limits = JointLimits.from_urdf(resolve_urdf(cell.arm.urdf, cell.path))
+    bus = open_bus("virtual", "stream-hat")
+    with bus:
+        st = Streamer(bus, D.DbcProtocol(traj.joints.shape[1]), limits, StreamConfig(rate_hz=250))
+        with pytest.raises(SafetyError, match="acceleration"):
+            st.prepare(traj)
+        plan = st.prepare(traj, retime=True)
+        assert limit_violations(plan.values, plan.period, limits) == []
+        assert np.allclose(plan.values[0], traj.joints[0]) and np.allclose(plan.values[-1], traj.joints[-1])
+        assert st.frames_sent == 0
