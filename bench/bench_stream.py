@@ -7,7 +7,10 @@ first frame of each command set). The same three frames are then sent by python-
 ``ts_k - (ts_0 + k * period)``; frames/s counts every frame the listener saw from the sender.
 The streamer's own deadline lateness (send time minus absolute deadline) is printed too.
 
-Run: ``python bench/bench_stream.py [--seconds 3] [--realtime]``
+``--faults`` adds a table: every injected fault on both protocols, the periods from injection
+to the stop, the stop ramp, and whether the resume completed within the limits.
+
+Run: ``python bench/bench_stream.py [--seconds 3] [--realtime] [--faults]``
 """
 
 from __future__ import annotations
@@ -109,10 +112,57 @@ def bench(rate: float, seconds: float, realtime: bool) -> dict:
                 fps_ours=n_ours / wall, fps_base=n_base / base_wall, cmds=len(plan))
 
 
+def fault_table() -> None:
+    """Every injected fault on both protocols at 250 Hz: detection, stop ramp, resume."""
+    from drivers.mock import FAULTS, FaultSpec, FaultyBus
+    from drivers.mock_cia402 import MockCia402Controller
+    from drivers.protocols.cia402 import Cia402Protocol
+    from drivers.safety import JointLimits, limit_violations
+
+    print("\nfaults at 250 Hz (6 axes, injected at command 60; periods = first command not sent "
+          "- command at which the fault was injected; heartbeat 50 ms)")
+    print(f"{'protocol':8} {'fault':16} {'kind':17} {'periods':>7} {'ramp':>5} {'stop':>5} "
+          f"{'acked':>5} {'resume':>7} {'jump-free':>9}")
+    P = 1 / 250
+    for proto_name in ("dbc", "cia402"):
+        for name in FAULTS:
+            traj = sine_trajectory(0.8, amplitude=0.03)
+            limits = JointLimits.default(6)
+            ch = f"table-{proto_name}-{name}"
+            fault = FaultSpec(name, 60, axis=2)
+            on_bus = name in ("send-error", "bus-off")
+            proto = DbcProtocol(6) if proto_name == "dbc" else Cia402Protocol(6)
+            ids = ({JOINT_CMD + k for k in range(3)} if proto_name == "dbc"
+                   else {0x200 + i for i in proto.node_ids})
+            raw = open_bus("virtual", ch)
+            st = Streamer(FaultyBus(raw, fault, ids) if on_bus else raw, proto, limits,
+                          StreamConfig(rate_hz=250))
+            plan = st.prepare(traj)
+            Mock = MockController if proto_name == "dbc" else MockCia402Controller
+            mock = Mock(ch, n_axes=6, initial=plan.values[0], limits=limits,
+                        fault=None if on_bus else fault)
+            mock.start()
+            res = st.run(plan)
+            injected = 60 if on_bus else mock.injected_at
+            mock.clear_fault()
+            st.bus = raw
+            r2 = st.resume(plan, res)
+            path = np.vstack([r2.start_feedback] + [v for _, _, v, _ in r2.sent])
+            smooth = not limit_violations(path, P, limits)
+            mock.close()
+            raw.shutdown()
+            ramp = sum(1 for s in res.sent if s[3])
+            print(f"{proto_name:8} {name:16} {str(res.fault_kind):17} "
+                  f"{res.fault_seq - injected:7d} {ramp:5d} {'yes' if res.stop_sent else 'no':>5} "
+                  f"{res.last_acked:5d} {'ok' if r2.completed else 'FAILED':>7} "
+                  f"{'yes' if smooth else 'NO':>9}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--realtime", action="store_true", help="try SCHED_FIFO for the streamer")
+    ap.add_argument("--faults", action="store_true", help="also print the fault table")
     args = ap.parse_args()
     print(f"six axes, dbc stream, virtual bus, {args.seconds:g} s per run; lateness from the "
           f"listener's receive timestamps (time.time())")
@@ -128,6 +178,8 @@ def main() -> None:
         p99b = np.percentile(np.abs(r["base"]), 99)
         print(f"  ratio p99 |lateness| streamer / send_periodic = {p99o / p99b:.2f}; "
               f"frames/s ratio = {r['fps_ours'] / r['fps_base']:.3f}")
+    if args.faults:
+        fault_table()
 
 
 if __name__ == "__main__":

@@ -127,6 +127,13 @@ def test_cli_streams_a_trajectory_to_the_mock(tmp_path, capsys):
     assert "STOPPED       estop" in out
 
 
+def test_cli_fault_names_are_the_mock_faults():
+    from drivers.mock import FAULTS
+    from twin.commands.stream import _FAULT_NAMES
+
+    assert set(_FAULT_NAMES) == set(FAULTS)
+
+
 def test_cli_bad_input_exits_2_and_sends_nothing(tmp_path, capsys):
     good = tmp_path / "t.csv"
     sine_trajectory(1.0, amplitude=0.05).write(good)

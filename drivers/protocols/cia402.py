@@ -23,7 +23,6 @@ travel in drive increments, ``counts_per_rad`` per radian (default 1e7: 1e-7 rad
 from __future__ import annotations
 
 import struct
-import threading
 import time
 from pathlib import Path
 
@@ -163,14 +162,12 @@ class Cia402Protocol(Protocol):
         notifier = can.Notifier(bus, [listener], timeout=0.01)
         self.network = network
         try:
-            od = canopen.import_od(str(self.eds))
             self.nodes = []
             for nid in self.node_ids:
                 node = canopen.RemoteNode(nid, canopen.import_od(str(self.eds), nid))
                 node.sdo.RESPONSE_TIMEOUT = min(timeout, 0.5)
                 network.add_node(node)
                 self.nodes.append(node)
-            del od
             for node in self.nodes:
                 self._configure(node, period)
             for node in self.nodes:

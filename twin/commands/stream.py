@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
 
     from drivers.bus import open_bus
     from drivers.framelog import FrameLog
-    from drivers.mock import FAULTS, FaultSpec, FaultyBus
+    from drivers.mock import FaultSpec, FaultyBus
     from drivers.protocols import get_protocol
     from drivers.safety import JointLimits
     from drivers.streamer import StreamConfig, Streamer
