@@ -26,12 +26,14 @@ class FrameLog:
     path : str or path-like
         Output file; its suffix picks the format (``.log``, ``.blf``, ``.asc``, ...).
     channel : str
-        Channel name written for every frame (candump needs one).
+        Channel name written for every frame (candump needs one; ``.blf``/``.asc`` use 1).
     """
 
     def __init__(self, path, channel: str = "can0") -> None:
         self.path = Path(path)
-        self.channel = channel
+        # Binary/ASCII vector formats number their channels; candump and CSV keep the name.
+        self.channel = 1 if self.path.suffix.lower() in (".blf", ".asc") else channel
+        self.error: BaseException | None = None
         try:
             self._writer = can.Logger(str(self.path))
         except (ValueError, OSError) as e:
@@ -49,7 +51,11 @@ class FrameLog:
             msg = self._q.get()
             if msg is None:
                 break
-            self._writer.on_message_received(msg)
+            if self.error is None:
+                try:
+                    self._writer.on_message_received(msg)
+                except Exception as e:      # reported by close(): a log must not go quiet
+                    self.error = e
 
     def tx(self, msg: can.Message, timestamp: float | None = None) -> None:
         """Log a frame this side sent (``timestamp`` in s, ``time.time()`` base)."""
@@ -76,6 +82,11 @@ class FrameLog:
         self._q.put(None)
         self._thread.join()
         self._writer.stop()
+        if self.error is not None:
+            from twin.errors import HardwareOperationError
+            raise HardwareOperationError(f"CAN log incomplete: writing failed "
+                                         f"({self.error.__class__.__name__}: {self.error})",
+                                         file=self.path) from self.error
 
     def __enter__(self) -> "FrameLog":
         return self

@@ -122,9 +122,13 @@ def test_cli_streams_a_trajectory_to_the_mock(tmp_path, capsys):
     assert main(["stream", str(path), "--mock", "--no-progress", "--log", str(log)]) == 0
     out = capsys.readouterr().out
     assert "completed" in out and "frames lost 0" in out and "replayed with can.LogReader" in out
-    assert main(["stream", str(path), "--mock", "--no-progress", "--fault", "estop"]) == 1
+    blf = tmp_path / "cli.blf"
+    assert main(["stream", str(path), "--mock", "--no-progress", "--fault", "estop",
+                 "--log", str(blf)]) == 1
     out = capsys.readouterr().out
     assert "STOPPED       estop" in out
+    n = sum(1 for _ in can.LogReader(str(blf)))
+    assert f"replayed with can.LogReader" in out and n > 100
 
 
 def test_cli_fault_names_are_the_mock_faults():
