@@ -177,6 +177,9 @@ class StreamResult:
         Scheduling used (``SCHED_FIFO`` or why not).
     start_feedback : (k,) ndarray or None
         Actual values when the run started (after set-up).
+    feedback_log : list of (seq, values)
+        Every complete feedback set during the run and the command it acknowledged (for a
+        digital shadow).
     """
 
     completed: bool = False
@@ -196,6 +199,7 @@ class StreamResult:
     stop_sent: bool = False
     realtime: str = "SCHED_OTHER"
     start_feedback: np.ndarray | None = None
+    feedback_log: list = field(default_factory=list)
 
 
 class _Fault(Exception):
@@ -391,6 +395,7 @@ class Streamer:
         self._last_hb: dict[int, float] = {}
         self._boot_id = None
         self._pending: list[_Fault] = []
+        self._fb_log: list | None = None
 
     def _absorb(self, ev) -> None:
         """Update the watch state from one event (faults are queued, raised by _check)."""
@@ -399,6 +404,8 @@ class Streamer:
             seq = self._seq_of_ack(ev.ack)
             if seq is not None:
                 self._last_acked_seq = max(self._last_acked_seq, seq)
+                if self._fb_log is not None:
+                    self._fb_log.append((seq, ev.values))
         elif isinstance(ev, Status):
             if ev.heartbeat:
                 self._last_hb[ev.source] = time.perf_counter()
@@ -573,6 +580,7 @@ class Streamer:
         f0 = self._frames_sent
         r0 = self._frames_received
         lateness = np.zeros(len(items) + cfg.max_ack_lag + cfg.feedback_divider + 2)
+        self._fb_log = res.feedback_log
         res.realtime = self._enter_realtime()
         t0 = time.perf_counter() + P
         c = 0
@@ -630,6 +638,7 @@ class Streamer:
             self._drain(3 * P)
         finally:
             self._leave_realtime()
+            self._fb_log = None
         res.lateness = lateness[:c]
         res.frames_sent = self._frames_sent - f0
         res.frames_received = self._frames_received - r0

@@ -65,18 +65,21 @@ def register(sub) -> None:
     p.add_argument("--resume", action="store_true",
                    help="with --mock --fault: clear the fault and resume from the last "
                         "acknowledged sample")
+    p.add_argument("--shadow", action="store_true",
+                   help="digital shadow: the joint feedback drives the PyBullet twin of the cell "
+                        "and the actual needle's deviation from the plan is reported")
     p.add_argument("--realtime", action="store_true", help="try SCHED_FIFO (never required)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def _load_source(args):
-    """(trajectory, limits or None, note) from the SOURCE argument."""
+    """(trajectory, limits or None, note, cell or None) from the SOURCE argument."""
     from twin.trajectory import Trajectory
 
     src = args.source
     if src is not None and src.suffix.lower() in (".csv", ".json"):
-        return Trajectory.read(src), None, f"trajectory {src}"
+        return Trajectory.read(src), None, f"trajectory {src}", None
     from twin.cell import load_cell
 
     cell = load_cell(src)
@@ -99,14 +102,14 @@ def _load_source(args):
                                   f"({e}); use --space pose") from e
             print(f"sewtwin stream: IK unavailable ({e}); streaming needle poses",
                   file=sys.stderr)
-            return traj, None, note
+            return traj, None, note, cell
         traj = solve_trajectory(cell, traj)
         note += ", IK solved in the twin"
         from drivers.safety import JointLimits
 
         limits = JointLimits.from_urdf(resolve_urdf(cell.arm.urdf, cell.path),
                                        acceleration=args.max_acceleration)
-    return traj, limits, note
+    return traj, limits, note, cell
 
 
 def run(args: argparse.Namespace) -> int:
@@ -125,8 +128,11 @@ def run(args: argparse.Namespace) -> int:
     if not 250.0 <= args.rate <= 1000.0:
         raise ConfigError(f"expected a controller rate of 250..1000 Hz, got {args.rate:g}",
                           field="--rate")
-    traj, limits, note = _load_source(args)
+    traj, limits, note, cell = _load_source(args)
     space = args.space or ("joint" if traj.joints is not None else "pose")
+    if args.shadow and (cell is None or space != "joint"):
+        raise ConfigError("--shadow needs a cell (SOURCE .yaml or the built-in hat) streamed "
+                          "in joint space", field="--shadow")
     if space == "joint" and traj.joints is None:
         raise ConfigError("the trajectory has no joint columns q1..qN (run `sewtwin plan "
                           "--joints`) ; or stream needle poses with --space pose",
@@ -225,6 +231,8 @@ def run(args: argparse.Namespace) -> int:
             mock.close()
     if mock is not None:
         _mock_report(mock, plan, protocol, results)
+    if args.shadow:
+        _shadow_report(cell, results)
     if args.log is not None:
         _replay_report(args.log, log)
     return code
@@ -298,6 +306,44 @@ def _mock_report(mock, plan, protocol, results) -> None:
         lost = len(sent_all) - len(received)
         print(f"mock check    max |received - sent| per value {np.array2string(err, precision=2)}"
               f" (quantum {q[0]:.0e}); frames lost {max(lost, 0)}")
+
+
+def _shadow_report(cell, results) -> None:
+    """Drive the twin with the joint feedback and compare its needle with the commanded one."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from twin.sim.run import needle_poses
+    from twin.sim.scene import Scene
+
+    sent = {seq: v for res in results for seq, _, v, _ in res.sent}
+    fb = [(seq, v) for res in results for seq, v in res.feedback_log if seq in sent]
+    if not fb:
+        print("shadow        no feedback to replay")
+        return
+    act = np.array([v for _, v in fb])
+    cmd = np.array([sent[seq] for seq, _ in fb])
+    prev = np.array([sent.get(seq - 1, sent[seq]) for seq, _ in fb])
+    with Scene(cell) as scene:
+        for q in act:                  # the twin follows the arm, feedback by feedback
+            scene.set_arm(q)
+        T_act = needle_poses(scene, act)
+        T_cmd = needle_poses(scene, cmd)
+        T_prev = needle_poses(scene, prev)
+
+    def dev(T_ref):
+        dp = np.linalg.norm(T_act[:, :3, 3] - T_ref[:, :3, 3], axis=1)
+        da = (Rotation.from_matrix(T_act[:, :3, :3]).inv() *
+              Rotation.from_matrix(T_ref[:, :3, :3])).magnitude()
+        return dp, da
+
+    dp, da = dev(T_cmd)
+    dq, db = dev(T_prev)
+    print(f"shadow        {len(fb)} feedback sets drove the twin ({cell.name}); actual needle vs "
+          f"the acknowledged command: position p50 {1e3 * np.median(dp):.3f} mm, max "
+          f"{1e3 * dp.max():.3f} mm, orientation max {1e3 * da.max():.3f} mrad")
+    print(f"              vs the command one period earlier (a drive one tick late): position "
+          f"max {1e3 * dq.max():.4f} mm, orientation max {1e3 * db.max():.4f} mrad")
 
 
 def _replay_report(path, log) -> None:
