@@ -70,25 +70,33 @@ def test_tcp_speed_drops_on_the_brim_as_in_fig10(physics, hat):
     assert np.median(s["v_tcp"][brim]) < 0.5 * V
 
 
-def test_second_arm_from_pybullet_data_by_changing_only_the_cell_file(tmp_path, hat):
+@pytest.mark.parametrize("urdf, flange, base, joints", [
+    # six axes, on a 0.15 m pedestal
+    ("xarm/xarm6_robot.urdf", "link6", "[0.2, 0.0, 0.15]", [f"joint{k}" for k in range(1, 7)]),
+    # seven axes (least-norm IK with a null-space pull), on a 0.1 m pedestal
+    ("kuka_iiwa/model.urdf", "lbr_iiwa_link_7", "[0.1, 0.2, 0.1]",
+     [f"lbr_iiwa_joint_{k}" for k in range(1, 8)]),
+])
+def test_second_arm_from_pybullet_data_by_changing_only_the_cell_file(tmp_path, hat, urdf,
+                                                                       flange, base, joints):
     text = Path(hat.path).read_text()
     i, j = text.index("arm:"), text.index("positioner:")
-    arm = """arm:
-  urdf: pybullet_data:xarm/xarm6_robot.urdf
+    arm = f"""arm:
+  urdf: pybullet_data:{urdf}
   base:
-    position_m: [0.2, 0.0, 0.15]
+    position_m: {base}
     quaternion_xyzw: [0.0, 0.0, 0.0, 1.0]
-  flange_link: link6
+  flange_link: {flange}
   tool:
     position_m: [0.0, 0.0, 0.2]
     quaternion_xyzw: [0.0, 0.0, 0.0, 1.0]
 
 """
-    f = tmp_path / "xarm.yaml"
+    f = tmp_path / "arm2.yaml"
     f.write_text(text[:i] + arm + text[j:])
     cell = load_cell(f)
-    r = simulate(cell, mode="kinematic")
-    assert r.metrics["arm"]["joints"] == [f"joint{k}" for k in range(1, 7)]
+    r = simulate(cell, mode="physics")
+    assert r.metrics["arm"]["joints"] == joints
     failed = [c.name for c in r.checks if not c.passed]
     assert not failed, failed
     # the same needle path as the built-in arm's

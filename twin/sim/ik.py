@@ -97,7 +97,8 @@ def _step(J: np.ndarray, e: np.ndarray, damping: float, pull=None) -> np.ndarray
 
 def solve_node(chain, T_base_target, q0, T_tip_tool=None, *, tol_pos: float = 1e-12,
                tol_rot: float = 1e-12, max_iter: int = 60, max_dq: float = 0.3,
-               damping: float = 0.0) -> tuple[np.ndarray, float, float, int, bool]:
+               damping: float = 0.0, pull_scale: float = 1.0
+               ) -> tuple[np.ndarray, float, float, int, bool]:
     """Newton / damped least squares for one pose.
 
     Parameters
@@ -115,6 +116,9 @@ def solve_node(chain, T_base_target, q0, T_tip_tool=None, *, tol_pos: float = 1e
         Largest joint change per iteration (keeps far starts on their branch).
     damping : float
         Levenberg-Marquardt damping (m); 0 is pure Newton / least norm.
+    pull_scale : float
+        Scale of the null-space pull of a redundant arm (the node's time step over the
+        nominal one, so the pull is a joint *speed*, not a step per node).
 
     Returns
     -------
@@ -141,7 +145,7 @@ def solve_node(chain, T_base_target, q0, T_tip_tool=None, *, tol_pos: float = 1e
         if chain.n > 6 and it == 0:
             lo = np.where(np.isfinite(chain.lower), chain.lower, q - np.pi)
             hi = np.where(np.isfinite(chain.upper), chain.upper, q + np.pi)
-            pull = NULL_SPACE_GAIN * ((lo + hi) / 2 - q) / ((hi - lo) / 2) ** 2
+            pull = pull_scale * NULL_SPACE_GAIN * ((lo + hi) / 2 - q) / ((hi - lo) / 2) ** 2
         try:
             dq = _step(J, np.concatenate([e_p, e_r]), damping, pull)
         except np.linalg.LinAlgError:
@@ -194,9 +198,9 @@ def _pybullet_seed(scene, T_world_target) -> np.ndarray:
     return np.array(sol)[idx]
 
 
-def solve_path(scene, T_world_needle, segments=None, *, home=None, tol_pos: float = 1e-12,
-               tol_rot: float = 1e-12, max_step: float = MAX_JOINT_STEP,
-               raise_on_failure: bool = True) -> IKResult:
+def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
+               tol_pos: float = 1e-12, tol_rot: float = 1e-12,
+               max_step: float = MAX_JOINT_STEP, raise_on_failure: bool = True) -> IKResult:
     """Solve IK for every node of a needle path.
 
     Parameters
@@ -209,6 +213,9 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, tol_pos: floa
         Segment name per node (for error messages).
     home : (k,) array_like, optional, rad
         Start for the first node (the cell's ``arm.home``).
+    t : (n,) array_like, optional, s
+        Node times; a redundant arm's null-space motion is then proportional to the time
+        step (a short last step of a seam gets a small share).
     tol_pos, tol_rot : float, m and rad
         Per-node tolerances.
     max_step : float, rad
@@ -240,6 +247,11 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, tol_pos: floa
     origin = chain.frames(np.zeros(chain.n))[0][0, :3, 3]
     dist = np.linalg.norm((T_base_world @ T_all)[:, :3, 3] - origin, axis=1)
     good = np.zeros(n, dtype=bool)
+    if t is not None:
+        dt = np.diff(np.asarray(t, dtype=float))
+        scale = np.r_[1.0, dt / np.median(dt)] if n > 1 else np.ones(1)
+    else:
+        scale = np.ones(n)
     for i in range(n):
         T_b = T_base_world @ T_all[i]
         if dist[i] > reach:
@@ -255,11 +267,13 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, tol_pos: floa
         else:
             q0 = 2 * Q[i - 1] - Q[i - 2]    # linear extrapolation: 1-2 Newton steps suffice
         q, ep, er, it, ok = solve_node(chain, T_b, q0, scene.T_flange_needle,
-                                       tol_pos=tol_pos, tol_rot=tol_rot)
+                                       tol_pos=tol_pos, tol_rot=tol_rot,
+                                       pull_scale=float(scale[i]))
         if not ok and i > 0 and good[i - 1]:
             q, ep, er, it2, ok = solve_node(chain, T_b, Q[i - 1], scene.T_flange_needle,
                                             tol_pos=tol_pos, tol_rot=tol_rot, max_iter=200,
-                                            max_dq=0.05, damping=1e-4)
+                                            max_dq=0.05, damping=1e-4,
+                                            pull_scale=float(scale[i]))
             if ok is False:
                 q, ep, er, it3, ok = solve_node(chain, T_b, q, scene.T_flange_needle,
                                                 tol_pos=tol_pos, tol_rot=tol_rot)
@@ -333,7 +347,8 @@ def solve_trajectory(cell, traj, *, scene=None, **kwargs):
     own = scene is None
     sc = Scene(cell) if own else scene
     try:
-        res = solve_path(sc, traj.T_world_needle, traj.segment, home=cell.arm.home, **kwargs)
+        res = solve_path(sc, traj.T_world_needle, traj.segment, home=cell.arm.home,
+                         t=traj.t, **kwargs)
     finally:
         if own:
             sc.close()

@@ -199,7 +199,7 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
     tick("plan")
     with Scene(cell, gui=gui) as sc:
         t1 = time.perf_counter()
-        ik = solve_path(sc, traj.T_world_needle, traj.segment, home=cell.arm.home)
+        ik = solve_path(sc, traj.T_world_needle, traj.segment, home=cell.arm.home, t=traj.t)
         timings["ik_s"] = time.perf_counter() - t1
         # cross-check against pybullet's own forward kinematics (single precision)
         pb = np.empty(len(traj))

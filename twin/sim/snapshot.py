@@ -8,7 +8,7 @@ __all__ = ["render_cell"]
 
 
 def render_cell(scene, *, width: int = 800, height: int = 600, target=None,
-                distance: float = 1.6, yaw: float = 35.0, pitch: float = -25.0,
+                distance: float = 1.5, yaw: float = 150.0, pitch: float = -20.0,
                 fov: float = 45.0) -> np.ndarray:
     """RGB image (height, width, 3) uint8 of the scene in its current state.
 
