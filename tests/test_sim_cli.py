@@ -107,3 +107,18 @@ def test_console_script_on_the_builtin_cell(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "PASS  tracking" in proc.stdout
     assert (out / "metrics.json").is_file() and (out / "speed.png").is_file()
+
+
+def test_gui_without_display_falls_back_to_direct(monkeypatch):
+    from twin.cell import load_cell
+    from twin.sim.scene import Scene
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    with pytest.warns(UserWarning, match="no display"):
+        sc = Scene(load_cell(), gui=True)
+    with sc:
+        assert sc.gui is False
+        import pybullet as p
+
+        assert p.getConnectionInfo(sc.client)["connectionMethod"] == p.DIRECT
+    sc.close()   # safe twice

@@ -147,9 +147,6 @@ def check_path(scene, q, theta, *, radius: float = SEARCH_RADIUS,
     for i in range(n):
         scene.set_arm(q[i])
         scene.set_positioner(theta[i])
-        import pybullet as p
-
-        p.performCollisionDetection(physicsClientId=scene.client)
         for pr in prs:
             d = _distance(scene, pr, radius)
             if d < by_pair[pr.name]:

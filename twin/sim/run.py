@@ -14,6 +14,7 @@ Kinematic mode: the joints are set exactly to the spline at the same rate; no dy
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,13 @@ class Recording:
     node_sample: np.ndarray
 
 
+def _pace(start: float, t_run: float) -> None:
+    """Sleep until ``t_run`` seconds of wall clock have passed since ``start``."""
+    wait = start + t_run - time.perf_counter()
+    if wait > 0:
+        time.sleep(wait)
+
+
 def needle_poses(scene, q) -> np.ndarray:
     """Needle poses (N, 4, 4) in world for arm joints ``q`` (N, k), float64 chain (m)."""
     q = np.asarray(q, dtype=float)
@@ -59,7 +67,8 @@ def needle_poses(scene, q) -> np.ndarray:
 
 
 def run(scene, traj, q_nodes, *, mode: str = "physics", rate: float = 1000.0,
-        position_gain: float = 1.0, velocity_gain: float = 1.0, progress=None) -> Recording:
+        position_gain: float = 1.0, velocity_gain: float = 1.0, progress=None,
+        realtime: bool = False) -> Recording:
     """Run a timed joint path in the scene.
 
     Parameters
@@ -76,6 +85,9 @@ def run(scene, traj, q_nodes, *, mode: str = "physics", rate: float = 1000.0,
         pybullet's motor gains (the joint motor's error-reduction terms).
     progress : callable, optional
         Called with the number of samples done since the last call (a tqdm ``update``).
+    realtime : bool
+        Pace the run to the wall clock and, in kinematic mode, show every 10th sample in
+        pybullet (for the GUI).
 
     Returns
     -------
@@ -106,6 +118,12 @@ def run(scene, traj, q_nodes, *, mode: str = "physics", rate: float = 1000.0,
         Q[:] = q_cmd
         QD[:] = qd_cmd
         TH[:] = th_cmd
+        if realtime:
+            start = time.perf_counter()
+            for i in range(0, N, 10):
+                scene.set_arm(q_cmd[i])
+                scene.set_positioner(th_cmd[i])
+                _pace(start, t[i] - t[0])
         if progress is not None:
             progress(N)
         return Recording(mode, t, Q, q_cmd, QD, TH, th_cmd, node_sample)
@@ -125,7 +143,10 @@ def run(scene, traj, q_nodes, *, mode: str = "physics", rate: float = 1000.0,
     # by v* dt.
     zero_a, zero_p = [0.0] * len(aj), [0.0] * len(pj)
     chunk = max(1, N // 100)
+    start = time.perf_counter()
     for i in range(N):
+        if realtime and i % 10 == 0:
+            _pace(start, t[i] - t[0])
         if i > 0:
             p.setJointMotorControlArray(arm, aj, p.POSITION_CONTROL,
                                         targetPositions=q_cmd[i].tolist(),

@@ -12,7 +12,8 @@
 Public attributes (stable API, used by the calibration tools too): ``client``, ``arm_id``,
 ``positioner_id``, ``floor_id``, ``pbase_link_index``, ``flange_link_index``,
 ``needle_link_index``, ``arm_joint_indices``, ``positioner_joint_indices``, ``chain``
-(double-precision kinematics of the arm, :class:`twin.sim.chain.Chain`), ``cell``.
+(double-precision kinematics of the arm, :class:`twin.sim.chain.Chain`), ``cell``, ``gui``
+(True when the GUI really opened).
 Methods: :meth:`set_arm`, :meth:`set_positioner`, :meth:`close` (also a context manager).
 """
 
@@ -154,6 +155,7 @@ class Scene:
                 import warnings
 
                 warnings.warn("no display: --gui ignored, running pybullet DIRECT", stacklevel=2)
+        self.gui = mode == p.GUI
         self.client = p.connect(mode)
         try:
             self._load(load_path, tmp, cell_file)

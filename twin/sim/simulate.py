@@ -221,7 +221,7 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
         timings["clearance_s"] = time.perf_counter() - t1
         tick("clearance")
         t1 = time.perf_counter()
-        rec = run(sc, ttraj, ik.q, mode=mode,
+        rec = run(sc, ttraj, ik.q, mode=mode, realtime=sc.gui,
                   progress=None if progress is None else (lambda n: progress("run", n)))
         timings["run_s"] = time.perf_counter() - t1
         v_tcp, v_rel_jac = tcp_speed(sc, ttraj, ik.q)
