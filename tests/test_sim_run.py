@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -151,3 +152,25 @@ def test_clearance_detects_a_head_pushed_into_the_template(hat):
     assert hit.min_clearance < 0 and hit.min_pair == "arm:head / positioner:pbase"
     # the head's prongs stop 6 mm behind the needle: 12 mm in means about 6 mm penetration
     assert hit.min_clearance == pytest.approx(good.min_clearance - 0.012, abs=0.0015)
+
+
+def test_physics_engages_weak_motors_sag(hat):
+    """With a fifth of the URDF efforts the arm cannot hold the head up: tracking fails."""
+    from twin.sim.ik import solve_path
+    from twin.sim.run import needle_poses, run
+    from twin.sim.scene import Scene
+
+    traj = plan_cell(hat)
+    n = 30                                    # the first 3 s of the crown
+    short = dataclasses.replace(
+        traj, **{k: getattr(traj, k)[:n] for k in ("t", "u", "segment", "sewing", "p_pbase",
+                                                   "p_world", "q_world", "theta", "feed",
+                                                   "needle_rate")})
+    with Scene(hat) as sc:
+        q = solve_path(sc, short.T_world_needle, home=hat.arm.home).q
+        full = run(sc, short, q, mode="physics")
+        weak = run(sc, short, q, mode="physics", efforts=0.2 * sc.chain.effort)
+        err = [np.linalg.norm(needle_poses(sc, r.q)[:, :3, 3] - needle_poses(sc, r.q_cmd)[:, :3, 3],
+                              axis=1).max() for r in (full, weak)]
+    assert err[0] < 1e-6
+    assert err[1] > 1e-3          # millimetres of sag: the dynamics and effort caps are real

@@ -67,8 +67,8 @@ def needle_poses(scene, q) -> np.ndarray:
 
 
 def run(scene, traj, q_nodes, *, mode: str = "physics", rate: float = 1000.0,
-        position_gain: float = 1.0, velocity_gain: float = 1.0, progress=None,
-        realtime: bool = False) -> Recording:
+        position_gain: float = 1.0, velocity_gain: float = 1.0, efforts=None,
+        progress=None, realtime: bool = False) -> Recording:
     """Run a timed joint path in the scene.
 
     Parameters
@@ -83,6 +83,8 @@ def run(scene, traj, q_nodes, *, mode: str = "physics", rate: float = 1000.0,
         Control and recording rate; in physics mode also the physics step rate.
     position_gain, velocity_gain : float
         pybullet's motor gains (the joint motor's error-reduction terms).
+    efforts : (k,) array_like, optional, N m
+        Motor force caps; the URDF efforts by default.
     progress : callable, optional
         Called with the number of samples done since the last call (a tqdm ``update``).
     realtime : bool
@@ -133,7 +135,8 @@ def run(scene, traj, q_nodes, *, mode: str = "physics", rate: float = 1000.0,
         p.resetJointState(arm, j, float(v), float(w), physicsClientId=c)
     for j, v, w in zip(pj, th_cmd[0], thd_cmd[0]):
         p.resetJointState(pos, j, float(v), float(w), physicsClientId=c)
-    effort = np.where(np.isfinite(scene.chain.effort), scene.chain.effort, 1e4).tolist()
+    eff = scene.chain.effort if efforts is None else np.asarray(efforts, dtype=float)
+    effort = np.where(np.isfinite(eff), eff, 1e4).tolist()
     pos_force = [500.0] * len(pj)
     ka, kv = [position_gain] * len(aj), [velocity_gain] * len(aj)
     kpa, kpv = [position_gain] * len(pj), [velocity_gain] * len(pj)
