@@ -176,9 +176,13 @@ def write_report(result, out_dir) -> list[Path]:
         ds = s["v_rel_meas"][m] * np.diff(tr.t)[m]
         ax.plot(np.cumsum(ds) - ds / 2, s["stitch"][m] * 1e3, ".-", ms=3, label=name)
     ax.axhline(d * 1e3, color="r", lw=0.8, ls="--", label=f"d = {d * 1e3:g} mm")
+    for k in (-1, 1):
+        ax.axhline(d * 1e3 * (1 + 0.01 * k), color="r", lw=0.5, ls=":")
+    ax.set_ylim(d * 1e3 * 0.98, d * 1e3 * 1.02)   # the +-1 % check band in view
+    ax.ticklabel_format(axis="y", useOffset=False)
     ax.set_xlabel("arc length along the seam (m)")
     ax.set_ylabel("stitch length (mm)")
-    ax.set_title("Measured stitch length: relative speed x 60 / needle rate")
+    ax.set_title("Measured stitch length: relative speed x 60 / needle rate (dotted: +-1 %)")
     ax.legend(fontsize=8)
     files.append(_save(fig, out / "stitch.png"))
 
