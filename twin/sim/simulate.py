@@ -364,6 +364,13 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
                             float(v_tcp[ttraj.segment_slice(n)].max())]
                         for n in ttraj.segment_names()}),
         timings_s={k: round(v, 4) for k, v in timings.items()},
+        per_node=dict(
+            t_s=ttraj.t.tolist(), segment=[str(x) for x in ttraj.segment],
+            tcp_speed_world_m_per_s=v_tcp.tolist(),
+            needle_speed_rel_template_m_per_s=v_rel_jac.tolist(),
+            clearance_m=clr.clearance.tolist(),
+            ik_position_error_m=ik.pos_err.tolist(),
+            ik_orientation_error_rad=ik.rot_err.tolist()),
     )
     series = dict(v_tcp=v_tcp, v_rel_jac=v_rel_jac, v_rel_meas=v_rel_meas, iv=iv,
                   track=track, rot_track=rot_track, sample_sew=sample_sew, stitch=stitch,
