@@ -12,6 +12,7 @@ RPDO watchdog (EMCY 0x8250), and the faults of :data:`drivers.mock.FAULTS`.
 from __future__ import annotations
 
 import threading
+import time
 
 import can
 import canopen
@@ -70,6 +71,8 @@ class MockCia402Controller:
     """n simulated CiA 402 drives (node ids 1..n) on a virtual bus channel.
 
     Parameters match :class:`drivers.mock.MockController` (``space`` must be ``"joint"``).
+    A drive in operation that sees no SYNC for ``max(watchdog_periods, 20 ms)`` faults and
+    stops (EMCY 0x8100), as a drive's SYNC monitoring would.
     """
 
     def __init__(self, channel: str, n_axes: int = 6, space: str = "joint", initial=None,
@@ -109,6 +112,11 @@ class MockCia402Controller:
         self.network.subscribe(0x080, self._on_sync)
         self.network.subscribe(0x000, self._on_nmt)
         self.notifier = None
+        self.watchdog = max(watchdog_periods * self.period, 0.02)
+        self._last_sync = None
+        self._quit = threading.Event()
+        self._watch = threading.Thread(target=self._watchdog, name=f"mock402-watch-{channel}",
+                                       daemon=True)
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> "MockCia402Controller":
@@ -121,12 +129,16 @@ class MockCia402Controller:
     def start(self) -> None:
         """Start receiving (canopen's notifier thread) and send boot-up messages."""
         self.notifier = can.Notifier(self.bus, self.network.listeners, 0.01)
+        self._watch.start()
         for d in self.drives:
             d.node.nmt.state = "PRE-OPERATIONAL"
             self.network.send_message(0x700 + d.node.id, [0])
 
     def close(self) -> None:
         """Stop heartbeats and the notifier, close the bus (safe to call twice)."""
+        self._quit.set()
+        if self._watch.is_alive():
+            self._watch.join(1.0)
         for d in self.drives:
             d.node.nmt.stop_heartbeat()
         if self.notifier is not None:
@@ -183,6 +195,7 @@ class MockCia402Controller:
                     d.node.rpdo[1].callbacks.clear()
                     d.node.rpdo[1].add_callback(self._rpdo_cb(k))
                 self._sets = 0
+                self._last_sync = None        # SYNC monitoring arms at the first SYNC
 
     def _rpdo_cb(self, k: int):
         def on_rpdo(pdo_map) -> None:
@@ -195,8 +208,23 @@ class MockCia402Controller:
                 self.drives[k].rx = (int(pdo_map[0x6040].raw), int(pdo_map[0x607A].raw))
         return on_rpdo
 
+    def _watchdog(self) -> None:
+        """SYNC monitoring (0x1006): a drive in operation that loses SYNC stops itself."""
+        while not self._quit.wait(0.002):
+            with self._lock:
+                last = self._last_sync
+                if last is None or time.perf_counter() - last <= self.watchdog:
+                    continue
+                for d in self.drives:
+                    if d.state == "OPERATION ENABLED":
+                        d.state = "FAULT"
+                        d.node.emcy.send(0x8100, 0x11)     # communication: SYNC lost
+                        self.events.append(f"drive {d.node.id}: SYNC lost, stopped")
+                self._last_sync = None
+
     def _on_sync(self, can_id, data, timestamp) -> None:
         with self._lock:
+            self._last_sync = time.perf_counter()
             counter = data[0] if len(data) else 0
             s = self._sets
             self._sets += 1

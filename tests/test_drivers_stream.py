@@ -184,3 +184,38 @@ def test_builtin_hat_is_checked_against_the_urdf_limits_and_retimed():
         assert limit_violations(plan.values, plan.period, limits) == []
         assert np.allclose(plan.values[0], traj.joints[0]) and np.allclose(plan.values[-1], traj.joints[-1])
         assert st.frames_sent == 0
+
+
+def test_cli_resume_after_a_fault_completes(tmp_path, capsys):
+    path = tmp_path / "t.csv"
+    sine_trajectory(1.0, amplitude=0.05).write(path)
+    assert main(["stream", str(path), "--mock", "--no-progress", "--fault", "drop",
+                 "--resume"]) == 0
+    out = capsys.readouterr().out
+    assert "STOPPED       e2e" in out and "resume        from acknowledged sample" in out
+    assert "completed" in out and "frames lost 0" in out
+
+
+def test_shadow_compares_the_twin_needle_with_the_commands(capsys):
+    # Feedback equal to the previous command (a drive one tick late): zero deviation against
+    # that command, and a deviation against the acknowledged one that matches the chain's FK.
+    from drivers.streamer import StreamResult
+    from twin.cell import load_cell
+    from twin.commands.stream import _shadow_report
+    from twin.sim.run import needle_poses
+    from twin.sim.scene import Scene
+
+    cell = load_cell()
+    rng = np.random.default_rng(1234)
+    home = np.asarray(cell.arm.home, dtype=float)
+    q = home + np.cumsum(rng.normal(0, 1e-3, (20, len(home))), axis=0)
+    res = StreamResult(sent=[(i, i, q[i], False) for i in range(20)],
+                       feedback_log=[(i, q[i - 1]) for i in range(1, 20)])
+    _shadow_report(cell, [res])
+    out = capsys.readouterr().out
+    assert "19 feedback sets drove the twin" in out
+    assert "earlier (a drive one tick late): position max 0.0000 mm" in out
+    with Scene(cell) as scene:
+        T = needle_poses(scene, q)
+    dp = np.linalg.norm(T[1:, :3, 3] - T[:-1, :3, 3], axis=1)
+    assert f"max {1e3 * dp.max():.3f} mm" in out
