@@ -219,3 +219,37 @@ def test_shadow_compares_the_twin_needle_with_the_commands(capsys):
         T = needle_poses(scene, q)
     dp = np.linalg.norm(T[1:, :3, 3] - T[:-1, :3, 3], axis=1)
     assert f"max {1e3 * dp.max():.3f} mm" in out
+
+
+def test_ctrl_c_gives_a_controlled_stop_in_a_subprocess(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    path = tmp_path / "t.csv"
+    sine_trajectory(4.0, amplitude=0.1).write(path)
+    log = tmp_path / "int.log"
+    proc = subprocess.Popen([sys.executable, "-m", "twin.cli", "stream", str(path), "--mock",
+                             "--no-progress", "--log", str(log)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stdout:             # wait until streaming has begun
+            if line.startswith("bus load"):
+                break
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 1, err
+    assert "STOPPED       user: stop requested (Ctrl-C)" in out
+    db = cantools.database.load_file(str(D.DBC_PATH))
+    sent = [m for m in can.LogReader(str(log)) if not m.is_rx]
+    modes = [db.decode_message(m.arbitration_id, m.data, decode_choices=False)["MODE"]
+             for m in sent if m.arbitration_id == D.JOINT_CMD]
+    first_hold = modes.index(D.MODE_HOLD)
+    assert 0 < first_hold and all(m == D.MODE_HOLD for m in modes[first_hold:])
+    stops = [db.decode_message(m.arbitration_id, m.data)["REASON"] for m in sent
+             if m.arbitration_id == D.STOP]
+    assert stops == ["USER"]
