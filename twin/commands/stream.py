@@ -251,10 +251,10 @@ def _stream(streamer, plan, args, previous=None):
 
     def progress(idx, total, late):
         if bar is not None and idx >= 0:
-            bar.update(max(0, idx - last[0]))
-            last[0] = idx
             bar.set_postfix_str(f"sample {idx} late {1e6 * late:.0f} us "
                                 f"load {100 * plan.bus_load:.0f}%", refresh=False)
+            bar.update(max(0, idx - last[0]))
+            last[0] = idx
 
     def on_sigint(signum, frame):
         streamer.stop_requested = True
