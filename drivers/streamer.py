@@ -546,10 +546,12 @@ class Streamer:
         v = (q[min(i0 + 1, len(q) - 1)] - q[max(i0 - 1, 0)]) / (2 * P) if len(q) > 2 else 0 * q[0]
         a = ((q[min(i0 + 1, len(q) - 1)] - 2 * q[i0] + q[max(i0 - 1, 0)]) / P ** 2
              if 0 < i0 < len(q) - 1 else 0 * q[0])
-        here = self._last_fb.values[: q.shape[1]]
-        if plan.space == "pose":
-            here = here.copy()
+        here = self._last_fb.values[: q.shape[1]].copy()
+        if plan.space == "pose" and np.dot(here[3:], q[i0][3:]) < 0:
+            here[3:] *= -1                       # the same rotation, on the plan's side
         move = approach(here, q[i0], v, a, P, self.limits)
+        if plan.space == "pose":
+            move[:, 3:] /= np.linalg.norm(move[:, 3:], axis=1, keepdims=True)
         items = [(-1, row) for row in move] + [(i, q[i]) for i in range(i0, len(q))]
         check_limits(np.vstack([here] + [r for _, r in items]), P, self.limits)
         return self._stream(plan, items, progress)
