@@ -124,3 +124,21 @@ def test_joint_limit_is_reported(scene, hat):
     T = np.stack([scene.T_world_needle(q) for q in q_true])
     with pytest.raises(ReachabilityError, match="joint_5 at .* outside"):
         solve_path(scene, T, home=q_true[0])
+
+
+def test_first_node_candidates_are_distinct_exact_solutions(scene, hat):
+    from twin.plan import plan_cell
+    from twin.sim.ik import first_node_candidates
+
+    T = plan_cell(hat).T_world_needle[0]
+    sols = first_node_candidates(scene, T)
+    assert len(sols) >= 2          # a 6R arm with a spherical wrist has several branches
+    for q in sols:
+        assert np.linalg.norm(scene.T_world_needle(q)[:3, 3] - T[:3, 3]) <= 1e-9
+        assert np.all(q >= scene.chain.lower) and np.all(q <= scene.chain.upper)
+    for a in range(len(sols)):
+        for b in range(a):
+            assert np.abs(sols[a] - sols[b]).max() > 1e-3
+    # without a home, solve_path picks a branch that clears the whole hat path
+    res = solve_path(scene, plan_cell(hat).T_world_needle, home=None)
+    assert res.pos_err.max() <= 1e-9 and res.limit_margin > 0

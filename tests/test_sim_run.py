@@ -170,7 +170,8 @@ def test_physics_engages_weak_motors_sag(hat):
         q = solve_path(sc, short.T_world_needle, home=hat.arm.home).q
         full = run(sc, short, q, mode="physics")
         weak = run(sc, short, q, mode="physics", efforts=0.2 * sc.chain.effort)
-        err = [np.linalg.norm(needle_poses(sc, r.q)[:, :3, 3] - needle_poses(sc, r.q_cmd)[:, :3, 3],
-                              axis=1).max() for r in (full, weak)]
+        err = [np.linalg.norm(needle_poses(sc, r.q)[:, :3, 3]
+                              - needle_poses(sc, r.q_cmd)[:, :3, 3], axis=1).max()
+               for r in (full, weak)]
     assert err[0] < 1e-6
     assert err[1] > 1e-3          # millimetres of sag: the dynamics and effort caps are real

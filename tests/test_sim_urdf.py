@@ -36,7 +36,8 @@ def client():
 
 def test_shipped_files_are_what_the_generator_writes():
     for rel, text in urdfgen.shipped_files().items():
-        assert (URDF_DIR / rel).read_text() == text, f"{rel} is stale: run python -m twin.sim.urdfgen"
+        assert (URDF_DIR / rel).read_text() == text, \
+            f"{rel} is stale: run python -m twin.sim.urdfgen"
 
 
 def _random_table(rng, m):

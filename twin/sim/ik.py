@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 from twin.errors import ReachabilityError
 
 __all__ = ["IKResult", "pose_error", "solve_path", "solve_trajectory", "solve_node",
-           "MAX_JOINT_STEP"]
+           "first_node_candidates", "MAX_JOINT_STEP"]
 
 # A step larger than this between two nodes (rad, at T = 0.1 s that is 5 rad/s) can only be
 # a branch change or a pass near a singularity; it is reported as unreachable.
@@ -178,17 +178,59 @@ def _seed_first(scene, T_world_target, home) -> np.ndarray:
     return q
 
 
-def _pybullet_seed(scene, T_world_target) -> np.ndarray:
+def _finite_limits(chain) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.where(np.isfinite(chain.lower), chain.lower, -2 * np.pi)
+    hi = np.where(np.isfinite(chain.upper), chain.upper, 2 * np.pi)
+    return lo, hi
+
+
+def first_node_candidates(scene, T_world_target, count: int = 8) -> list[np.ndarray]:
+    """Distinct IK solutions of one pose, from pybullet's IK started at spread rest poses.
+
+    Parameters
+    ----------
+    scene : twin.sim.scene.Scene
+    T_world_target : (4, 4) ndarray
+        Needle pose in world (m).
+    count : int
+        Rest poses tried: mid-range, then fixed pseudo-random ones (seeded, reproducible).
+
+    Returns
+    -------
+    list of (k,) ndarray, rad
+        Solutions within the joint limits, polished to the IK tolerance, distinct by
+        1e-3 rad.
+    """
+    chain = scene.chain
+    lo, hi = _finite_limits(chain)
+    rng = np.random.default_rng(0)   # fixed: the same cell always picks the same branch
+    rests = [(lo + hi) / 2] + [rng.uniform(lo, hi) for _ in range(count - 1)]
+    T_base = np.linalg.inv(scene.T_world_base) @ T_world_target
+    out: list[np.ndarray] = []
+    for rest in rests:
+        q = _pybullet_seed(scene, T_world_target, rest)
+        q, *_ = solve_node(chain, T_base, q, scene.T_flange_needle, tol_pos=1e-4, tol_rot=1e-3,
+                           max_iter=400, max_dq=0.1, damping=1e-3)
+        q, ep, er, _, ok = solve_node(chain, T_base, q, scene.T_flange_needle, max_iter=40)
+        if not ok or np.any(q < chain.lower) or np.any(q > chain.upper):
+            continue
+        if all(np.abs(q - o).max() > 1e-3 for o in out):
+            out.append(q)
+    return out
+
+
+def _pybullet_seed(scene, T_world_target, rest=None) -> np.ndarray:
     import pybullet as p
 
     from twin.transforms import pose_from_transform
 
     T_flange = T_world_target @ np.linalg.inv(scene.T_flange_needle)
     pos, quat = pose_from_transform(T_flange)
-    ch = scene.chain
-    lo = np.where(np.isfinite(ch.lower), ch.lower, -2 * np.pi)
-    hi = np.where(np.isfinite(ch.upper), ch.upper, 2 * np.pi)
-    rest = (lo + hi) / 2
+    lo, hi = _finite_limits(scene.chain)
+    if rest is None:
+        rest = (lo + hi) / 2
+    # pybullet's IK starts from the body's current state: start it at the rest pose
+    scene.set_arm(np.clip(rest, lo, hi))
     sol = p.calculateInverseKinematics(
         scene.arm_id, scene.flange_link_index, pos.tolist(), quat.tolist(),
         lowerLimits=lo.tolist(), upperLimits=hi.tolist(), jointRanges=(hi - lo).tolist(),
@@ -212,7 +254,9 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
     segments : (n,) array_like of str, optional
         Segment name per node (for error messages).
     home : (k,) array_like, optional, rad
-        Start for the first node (the cell's ``arm.home``).
+        Start for the first node (the cell's ``arm.home``). Without one, every distinct
+        solution of the first pose found by :func:`first_node_candidates` is followed along
+        the path and the best (fewest failures, then widest limit margin) is kept.
     t : (n,) array_like, optional, s
         Node times; a redundant arm's null-space motion is then proportional to the time
         step (a short last step of a seam gets a small share).
@@ -239,63 +283,80 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
     seg = np.asarray(segments if segments is not None else ["?"] * n, dtype=str)
     chain = scene.chain
     T_base_world = np.linalg.inv(scene.T_world_base)
-    Q = np.empty((n, chain.n))
-    pe, re, its = np.empty(n), np.empty(n), np.zeros(n, dtype=int)
-    failures: list[str] = []
     reach = _reach_estimate(chain, scene.T_flange_needle)
     # distance from the first joint's frame: beyond the summed link offsets nothing can help
     origin = chain.frames(np.zeros(chain.n))[0][0, :3, 3]
     dist = np.linalg.norm((T_base_world @ T_all)[:, :3, 3] - origin, axis=1)
-    good = np.zeros(n, dtype=bool)
     if t is not None:
         dt = np.diff(np.asarray(t, dtype=float))
         scale = np.r_[1.0, dt / np.median(dt)] if n > 1 else np.ones(1)
     else:
         scale = np.ones(n)
-    for i in range(n):
-        T_b = T_base_world @ T_all[i]
-        if dist[i] > reach:
-            Q[i] = Q[i - 1] if i else (home if home is not None else np.zeros(chain.n))
-            pe[i], re[i] = np.nan, np.nan
-            failures.append(f"node {i} ({seg[i]}): out of reach ({dist[i]:.3f} m from the "
-                            f"first joint, reach at most {reach:.3f} m)")
-            continue
-        if i == 0 or not good[i - 1]:
-            q0 = _seed_first(scene, T_all[i], home if i == 0 else Q[i - 1])
-        elif i == 1 or not good[i - 2]:
-            q0 = Q[i - 1]
-        else:
-            q0 = 2 * Q[i - 1] - Q[i - 2]    # linear extrapolation: 1-2 Newton steps suffice
-        q, ep, er, it, ok = solve_node(chain, T_b, q0, scene.T_flange_needle,
-                                       tol_pos=tol_pos, tol_rot=tol_rot,
-                                       pull_scale=float(scale[i]))
-        if not ok and i > 0 and good[i - 1]:
-            q, ep, er, it2, ok = solve_node(chain, T_b, Q[i - 1], scene.T_flange_needle,
-                                            tol_pos=tol_pos, tol_rot=tol_rot, max_iter=200,
-                                            max_dq=0.05, damping=1e-4,
-                                            pull_scale=float(scale[i]))
-            if ok is False:
-                q, ep, er, it3, ok = solve_node(chain, T_b, q, scene.T_flange_needle,
-                                                tol_pos=tol_pos, tol_rot=tol_rot)
-            it += it2
-        Q[i], pe[i], re[i], its[i] = q, ep, er, it
-        if not ok:
-            failures.append(f"node {i} ({seg[i]}): no IK solution near the previous node "
-                            f"(out of reach or past a singularity); left error {ep:.2e} m, "
-                            f"{er:.2e} rad")
-            continue
-        good[i] = True
-        bad = np.flatnonzero((q < chain.lower - 1e-12) | (q > chain.upper + 1e-12))
-        for j in bad:
-            failures.append(f"node {i} ({seg[i]}): joint {chain.names[j]} at {q[j]:.4f} rad "
-                            f"outside [{chain.lower[j]:.4f}, {chain.upper[j]:.4f}]")
-        if i > 0:
-            step = np.abs(q - Q[i - 1])
-            if step.max() > max_step:
-                j = int(step.argmax())
-                failures.append(f"node {i} ({seg[i]}): joint {chain.names[j]} jumps "
-                                f"{step[j]:.3f} rad from the previous node (> {max_step} rad: "
-                                f"a branch change or a singularity)")
+
+    def attempt(first):
+        Q = np.empty((n, chain.n))
+        pe, re, its = np.empty(n), np.empty(n), np.zeros(n, dtype=int)
+        failures: list[str] = []
+        good = np.zeros(n, dtype=bool)
+        for i in range(n):
+            T_b = T_base_world @ T_all[i]
+            if dist[i] > reach:
+                Q[i] = Q[i - 1] if i else (first if first is not None else np.zeros(chain.n))
+                pe[i], re[i] = np.nan, np.nan
+                failures.append(f"node {i} ({seg[i]}): out of reach ({dist[i]:.3f} m from "
+                                f"the first joint, reach at most {reach:.3f} m)")
+                continue
+            if i == 0 or not good[i - 1]:
+                q0 = _seed_first(scene, T_all[i], first if i == 0 else Q[i - 1])
+            elif i == 1 or not good[i - 2]:
+                q0 = Q[i - 1]
+            else:
+                q0 = 2 * Q[i - 1] - Q[i - 2]  # linear extrapolation: 1-2 Newton steps do
+            q, ep, er, it, ok = solve_node(chain, T_b, q0, scene.T_flange_needle,
+                                           tol_pos=tol_pos, tol_rot=tol_rot,
+                                           pull_scale=float(scale[i]))
+            if not ok and i > 0 and good[i - 1]:
+                q, ep, er, it2, ok = solve_node(chain, T_b, Q[i - 1], scene.T_flange_needle,
+                                                tol_pos=tol_pos, tol_rot=tol_rot, max_iter=200,
+                                                max_dq=0.05, damping=1e-4,
+                                                pull_scale=float(scale[i]))
+                if ok is False:
+                    q, ep, er, it3, ok = solve_node(chain, T_b, q, scene.T_flange_needle,
+                                                    tol_pos=tol_pos, tol_rot=tol_rot)
+                it += it2
+            Q[i], pe[i], re[i], its[i] = q, ep, er, it
+            if not ok:
+                failures.append(f"node {i} ({seg[i]}): no IK solution near the previous node "
+                                f"(out of reach or past a singularity); left error {ep:.2e} m, "
+                                f"{er:.2e} rad")
+                continue
+            good[i] = True
+            bad = np.flatnonzero((q < chain.lower - 1e-12) | (q > chain.upper + 1e-12))
+            for j in bad:
+                failures.append(f"node {i} ({seg[i]}): joint {chain.names[j]} at {q[j]:.4f} rad "
+                                f"outside [{chain.lower[j]:.4f}, {chain.upper[j]:.4f}]")
+            if i > 0:
+                step = np.abs(q - Q[i - 1])
+                if step.max() > max_step:
+                    j = int(step.argmax())
+                    failures.append(f"node {i} ({seg[i]}): joint {chain.names[j]} jumps "
+                                    f"{step[j]:.3f} rad from the previous node (> {max_step} rad: "
+                                    f"a branch change or a singularity)")
+        return Q, pe, re, its, failures
+
+    if home is not None or n == 0 or dist[0] > reach:
+        Q, pe, re, its, failures = attempt(home)
+    else:
+        # No home: try every distinct solution of the first pose as the branch and keep the
+        # path with the fewest failures, then the widest joint-limit margin.
+        best = None
+        for q_first in first_node_candidates(scene, T_all[0]) or [None]:
+            out = attempt(q_first)
+            margin = float(np.min(np.minimum(out[0] - chain.lower, chain.upper - out[0])))
+            key = (len(out[4]), -margin)
+            if best is None or key < best[0]:
+                best = (key, out)
+        Q, pe, re, its, failures = best[1]
     if failures and raise_on_failure:
         more = f" (+{len(failures) - 12} more)" if len(failures) > 12 else ""
         raise ReachabilityError(f"{len(failures)} IK failure(s): " + "; ".join(failures[:12])
