@@ -297,15 +297,20 @@ def _mock_report(mock, plan, protocol, results) -> None:
     received = [r[3] for r in mock.received]
     print(f"mock          received {len(received)} command sets; events: "
           f"{', '.join(mock.events[-4:]) or 'none'}")
-    # Compare every plan command the mock applied (tracking commands, in order).
-    sent_all = [v for res in results for _, idx, v, hold in res.sent]
+    # The mock's command sets, in order, against what was sent and against the plan itself.
+    sent_all = [(idx, v, hold) for res in results for _, idx, v, hold in res.sent]
     n = min(len(sent_all), len(received))
     if n:
-        err = np.max(np.abs(np.asarray(received[:n])[:, : plan.values.shape[1]] -
-                            np.asarray(sent_all[:n])), axis=0)
+        rec = np.asarray(received[:n])[:, : plan.values.shape[1]]
+        err = np.max(np.abs(rec - np.asarray([v for _, v, _ in sent_all[:n]])), axis=0)
+        track = [(k, idx) for k, (idx, _, hold) in enumerate(sent_all[:n]) if idx >= 0 and not hold]
+        vs_plan = (np.max(np.abs(rec[[k for k, _ in track]] - plan.values[[i for _, i in track]]))
+                   if track else float("nan"))
         lost = len(sent_all) - len(received)
         print(f"mock check    max |received - sent| per value {np.array2string(err, precision=2)}"
               f" (quantum {q[0]:.0e}); frames lost {max(lost, 0)}")
+        print(f"              max |received - resampled plan| over {len(track)} plan commands: "
+              f"{vs_plan:.2e}")
 
 
 def _shadow_report(cell, results) -> None:
