@@ -219,6 +219,7 @@ class MockController(threading.Thread):
         self._held: list[tuple[int, list]] = []
         self._stale_frames: list | None = None
         self._offset = np.zeros(k)
+        self.velocity_fb = False
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> "MockController":
@@ -288,8 +289,16 @@ class MockController(threading.Thread):
             base = D.POSE_FB
         c = self._fb_counter
         self._fb_counter = (c + 1) & 0xF
-        return [(base + k, D.pack_pair(base + k, raw[2 * k], raw[2 * k + 1], c, ack))
-                for k in range(len(raw) // 2)]
+        frames = [(base + k, D.pack_pair(base + k, raw[2 * k], raw[2 * k + 1], c, ack))
+                  for k in range(len(raw) // 2)]
+        if self.velocity_fb and self.space == "joint":
+            rv = [int(v) for v in np.rint(np.clip(self.servo.vel / D.VELOCITY_SCALE,
+                                                  -(1 << 23), (1 << 23) - 1))]
+            if len(rv) % 2:
+                rv.append(0)
+            frames += [(D.JOINT_VEL + k, D.pack_pair(D.JOINT_VEL + k, rv[2 * k], rv[2 * k + 1], c, ack))
+                       for k in range(len(rv) // 2)]
+        return frames
 
     def _emit_feedback(self, ack: int, set_index: int) -> None:
         f = self.fault if self.injected_at is not None else None
@@ -396,9 +405,10 @@ class MockController(threading.Thread):
         data = bytes(msg.data)
         if len(data) != 8 or not D.check_crc(msg.arbitration_id, data):
             return
-        command, n_axes, space, period_us = struct.unpack("<BBBH", data[:5])
+        command, n_axes, space, period_us, flags = struct.unpack("<BBBHB", data[:6])
         if period_us:
             self.period = period_us * 1e-6
+        self.velocity_fb = bool(flags & 1)
         if command == 1 and self.state in ("READY", "HOLDING"):
             self._reset_stream()
             self._prev_cmd = None

@@ -177,7 +177,7 @@ class StreamResult:
         Scheduling used (``SCHED_FIFO`` or why not).
     start_feedback : (k,) ndarray or None
         Actual values when the run started (after set-up).
-    feedback_log : list of (seq, values)
+    feedback_log : list of (seq, values, velocities or None)
         Every complete feedback set during the run and the command it acknowledged (for a
         digital shadow).
     """
@@ -405,7 +405,7 @@ class Streamer:
             if seq is not None:
                 self._last_acked_seq = max(self._last_acked_seq, seq)
                 if self._fb_log is not None:
-                    self._fb_log.append((seq, ev.values))
+                    self._fb_log.append((seq, ev.values, ev.velocities))
         elif isinstance(ev, Status):
             if ev.heartbeat:
                 self._last_hb[ev.source] = time.perf_counter()
@@ -481,6 +481,13 @@ class Streamer:
                 raise _Fault("limit-violation", f"actual {self.limits.names[j]} = {act[j]:.6g} rad "
                                                 f"outside [{self.limits.lower[j]:.6g}, "
                                                 f"{self.limits.upper[j]:.6g}]")
+        if caps.space == "joint" and fb.velocities is not None:
+            fast = np.abs(fb.velocities) > self.limits.velocity * 1.05 + 1e-3
+            if fast.any():
+                j = int(np.flatnonzero(fast)[0])
+                raise _Fault("limit-violation", f"actual {self.limits.names[j]} speed "
+                                                f"{fb.velocities[j]:.4g} rad/s exceeds "
+                                                f"{self.limits.velocity[j]:.4g}")
         # Following error against the commands around the acknowledged one (a drive may lag
         # its command by a tick or two).
         near = [v for seq, _, v in self._sent_hist

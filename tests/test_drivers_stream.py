@@ -210,7 +210,7 @@ def test_shadow_compares_the_twin_needle_with_the_commands(capsys):
     home = np.asarray(cell.arm.home, dtype=float)
     q = home + np.cumsum(rng.normal(0, 1e-3, (20, len(home))), axis=0)
     res = StreamResult(sent=[(i, i, q[i], False) for i in range(20)],
-                       feedback_log=[(i, q[i - 1]) for i in range(1, 20)])
+                       feedback_log=[(i, q[i - 1], None) for i in range(1, 20)])
     _shadow_report(cell, [res])
     out = capsys.readouterr().out
     assert "19 feedback sets drove the twin" in out
@@ -253,3 +253,30 @@ def test_ctrl_c_gives_a_controlled_stop_in_a_subprocess(tmp_path):
     stops = [db.decode_message(m.arbitration_id, m.data)["REASON"] for m in sent
              if m.arbitration_id == D.STOP]
     assert stops == ["USER"]
+
+
+def test_dbc_velocity_feedback_decodes_with_cantools(tmp_path):
+    traj = sine_trajectory(1.0, amplitude=0.05)
+    proto = D.DbcProtocol(6, velocity_feedback=True)
+    st, plan, res, mock = _run("stream-vel", proto, MockController, traj, tmp_path / "v.log")
+    assert res.completed, res.reason
+    # cantools decodes the speed frames as logged.
+    db = cantools.database.load_file(str(D.DBC_PATH))
+    rx = [m for m in can.LogReader(str(tmp_path / "v.log")) if m.is_rx]
+    vel = [db.decode_message(m.arbitration_id, m.data) for m in rx
+           if D.JOINT_VEL <= m.arbitration_id < D.JOINT_VEL + 3]
+    assert len(vel) >= 3 * len(plan) and all("V1_ACT" in v or "V3_ACT" in v or "V5_ACT" in v
+                                             for v in vel)
+    # The mock servo follows the previous command: speed after command i = (q[i-1] - q[i-2]) / P
+    # (of the quantised commands, so within 2 quanta / P).
+    P = plan.period
+    sent = {seq: v for seq, _, v, _ in res.sent}
+    first = {}
+    for s, _, vel_i in res.feedback_log:     # idle feedback after the end repeats the last ack
+        first.setdefault(s, vel_i)
+    pairs = [(vel_i, (sent[s - 1] - sent[s - 2]) / P) for s, vel_i in first.items() if s >= 2]
+    assert len(pairs) == len(plan) - 2
+    got = np.array([p[0] for p in pairs])
+    want = np.array([p[1] for p in pairs])
+    assert np.max(np.abs(got - want)) <= 0.5e-5 + 2e-6 / P
+    assert np.max(np.abs(want)) > 0.05

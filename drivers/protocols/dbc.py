@@ -10,6 +10,8 @@ the AUTOSAR E2E data ID).
 - ``JOINT_CMD_k`` (0x100 + k): axes 2k+1, 2k+2 at 1e-6 rad (range +-8.388 rad); COUNTER is the
   sample index mod 16, the same in every frame of one sample.
 - ``JOINT_FB_k`` (0x180 + k): actual angles; ACK = COUNTER of the last command set applied.
+- ``JOINT_VEL_k`` (0x1A0 + k): actual joint speeds at 1e-5 rad/s, after the JOINT_FB frames of
+  the same set (same COUNTER and ACK), when the host asks for them (HOST_CONTROL VELOCITY_FB).
 - ``POSE_CMD_1..3`` (0x110..0x112): needle pose in ``world``: (X, Y), (Z, QA), (QB, QC); metres
   at 1e-6 m; the orientation as the smallest three quaternion components at 1.25e-7, the left-out
   (largest) one named by QDROP (bits 54-55, beside a 2-bit MODE) and sent positive.
@@ -37,17 +39,18 @@ from drivers.protocols import Capabilities, Feedback, Protocol, ProtocolFault, S
 
 __all__ = [
     "DBC_PATH", "DbcProtocol", "crc8", "pack_pair", "unpack_pair", "pack_bytes",
-    "JOINT_CMD", "JOINT_FB", "POSE_CMD", "POSE_FB", "ESTOP", "STOP", "STATUS", "HOST_CONTROL",
+    "JOINT_CMD", "JOINT_FB", "POSE_CMD", "POSE_FB", "JOINT_VEL", "VELOCITY_SCALE", "ESTOP", "STOP", "STATUS", "HOST_CONTROL",
     "STATES", "FAULTS", "COMMANDS", "STOP_REASONS", "MODE_TRACK", "MODE_HOLD",
     "JOINT_SCALE", "POSE_SCALES", "MAX_AXES", "pose_to_raw3", "raw3_to_pose", "pose_to_raw", "raw_to_pose", "check_crc",
 ]
 
 DBC_PATH = Path(__file__).resolve().parent.parent / "sewtwin.dbc"
 
-JOINT_CMD, JOINT_FB, POSE_CMD, POSE_FB = 0x100, 0x180, 0x110, 0x190
+JOINT_CMD, JOINT_FB, POSE_CMD, POSE_FB, JOINT_VEL = 0x100, 0x180, 0x110, 0x190, 0x1A0
 ESTOP, STOP, STATUS, HOST_CONTROL = 0x010, 0x020, 0x1F0, 0x1F1
 MAX_AXES = 8
 JOINT_SCALE = 1e-6
+VELOCITY_SCALE = 1e-5
 #: Scale of x, y, z, qx, qy, qz in the POSE frames (m, 1).
 POSE_SCALES = np.array([1e-6, 1e-6, 1e-6, 1.25e-7, 1.25e-7, 1.25e-7])
 MODE_IDLE, MODE_TRACK, MODE_HOLD = 0, 1, 2
@@ -175,12 +178,16 @@ class DbcProtocol(Protocol):
         Joint angles (JOINT_CMD) or needle poses (POSE_CMD).
     heartbeat_period : float
         Host heartbeat period (s).
+    velocity_feedback : bool
+        Ask the controller for JOINT_VEL frames too (joint space; more bus load).
     """
 
     name = "dbc"
 
-    def __init__(self, n_axes: int, space: str = "joint", heartbeat_period: float = 0.05) -> None:
+    def __init__(self, n_axes: int, space: str = "joint", heartbeat_period: float = 0.05,
+                 velocity_feedback: bool = False) -> None:
         super().__init__(n_axes, space)
+        self.velocity_feedback = bool(velocity_feedback) and space == "joint"
         if space == "joint" and self.n_axes > MAX_AXES:
             raise ValueError(f"Expected at most {MAX_AXES} axes for the dbc protocol, got {n_axes}")
         self.heartbeat_period = float(heartbeat_period)
@@ -193,10 +200,14 @@ class DbcProtocol(Protocol):
             self._cmd_base, self._fb_base = POSE_CMD, POSE_FB
             self._n_values = 7
         self._cmd_ids = [self._cmd_base + k for k in range(self._n_frames)]
+        # Feedback slots of one set, in sending order: positions, then (optionally) speeds.
         self._fb_ids = {self._fb_base + k: k for k in range(self._n_frames)}
+        if self.velocity_feedback:
+            self._fb_ids.update({JOINT_VEL + k: self._n_frames + k for k in range(self._n_frames)})
+        self._n_slots = len(self._fb_ids)
         self._fb_counter: dict[int, int] = {}
-        self._fb_raw = [None] * self._n_frames
-        self._fb_meta = [None] * self._n_frames
+        self._fb_raw = [None] * self._n_slots
+        self._fb_meta = [None] * self._n_slots
         self._ctl_counter = 0
         self._stop_counter = 0
         self._next_keepalive = 0.0
@@ -214,8 +225,8 @@ class DbcProtocol(Protocol):
 
     # ------------------------------------------------------------------ host frames
     def _control(self, command: int) -> can.Message:
-        payload = struct.pack("<BBBH", command, self.n_axes, 0 if self.space == "joint" else 1,
-                              min(self._period_us, 0xFFFF))
+        payload = struct.pack("<BBBHB", command, self.n_axes, 0 if self.space == "joint" else 1,
+                              min(self._period_us, 0xFFFF), int(self.velocity_feedback))
         data = pack_bytes(HOST_CONTROL, payload, self._ctl_counter)
         self._ctl_counter = (self._ctl_counter + 1) & 0xF
         return can.Message(arbitration_id=HOST_CONTROL, data=data, is_extended_id=False)
@@ -225,7 +236,7 @@ class DbcProtocol(Protocol):
 
         self._period_us = int(round(period * 1e6))
         self._fb_counter.clear()
-        self._fb_meta = [None] * self._n_frames
+        self._fb_meta = [None] * self._n_slots
         self._status_counter = None
         deadline = time.monotonic() + timeout
         have_fb = False
@@ -319,24 +330,28 @@ class DbcProtocol(Protocol):
                                          f"expected {(prev + 1) & 0xF}: {what}")]
         self._fb_raw[k] = (a, b)
         self._fb_meta[k] = (counter, ack)
-        if k != self._n_frames - 1:
+        if k != self._n_slots - 1:
             return []
         metas = set(self._fb_meta)
         if len(metas) != 1 or None in metas:
-            self._fb_meta = [None] * self._n_frames
+            self._fb_meta = [None] * self._n_slots
             return [ProtocolFault("e2e", "feedback set incomplete or mixed: frames of different "
                                          "cycles (a frame was lost, delayed or reordered)")]
-        raw = [v for pair in self._fb_raw for v in pair]
-        self._fb_meta = [None] * self._n_frames
+        raw = [v for pair in self._fb_raw[: self._n_frames] for v in pair]
+        self._fb_meta = [None] * self._n_slots
+        velocities = None
         if self.space == "joint":
             values = np.asarray(raw[: self.n_axes], dtype=float) * JOINT_SCALE
+            if self.velocity_feedback:
+                rv = [v for pair in self._fb_raw[self._n_frames:] for v in pair]
+                velocities = np.asarray(rv[: self.n_axes], dtype=float) * VELOCITY_SCALE
         else:
             values = raw_to_pose(raw[:6])
-        return [Feedback(values, ack, msg.timestamp)]
+        return [Feedback(values, ack, msg.timestamp, velocities)]
 
     def frame_set(self, rate_hz, feedback_divider):
         hb = 1.0 / self.heartbeat_period
         return [FrameSpec("command", 8, rate_hz * self._n_frames),
-                FrameSpec("feedback", 8, rate_hz * self._n_frames / feedback_divider),
+                FrameSpec("feedback", 8, rate_hz * self._n_slots / feedback_divider),
                 FrameSpec("host heartbeat", 8, hb),
                 FrameSpec("controller status", 8, max(hb, 20.0))]

@@ -56,6 +56,9 @@ def register(sub) -> None:
                         "exceeded (same path) instead of refusing")
     p.add_argument("--feedback-divider", type=int, default=1,
                    help="controller feedback every N commands (lowers the bus load)")
+    p.add_argument("--velocity-feedback", action="store_true",
+                   help="dbc: the controller also reports joint speeds (JOINT_VEL), checked "
+                        "against the limits")
     p.add_argument("--max-bus-load", type=float, default=0.70, help="refuse above this fraction")
     p.add_argument("--log", type=Path, help="CAN log of every frame (.log candump, .blf, .asc)")
     p.add_argument("--mock", action="store_true",
@@ -150,7 +153,12 @@ def run(args: argparse.Namespace) -> int:
                           file=args.limits, field="joints")
     proto_cls = get_protocol(args.protocol)
     try:
-        protocol = proto_cls(n_axes, space)
+        if args.velocity_feedback:
+            if args.protocol != "dbc" or space != "joint":
+                raise ValueError("--velocity-feedback is for the dbc protocol in joint space")
+            protocol = proto_cls(n_axes, space, velocity_feedback=True)
+        else:
+            protocol = proto_cls(n_axes, space)
     except ValueError as e:
         raise ConfigError(str(e), field="--protocol") from e
     cfg = StreamConfig(rate_hz=args.rate, bitrate=args.bitrate or 1_000_000,
@@ -322,7 +330,7 @@ def _shadow_report(cell, results) -> None:
     from twin.sim.scene import Scene
 
     sent = {seq: v for res in results for seq, _, v, _ in res.sent}
-    fb = [(seq, v) for res in results for seq, v in res.feedback_log if seq in sent]
+    fb = [(seq, v) for res in results for seq, v, _ in res.feedback_log if seq in sent]
     if not fb:
         print("shadow        no feedback to replay")
         return
