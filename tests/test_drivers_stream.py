@@ -280,3 +280,21 @@ def test_dbc_velocity_feedback_decodes_with_cantools(tmp_path):
     want = np.array([p[1] for p in pairs])
     assert np.max(np.abs(got - want)) <= 0.5e-5 + 2e-6 / P
     assert np.max(np.abs(want)) > 0.05
+
+
+@pytest.mark.parametrize("proto", [D.DbcProtocol(6), Cia402Protocol(6)], ids=["dbc", "cia402"])
+def test_no_controller_on_the_bus_is_a_timeout_before_any_command(proto, tmp_path):
+    from twin.errors import HardwareTimeoutError
+
+    traj = sine_trajectory(1.0, amplitude=0.05)
+    with open_bus("virtual", f"stream-empty-{proto.name}") as bus:
+        log = FrameLog(tmp_path / "e.log")
+        st = Streamer(bus, proto, None, StreamConfig(rate_hz=250, bringup_timeout=0.3), log)
+        plan = st.prepare(traj)
+        with pytest.raises(HardwareTimeoutError):
+            st.run(plan)
+        log.close()
+    sent = [m for m in can.LogReader(str(tmp_path / "e.log")) if not m.is_rx]
+    # Only set-up traffic went out: no command frame, no SYNC.
+    cmd_ids = set(range(D.JOINT_CMD, D.JOINT_CMD + 3)) | {0x200 + i for i in range(1, 7)} | {0x080}
+    assert sent and not any(m.arbitration_id in cmd_ids for m in sent)
