@@ -163,6 +163,18 @@ def test_cli_bad_input_exits_2_and_sends_nothing(tmp_path, capsys):
         assert ear.recv(timeout=0.05) is None
 
 
+def test_cli_load_check_uses_python_can_configured_bitrate(tmp_path, capsys, monkeypatch):
+    good = tmp_path / "t.csv"
+    sine_trajectory(1.0, amplitude=0.05).write(good)
+    monkeypatch.setenv("CAN_BITRATE", "125000")
+    with can.Bus(interface="virtual", channel="cli-rate", receive_own_messages=False) as ear:
+        assert main(["stream", str(good), "--interface", "virtual", "--channel", "cli-rate",
+                     "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert "bus load 166.3 %" in err and "125000 bit/s" in err and "--retime" not in err
+        assert ear.recv(timeout=0.05) is None
+
+
 def test_builtin_hat_is_checked_against_the_urdf_limits_and_retimed():
     # The built-in hat, planned and solved by the twin as `sewtwin stream` does it.
     from twin.cell import load_cell

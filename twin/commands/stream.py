@@ -36,8 +36,9 @@ def register(sub) -> None:
     p.add_argument("source", nargs="?", type=Path, help="trajectory .csv/.json or cell .yaml")
     p.add_argument("--interface", "-i", help="python-can interface (socketcan, pcan, virtual, ...)")
     p.add_argument("--channel", "-c", help="interface channel (can0, PCAN_USBBUS1, ...)")
-    p.add_argument("--bitrate", "-b", type=int, help="nominal bit rate, bit/s (default 1000000 "
-                                                      "for the load check; the bus keeps its own)")
+    p.add_argument("--bitrate", "-b", type=int,
+                   help="nominal bit rate, bit/s (default: python-can's configured bit rate, "
+                        "else 1000000, for the bus-load check)")
     p.add_argument("--fd", action="store_true", help="open the bus in CAN FD mode")
     p.add_argument("--data-bitrate", type=int, help="CAN FD data bit rate, bit/s")
     p.add_argument("--protocol", choices=("dbc", "cia402"), default="dbc",
@@ -60,6 +61,8 @@ def register(sub) -> None:
                    help="dbc: the controller also reports joint speeds (JOINT_VEL), checked "
                         "against the limits")
     p.add_argument("--max-bus-load", type=float, default=0.70, help="refuse above this fraction")
+    p.add_argument("--following-error", type=float, default=0.05,
+                   help="largest |actual - command| before stopping (rad; m in pose space)")
     p.add_argument("--log", type=Path, help="CAN log of every frame (.log candump, .blf, .asc)")
     p.add_argument("--mock", action="store_true",
                    help="simulated controller on python-can's virtual bus")
@@ -161,16 +164,20 @@ def run(args: argparse.Namespace) -> int:
             protocol = proto_cls(n_axes, space)
     except ValueError as e:
         raise ConfigError(str(e), field="--protocol") from e
-    cfg = StreamConfig(rate_hz=args.rate, bitrate=args.bitrate or 1_000_000,
+    bitrate = args.bitrate or (None if args.mock else _configured_bitrate(args)) or 1_000_000
+    cfg = StreamConfig(rate_hz=args.rate, bitrate=bitrate,
                        data_bitrate=args.data_bitrate, max_bus_load=args.max_bus_load,
-                       feedback_divider=args.feedback_divider, realtime=args.realtime)
+                       feedback_divider=args.feedback_divider, realtime=args.realtime,
+                       following_error=args.following_error)
 
     # Plan and check before any bus is opened: a refused plan sends nothing.
     planner = Streamer(_NullBus(), protocol, limits if space == "joint" else None, cfg)
     try:
         plan = planner.prepare(traj, time_scale=args.time_scale, retime=args.retime)
     except SafetyError as e:
-        hint = "" if args.retime or space != "joint" else " (--retime slows down locally instead)"
+        hint = ("" if args.retime or space != "joint" or
+                not ("velocity" in e.message or "acceleration" in e.message)
+                else " (--retime slows down locally instead)")
         raise SafetyError(e.message + hint) from e
     print(f"source        {note}")
     print(f"plan          {len(plan)} commands at {args.rate:g} Hz ({plan.t[-1] - plan.t[0]:.3f} s "
@@ -244,6 +251,22 @@ def run(args: argparse.Namespace) -> int:
     if args.log is not None:
         _replay_report(args.log, log)
     return code
+
+
+def _configured_bitrate(args) -> int | None:
+    """The bit rate python-can's config files / CAN_* variables give, if any."""
+    import can
+
+    given = {k: v for k, v in (("interface", args.interface), ("channel", args.channel))
+             if v is not None}
+    try:
+        value = can.util.load_config(config=given).get("bitrate")
+    except (can.CanError, ValueError, TypeError):
+        return None
+    try:
+        return int(value) if value else None
+    except (TypeError, ValueError):
+        return None
 
 
 def _stream(streamer, plan, args, previous=None):
