@@ -244,6 +244,9 @@ class Streamer:
         self._frames_sent = 0
         self._frames_received = 0
         self.stop_requested = False
+        #: Called as ``sink(seq, actual, command, previous_command)`` for every feedback set
+        #: while streaming (from the streaming thread: keep it quick, e.g. a queue put).
+        self.feedback_sink: Callable | None = None
         self._reset_watch()
 
     # ------------------------------------------------------------------ planning
@@ -406,6 +409,9 @@ class Streamer:
                 self._last_acked_seq = max(self._last_acked_seq, seq)
                 if self._fb_log is not None:
                     self._fb_log.append((seq, ev.values, ev.velocities))
+                if self.feedback_sink is not None and self._fb_log is not None:
+                    self.feedback_sink(seq, ev.values, self._command_of(seq),
+                                       self._command_of(seq - 1))
         elif isinstance(ev, Status):
             if ev.heartbeat:
                 self._last_hb[ev.source] = time.perf_counter()
@@ -424,6 +430,12 @@ class Streamer:
                                                   f"{ev.fault}{axis}"))
         elif isinstance(ev, ProtocolFault):
             self._pending.append(_Fault(ev.kind, ev.detail))
+
+    def _command_of(self, seq: int):
+        for s, _, v in reversed(self._sent_hist):
+            if s == seq:
+                return v
+        return None
 
     def _seq_of_ack(self, ack: int) -> int | None:
         for seq, _, _ in reversed(self._sent_hist):

@@ -210,10 +210,9 @@ def test_cli_resume_after_a_fault_completes(tmp_path, capsys):
 
 def test_shadow_compares_the_twin_needle_with_the_commands(capsys):
     # Feedback equal to the previous command (a drive one tick late): zero deviation against
-    # that command, and a deviation against the acknowledged one that matches the chain's FK.
-    from drivers.streamer import StreamResult
+    # that command, and against the acknowledged one the chain's FK step between them.
     from twin.cell import load_cell
-    from twin.commands.stream import _shadow_report
+    from twin.commands.stream import _LiveShadow
     from twin.sim.run import needle_poses
     from twin.sim.scene import Scene
 
@@ -221,9 +220,12 @@ def test_shadow_compares_the_twin_needle_with_the_commands(capsys):
     rng = np.random.default_rng(1234)
     home = np.asarray(cell.arm.home, dtype=float)
     q = home + np.cumsum(rng.normal(0, 1e-3, (20, len(home))), axis=0)
-    res = StreamResult(sent=[(i, i, q[i], False) for i in range(20)],
-                       feedback_log=[(i, q[i - 1], None) for i in range(1, 20)])
-    _shadow_report(cell, [res])
+    shadow = _LiveShadow(cell)
+    for i in range(1, 20):
+        shadow.sink(i, q[i - 1], q[i], q[i - 1])
+    shadow.sink(20, q[19], None, None)            # an unknown command is ignored
+    shadow.close()
+    shadow.report()
     out = capsys.readouterr().out
     assert "19 feedback sets drove the twin" in out
     assert "earlier (a drive one tick late): position max 0.0000 mm" in out
@@ -231,6 +233,7 @@ def test_shadow_compares_the_twin_needle_with_the_commands(capsys):
         T = needle_poses(scene, q)
     dp = np.linalg.norm(T[1:, :3, 3] - T[:-1, :3, 3], axis=1)
     assert f"max {1e3 * dp.max():.3f} mm" in out
+    assert np.allclose(shadow.dp, dp)
 
 
 def test_ctrl_c_gives_a_controlled_stop_in_a_subprocess(tmp_path):

@@ -72,8 +72,9 @@ def register(sub) -> None:
                    help="with --mock --fault: clear the fault and resume from the last "
                         "acknowledged sample")
     p.add_argument("--shadow", action="store_true",
-                   help="digital shadow: the joint feedback drives the PyBullet twin of the cell "
-                        "and the actual needle's deviation from the plan is reported")
+                   help="digital shadow: while streaming, the joint feedback drives the PyBullet "
+                        "twin of the cell and the actual needle's deviation from the commanded "
+                        "one is reported")
     p.add_argument("--realtime", action="store_true", help="try SCHED_FIFO (never required)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -215,6 +216,7 @@ def run(args: argparse.Namespace) -> int:
             mock.start()
     bus = None
     log = None
+    shadow = None
     try:
         bus = open_bus(interface, channel, args.bitrate if not args.mock else None,
                        True if args.fd else None, args.data_bitrate)
@@ -225,7 +227,10 @@ def run(args: argparse.Namespace) -> int:
         if args.log is not None:
             log = FrameLog(args.log, channel=str(channel or "can0"))
         streamer = Streamer(bus, protocol, limits if space == "joint" else None, cfg, log)
-        result = _stream(streamer, plan, args)
+        if args.shadow:
+            shadow = _LiveShadow(cell)
+            streamer.feedback_sink = shadow.sink
+        result = _stream(streamer, plan, args, shadow=shadow)
         code = 0 if result.completed else 1
         results = [result]
         if not result.completed and args.resume and mock is not None:
@@ -234,10 +239,12 @@ def run(args: argparse.Namespace) -> int:
                 bus = bus._bus
                 streamer.bus = bus
             print(f"resume        from acknowledged sample {result.last_acked}")
-            r2 = _stream(streamer, plan, args, previous=result)
+            r2 = _stream(streamer, plan, args, previous=result, shadow=shadow)
             results.append(r2)
             code = 0 if r2.completed else 1
     finally:
+        if shadow is not None:
+            shadow.close()
         if log is not None:
             log.close()
         if bus is not None:
@@ -246,8 +253,8 @@ def run(args: argparse.Namespace) -> int:
             mock.close()
     if mock is not None:
         _mock_report(mock, plan, protocol, results)
-    if args.shadow:
-        _shadow_report(cell, results)
+    if shadow is not None:
+        shadow.report()
     if args.log is not None:
         _replay_report(args.log, log)
     return code
@@ -269,7 +276,7 @@ def _configured_bitrate(args) -> int | None:
         return None
 
 
-def _stream(streamer, plan, args, previous=None):
+def _stream(streamer, plan, args, previous=None, shadow=None):
     import numpy as np
 
     bar = None
@@ -282,8 +289,9 @@ def _stream(streamer, plan, args, previous=None):
 
     def progress(idx, total, late):
         if bar is not None and idx >= 0:
+            dev = f" needle dev {1e3 * shadow.dp[-1]:.3f} mm" if shadow is not None and shadow.dp else ""
             bar.set_postfix_str(f"sample {idx} late {1e6 * late:.0f} us "
-                                f"load {100 * plan.bus_load:.0f}%", refresh=False)
+                                f"load {100 * plan.bus_load:.0f}%{dev}", refresh=False)
             bar.update(max(0, idx - last[0]))
             last[0] = idx
 
@@ -344,42 +352,83 @@ def _mock_report(mock, plan, protocol, results) -> None:
               f"{vs_plan:.2e}")
 
 
-def _shadow_report(cell, results) -> None:
-    """Drive the twin with the joint feedback and compare its needle with the commanded one."""
-    import numpy as np
-    from scipy.spatial.transform import Rotation
+class _LiveShadow:
+    """The digital shadow while streaming: joint feedback drives the cell's PyBullet twin.
 
-    from twin.sim.run import needle_poses
-    from twin.sim.scene import Scene
+    The streamer hands every feedback set (with the command it acknowledges and the one
+    before) to a queue; this thread puts the twin's arm at the actual joints and measures the
+    actual needle against the commanded one (float64 chain of the twin).
+    """
 
-    sent = {seq: v for res in results for seq, _, v, _ in res.sent}
-    fb = [(seq, v) for res in results for seq, v, _ in res.feedback_log if seq in sent]
-    if not fb:
-        print("shadow        no feedback to replay")
-        return
-    act = np.array([v for _, v in fb])
-    cmd = np.array([sent[seq] for seq, _ in fb])
-    prev = np.array([sent.get(seq - 1, sent[seq]) for seq, _ in fb])
-    with Scene(cell) as scene:
-        for q in act:                  # the twin follows the arm, feedback by feedback
-            scene.set_arm(q)
-        T_act = needle_poses(scene, act)
-        T_cmd = needle_poses(scene, cmd)
-        T_prev = needle_poses(scene, prev)
+    def __init__(self, cell) -> None:
+        import queue
+        import threading
 
-    def dev(T_ref):
-        dp = np.linalg.norm(T_act[:, :3, 3] - T_ref[:, :3, 3], axis=1)
-        da = (Rotation.from_matrix(T_act[:, :3, :3]).inv() *
-              Rotation.from_matrix(T_ref[:, :3, :3])).magnitude()
-        return dp, da
+        self.cell = cell
+        self.q: "queue.SimpleQueue" = queue.SimpleQueue()
+        self.dp: list[float] = []
+        self.da: list[float] = []
+        self.dp_prev: list[float] = []
+        self.da_prev: list[float] = []
+        self.error: BaseException | None = None
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sewtwin-shadow", daemon=True)
+        self._thread.start()
+        self._ready.wait(30.0)
+        if self.error is not None:
+            raise self.error
 
-    dp, da = dev(T_cmd)
-    dq, db = dev(T_prev)
-    print(f"shadow        {len(fb)} feedback sets drove the twin ({cell.name}); actual needle vs "
-          f"the acknowledged command: position p50 {1e3 * np.median(dp):.3f} mm, max "
-          f"{1e3 * dp.max():.3f} mm, orientation max {1e3 * da.max():.3f} mrad")
-    print(f"              vs the command one period earlier (a drive one tick late): position "
-          f"max {1e3 * dq.max():.4f} mm, orientation max {1e3 * db.max():.4f} mrad")
+    def sink(self, seq, actual, command, previous) -> None:
+        if command is not None:
+            self.q.put((actual, command, previous if previous is not None else command))
+
+    def _run(self) -> None:
+        import numpy as np
+        from scipy.spatial.transform import Rotation
+
+        from twin.sim.scene import Scene
+
+        try:
+            scene = Scene(self.cell)            # pybullet lives in this thread only
+        except BaseException as e:               # reported to the caller
+            self.error = e
+            self._ready.set()
+            return
+        self._ready.set()
+        try:
+            while True:
+                item = self.q.get()
+                if item is None:
+                    break
+                act, cmd, prev = (np.asarray(x, dtype=float) for x in item)
+                scene.set_arm(act)
+                T_act = scene.T_world_needle(act)
+                for ref, dp, da in ((cmd, self.dp, self.da), (prev, self.dp_prev, self.da_prev)):
+                    T = scene.T_world_needle(ref)
+                    dp.append(float(np.linalg.norm(T_act[:3, 3] - T[:3, 3])))
+                    da.append(float((Rotation.from_matrix(T_act[:3, :3]).inv() *
+                                     Rotation.from_matrix(T[:3, :3])).magnitude()))
+        finally:
+            scene.close()
+
+    def close(self) -> None:
+        self.q.put(None)
+        self._thread.join(60.0)
+
+    def report(self) -> None:
+        import numpy as np
+
+        if not self.dp:
+            print("shadow        no feedback reached the twin")
+            return
+        dp, da = np.array(self.dp), np.array(self.da)
+        print(f"shadow        live: {len(dp)} feedback sets drove the twin ({self.cell.name}); "
+              f"actual needle vs the acknowledged command: position p50 "
+              f"{1e3 * np.median(dp):.3f} mm, max {1e3 * dp.max():.3f} mm, orientation max "
+              f"{1e3 * da.max():.3f} mrad")
+        print(f"              vs the command one period earlier (a drive one tick late): position "
+              f"max {1e3 * max(self.dp_prev):.4f} mm, orientation max "
+              f"{1e3 * max(self.da_prev):.4f} mrad")
 
 
 def _replay_report(path, log) -> None:
