@@ -541,7 +541,10 @@ class Streamer:
         self._bring_up()
         fb = self._last_fb
         first = plan.values[start_index]
-        err = np.max(np.abs(fb.values[: len(first)] - first))
+        here = fb.values[: len(first)].copy()
+        if plan.space == "pose" and np.dot(here[3:], first[3:]) < 0:
+            here[3:] *= -1                       # q and -q: the same orientation
+        err = np.max(np.abs(here - first))
         if err > self.config.start_tolerance:
             raise SafetyError(f"controller stands {err:.4g} away from the first command "
                               f"(tolerance {self.config.start_tolerance:g}); nothing streamed")
