@@ -71,3 +71,27 @@ def test_solve_trajectory_fills_joints_for_plan_joints(hat, tmp_path):
         err = max(np.linalg.norm(sc.T_world_needle(q)[:3, 3] - pw)
                   for q, pw in zip(out.joints, traj.p_world))
     assert err <= 1e-9
+
+
+def test_joint_spline_exact_per_seam_and_c1(hat):
+    from scipy.interpolate import CubicSpline
+
+    from twin.sim.feasibility import joint_spline, spline_breaks
+
+    traj = plan_cell(hat)
+    rng = np.random.default_rng(1234)
+    q = np.cumsum(rng.normal(0, 0.02, (len(traj), 3)), axis=0)
+    sp = joint_spline(traj.t, q, traj.sewing)
+    np.testing.assert_allclose(sp(traj.t), q, atol=1e-12)
+    br = spline_breaks(traj.sewing)
+    assert br == [traj.segment_slice("crown").stop - 1, traj.segment_slice("brim").start]
+    # each seam is its own not-a-knot spline: identical inside it
+    for name in ("crown", "brim"):
+        sl = traj.segment_slice(name)
+        ref = CubicSpline(traj.t[sl], q[sl], axis=0)
+        tt = np.linspace(traj.t[sl.start], traj.t[sl.stop - 1], 500)[1:-1]
+        np.testing.assert_allclose(sp(tt, 1), ref(tt, 1), atol=1e-9)
+    # C1 at the breaks
+    for b in br:
+        eps = 1e-9
+        np.testing.assert_allclose(sp(traj.t[b] - eps, 1), sp(traj.t[b] + eps, 1), atol=1e-6)

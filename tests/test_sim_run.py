@@ -74,8 +74,8 @@ def test_tcp_speed_drops_on_the_brim_as_in_fig10(physics, hat):
 @pytest.mark.parametrize("urdf, flange, base, joints", [
     # six axes, on a 0.15 m pedestal
     ("xarm/xarm6_robot.urdf", "link6", "[0.2, 0.0, 0.15]", [f"joint{k}" for k in range(1, 7)]),
-    # seven axes (least-norm IK with a null-space pull), on a 0.1 m pedestal
-    ("kuka_iiwa/model.urdf", "lbr_iiwa_link_7", "[0.1, 0.2, 0.1]",
+    # seven axes (least-norm IK with a null-space pull), on a 0.2 m pedestal
+    ("kuka_iiwa/model.urdf", "lbr_iiwa_link_7", "[0.1, 0.2, 0.2]",
      [f"lbr_iiwa_joint_{k}" for k in range(1, 8)]),
 ])
 def test_second_arm_from_pybullet_data_by_changing_only_the_cell_file(tmp_path, hat, urdf,

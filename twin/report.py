@@ -132,7 +132,7 @@ def write_report(result, out_dir) -> list[Path]:
     names, lo, hi = s["joint_names"], s["lower"], s["upper"]
     from twin.sim.feasibility import joint_spline
 
-    qd = joint_spline(tr.t, result.ik.q)(tr.t, 1)
+    qd = joint_spline(tr.t, result.ik.q, tr.sewing)(tr.t, 1)
     vlim = result.timing.qd_limit
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     for j, n in enumerate(names):

@@ -1,7 +1,8 @@
 """Timing feasibility of a joint path: joint speeds and torques against the URDF limits.
 
-The joint path ``q_i`` at the node times ``t_i`` is interpolated by a cubic spline in time
-(scipy ``CubicSpline``, not-a-knot), the same curve the physics run commands. On a fine grid
+The joint path ``q_i`` at the node times ``t_i`` is interpolated by a piecewise cubic spline
+in time (:func:`joint_spline`: one not-a-knot piece per seam, clamped transition pieces in
+between), the same curve the physics run commands. On a fine grid
 the joint speeds are compared with the URDF ``velocity`` limits (and the positioner's speeds
 with the cell's ``max_velocity``); at every node and interval midpoint pybullet's inverse
 dynamics gives the joint torques for (q, q', q''), compared with the URDF ``effort`` limits.
@@ -19,17 +20,83 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import CubicSpline, PPoly
 
-__all__ = ["TimingResult", "joint_spline", "check_timing", "time_scale", "SUBSAMPLES"]
+__all__ = ["TimingResult", "joint_spline", "spline_breaks", "check_timing", "time_scale",
+           "SUBSAMPLES"]
 
 SUBSAMPLES = 10    # velocity samples per interval
 TARGET = 0.95      # time scaling aims at this fraction of a binding limit
 
 
-def joint_spline(t, q) -> CubicSpline:
-    """Cubic spline of joint angles ``q`` (n, k) rad over node times ``t`` (n,) s."""
-    return CubicSpline(np.asarray(t, dtype=float), np.asarray(q, dtype=float), axis=0)
+def spline_breaks(sewing) -> list[int]:
+    """Node indices where the joint spline is pieced: the ends of every sewing run.
+
+    Parameters
+    ----------
+    sewing : (n,) array_like of bool
+
+    Returns
+    -------
+    list of int
+        The last node of each sewing run and the first node of the next one.
+    """
+    sew = np.asarray(sewing, dtype=bool)
+    out = []
+    for i in range(1, len(sew)):
+        if sew[i] != sew[i - 1]:
+            out.append(i - 1 if sew[i - 1] else i)
+    return sorted(set(out))
+
+
+def joint_spline(t, q, sewing=None) -> PPoly:
+    """Piecewise cubic spline of joint angles ``q`` (n, k) rad over node times ``t`` (n,) s.
+
+    Without ``sewing`` one not-a-knot cubic spline (scipy ``CubicSpline``). With it, the
+    spline is pieced at the ends of every sewing run (:func:`spline_breaks`): each sewing run
+    gets its own not-a-knot spline, so its speeds between the nodes are the plan's (one C2
+    spline across a seam's end would bend the last sewing intervals: measured up to 9 %
+    speed error next to the hat crown's short last step), and each transition piece is
+    clamped to the neighbouring seams' end speeds, so the whole curve stays C1.
+
+    Parameters
+    ----------
+    t : (n,) array_like, s
+    q : (n, k) array_like, rad
+    sewing : (n,) array_like of bool, optional
+
+    Returns
+    -------
+    scipy.interpolate.PPoly
+        ``sp(t)`` positions, ``sp(t, 1)`` speeds, ``sp(t, 2)`` accelerations.
+    """
+    t = np.asarray(t, dtype=float)
+    q = np.asarray(q, dtype=float)
+    if sewing is None:
+        return CubicSpline(t, q, axis=0)
+    sew = np.asarray(sewing, dtype=bool)
+    cuts = [0] + [b for b in spline_breaks(sew) if 0 < b < len(t) - 1] + [len(t) - 1]
+    spans = [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+    is_sew = [bool(np.all(sew[a:b + 1])) for a, b in spans]
+    pieces: list = [None] * len(spans)
+    for k, (a, b) in enumerate(spans):
+        if is_sew[k]:
+            pieces[k] = CubicSpline(t[a:b + 1], q[a:b + 1], axis=0)
+    for k, (a, b) in enumerate(spans):
+        if is_sew[k]:
+            continue
+        left = pieces[k - 1](t[a], 1) if k > 0 and is_sew[k - 1] else None
+        right = pieces[k + 1](t[b], 1) if k + 1 < len(spans) and is_sew[k + 1] else None
+        bc = ((1, left) if left is not None else "not-a-knot",
+              (1, right) if right is not None else "not-a-knot")
+        if b - a < 2 and "not-a-knot" in bc:
+            bc = "not-a-knot"
+        pieces[k] = CubicSpline(t[a:b + 1], q[a:b + 1], axis=0, bc_type=bc)
+    if len(pieces) == 1:
+        return pieces[0]
+    c = np.concatenate([pc.c for pc in pieces], axis=1)
+    x = np.concatenate([pieces[0].x] + [pc.x[1:] for pc in pieces[1:]])
+    return PPoly(c, x)
 
 
 @dataclass(frozen=True)
@@ -67,12 +134,12 @@ class TimingResult:
     ok: bool = True
 
 
-def _interval_ratios(scene, t, q, theta, qd_lim, tau_lim, th_lim):
+def _interval_ratios(scene, t, q, theta, qd_lim, tau_lim, th_lim, sewing=None):
     """Per interval: (velocity ratio, torque ratio, joint names) and global maxima."""
     import pybullet as p
 
     n = len(t)
-    sp = joint_spline(t, q)
+    sp = joint_spline(t, q, sewing)
     s = np.linspace(0, 1, SUBSAMPLES + 1)
     tt = (t[:-1, None] + (t[1:] - t[:-1])[:, None] * s[None, :])        # (n-1, S+1)
     qd = sp(tt.ravel(), 1).reshape(n - 1, SUBSAMPLES + 1, -1)
@@ -162,7 +229,7 @@ def time_scale(scene, traj, q, *, velocity_limits=None, effort_limits=None,
     k_total = np.ones(len(t) - 1)
     why = [None] * (len(t) - 1)
     for _ in range(max_rounds):
-        r = _interval_ratios(scene, t, q, theta, qd_lim, tau_lim, th_lim)
+        r = _interval_ratios(scene, t, q, theta, qd_lim, tau_lim, th_lim, traj.sewing)
         ratios = np.concatenate([r["vel"], r["theta"], r["tau"]], axis=1)
         worst = ratios.max(axis=1)
         if not scale or worst.max() <= 1.0:

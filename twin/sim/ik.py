@@ -287,11 +287,12 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
     # distance from the first joint's frame: beyond the summed link offsets nothing can help
     origin = chain.frames(np.zeros(chain.n))[0][0, :3, 3]
     dist = np.linalg.norm((T_base_world @ T_all)[:, :3, 3] - origin, axis=1)
-    if t is not None:
+    scale = np.ones(n)
+    ratio = np.ones(n)
+    if t is not None and n > 1:
         dt = np.diff(np.asarray(t, dtype=float))
-        scale = np.r_[1.0, dt / np.median(dt)] if n > 1 else np.ones(1)
-    else:
-        scale = np.ones(n)
+        scale = np.r_[1.0, dt / np.median(dt)]
+        ratio[2:] = dt[1:] / dt[:-1]
 
     def attempt(first):
         Q = np.empty((n, chain.n))
@@ -311,7 +312,10 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
             elif i == 1 or not good[i - 2]:
                 q0 = Q[i - 1]
             else:
-                q0 = 2 * Q[i - 1] - Q[i - 2]  # linear extrapolation: 1-2 Newton steps do
+                # linear extrapolation in time: 1-2 Newton steps finish. (For a redundant
+                # arm the start also picks the point on the self-motion manifold, so a
+                # short step must not be extrapolated as a long one.)
+                q0 = Q[i - 1] + (Q[i - 1] - Q[i - 2]) * ratio[i]
             q, ep, er, it, ok = solve_node(chain, T_b, q0, scene.T_flange_needle,
                                            tol_pos=tol_pos, tol_rot=tol_rot,
                                            pull_scale=float(scale[i]))

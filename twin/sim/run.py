@@ -1,8 +1,8 @@
 """Executing a joint trajectory in the twin: physics (position control at 1 kHz) or kinematic.
 
-Physics mode: the arm joints under pybullet ``POSITION_CONTROL`` (target position and
-velocity from the joint spline of :mod:`twin.sim.feasibility`, force capped at the URDF
-effort), the positioner's joints under the same control following its schedule (linear
+Physics mode: the arm joints under pybullet ``POSITION_CONTROL`` (target positions from the
+joint spline of :mod:`twin.sim.feasibility` (exact per seam, C1 throughout), force capped
+at the URDF effort), the positioner's joints under the same control following its schedule (linear
 between the nodes: exact for hold, linear and constant-velocity schedules), gravity on,
 stepping at ``1 / rate``. The run starts with the joints at the first node and moving at the
 spline's initial speed (the controller already in motion, as the plan's feed starts at V).
@@ -104,7 +104,7 @@ def run(scene, traj, q_nodes, *, mode: str = "physics", rate: float = 1000.0,
     dt = 1.0 / float(rate)
     N = int(np.floor((t_nodes[-1] - t_nodes[0]) / dt + 1e-9)) + 1
     t = t_nodes[0] + dt * np.arange(N)
-    sp = joint_spline(t_nodes, q_nodes)
+    sp = joint_spline(t_nodes, q_nodes, traj.sewing)
     q_cmd, qd_cmd = sp(t), sp(t, 1)
     th = traj.theta
     th_cmd = np.column_stack([np.interp(t, t_nodes, th[:, j]) for j in range(th.shape[1])])

@@ -97,7 +97,7 @@ def tcp_speed(scene, traj, q) -> tuple[np.ndarray, np.ndarray]:
     from twin.positioner import point_velocity
     from twin.sim.feasibility import joint_spline
 
-    qd = joint_spline(traj.t, q)(traj.t, 1)
+    qd = joint_spline(traj.t, q, traj.sewing)(traj.t, 1)
     pos = scene.cell.positioner
     thd = _segment_gradient(traj, traj.theta)
     R_wb = scene.T_world_base[:3, :3]
@@ -259,11 +259,6 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
     rate = ttraj.needle_rate[:-1]
     stitch = np.where(rate > 0, v_rel_meas * 60.0 / np.where(rate > 0, rate, 1), np.nan)
     stitch_err = np.abs(stitch - d) / d
-    # the spline's speed at a segment's first and last node averages across the kink
-    inner = sew.copy()
-    for name in ttraj.segment_names():
-        sl = ttraj.segment_slice(name)
-        inner[sl.start] = inner[sl.stop - 1] = False
     jac_err = np.abs(v_rel_jac - ttraj.feed) / V
 
     def mx(a, mask):
@@ -316,6 +311,9 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
         Check("feed", mx(feed_err, iv) <= LIMITS["feed_rel"], mx(feed_err, iv),
               LIMITS["feed_rel"], "of V", "max |measured needle speed relative to the "
               "template - planned feed| / V on sewing intervals"),
+        Check("feed_jacobian", mx(jac_err, sew) <= LIMITS["feed_rel"], mx(jac_err, sew),
+              LIMITS["feed_rel"], "of V", "max |J(q) q' relative to the template - planned "
+              "feed| / V at the sewing nodes (commanded joint spline)"),
         Check("stitch_length", mx(stitch_err, iv) <= LIMITS["stitch_rel"],
               mx(stitch_err, iv), LIMITS["stitch_rel"], "of d",
               "max |measured stitch length - d| / d on sewing intervals"),
@@ -355,7 +353,7 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
             orientation_tracking_max_rad=float(rot_track.max()),
             node_error_max_sewing_m=mx(node_err, sew), node_error_max_all_m=float(node_err.max()),
             feed_rel_error_max=mx(feed_err, iv),
-            feed_from_jacobian_rel_error_max_inner_nodes=mx(jac_err, inner),
+            feed_from_jacobian_rel_error_max=mx(jac_err, sew),
             stitch_rel_error_max=mx(stitch_err, iv)),
         seams=seams,
         tcp_speed_world_m_per_s=dict(
