@@ -68,7 +68,7 @@ def main():
     Ts = traj.T_world_needle
     with Scene(cell) as sc:
         t0 = time.perf_counter()
-        res = solve_path(sc, Ts, traj.segment, home=cell.arm.home)
+        res = solve_path(sc, Ts, traj.segment, home=cell.arm.home, t=traj.t)
         t_ours = time.perf_counter() - t0
         print(f"nodes {len(Ts)}")
         print(f"sewtwin solve_path          {t_ours * 1e3:8.1f} ms  max error "
