@@ -109,9 +109,11 @@ CASES = {
                                                            "linear_rad": {"from": [0, 0],
                                                                           "to": [1, 0]}}),
                       "segments[0].positioner", "exactly one of"),
+    "unknown schedule": (_set(["segments", 0, "positioner"], {"spin_rad": [0, 0]}),
+                         "segments[0].positioner.spin_rad", "unknown key 'spin_rad'"),
     "schedule joint count": (_set(["segments", 0, "positioner", "hold_rad"], [0, 0, 0]),
                              "segments[0].positioner.hold_rad", "expected 2 numbers"),
-    "positioner jump": (_set(["segments", 1, "positioner", "linear_rad", "from"], [0, 0]),
+    "positioner jump": (_set(["segments", 1, "positioner", "blend_rad", "from"], [0, 0]),
                         "segments[1].positioner", "positioner jump"),
     "key pose out of range": (_mut(lambda d: d["segments"][0]["key_poses"][-1].__setitem__(
         "point", 99)), "segments[0].key_poses[3].point", "integer in 0..9"),

@@ -175,8 +175,11 @@ def test_cli_load_check_uses_python_can_configured_bitrate(tmp_path, capsys, mon
         assert ear.recv(timeout=0.05) is None
 
 
-def test_builtin_hat_is_checked_against_the_urdf_limits_and_retimed():
-    # The built-in hat, planned and solved by the twin as `sewtwin stream` does it.
+def test_builtin_hat_is_checked_against_the_urdf_limits_and_retimed(tmp_path):
+    # The built-in hat, planned and solved by the twin as `sewtwin stream` does it: its
+    # transition blends the positioner and the needle's rates, so it streams as planned.
+    # The paper's linear transition steps the positioner's speed; the wrist then needs far
+    # more than 10 rad/s^2, which is refused, and --retime slows it down instead.
     from twin.cell import load_cell
     from twin.plan import plan_cell
     from twin.sim.ik import solve_trajectory
@@ -187,14 +190,21 @@ def test_builtin_hat_is_checked_against_the_urdf_limits_and_retimed():
     cell = load_cell()
     traj = solve_trajectory(cell, plan_cell(cell))
     limits = JointLimits.from_urdf(resolve_urdf(cell.arm.urdf, cell.path))
+    paper = tmp_path / "hat_linear.yaml"
+    paper.write_text(cell.path.read_text().replace("{blend_rad:", "{linear_rad:"))
+    cell_l = load_cell(paper)
+    traj_l = solve_trajectory(cell_l, plan_cell(cell_l))
     bus = open_bus("virtual", "stream-hat")
     with bus:
         st = Streamer(bus, D.DbcProtocol(traj.joints.shape[1]), limits, StreamConfig(rate_hz=250))
-        with pytest.raises(SafetyError, match="acceleration"):
-            st.prepare(traj)
-        plan = st.prepare(traj, retime=True)
+        plan = st.prepare(traj)
         assert limit_violations(plan.values, plan.period, limits) == []
-        assert np.allclose(plan.values[0], traj.joints[0]) and np.allclose(plan.values[-1], traj.joints[-1])
+        with pytest.raises(SafetyError, match="acceleration"):
+            st.prepare(traj_l)
+        plan = st.prepare(traj_l, retime=True)
+        assert limit_violations(plan.values, plan.period, limits) == []
+        assert np.allclose(plan.values[0], traj_l.joints[0])
+        assert np.allclose(plan.values[-1], traj_l.joints[-1])
         assert st.frames_sent == 0
 
 

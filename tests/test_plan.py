@@ -130,10 +130,35 @@ def test_positioner_follows_the_schedules(cell, plan):
     rate = 50 / 360 * np.pi
     # the brim's first sample is its start (t_local = 0)
     np.testing.assert_allclose(traj.theta[brim, 0], rate * (traj.t[brim] - t0), atol=1e-12)
+    # the transition blends: it leaves at the crown's joint speeds (0) and joins the brim's
+    # (joint 1 at 50/360 pi rad/s), so the positioner's speed never steps
+    sp = _seg(plan, "crown-to-brim")
+    sched = cell.segments[1].schedule
+    assert sched.kind == "blend"
     tr = traj.segment_slice("crown-to-brim")
     th = traj.theta[tr]
     assert np.all(np.diff(th[:, 1]) > 0) and th[0, 1] > -np.pi / 2 and th[-1, 1] < 0
-    np.testing.assert_allclose(np.diff(th[:, 1], 2), 0, atol=1e-12)  # linear
+    from dataclasses import replace
+    eff = replace(sched, v_start=np.zeros(2), v_end=np.array([rate, 0.0]))
+    np.testing.assert_allclose(eff.at(sp.t, sp.duration), th, atol=1e-15)
+    D = sp.duration
+    np.testing.assert_allclose(eff.at([0.0, D], D), [[0, -np.pi / 2], [0, 0]], atol=1e-15)
+    np.testing.assert_allclose(eff.velocity([0.0, D], D), [[0, 0], [rate, 0]], atol=1e-14)
+    # the joint speed is continuous across both joints of the schedule (finite differences)
+    h = 1e-6
+    v_fd = (eff.at([D], D) - eff.at([D - h], D)) / h
+    np.testing.assert_allclose(v_fd[0], [rate, 0], atol=1e-5)
+
+
+def test_linear_transition_reproduces_the_paper(cell, tmp_path):
+    """linear_rad interpolates the joints linearly, as the paper does."""
+    text = cell.path.read_text().replace("positioner: {blend_rad:", "positioner: {linear_rad:")
+    p = tmp_path / "hat_linear.yaml"
+    p.write_text(text)
+    plan = make_plan(load_cell(p))
+    th = plan.trajectory.theta[plan.trajectory.segment_slice("crown-to-brim")]
+    np.testing.assert_allclose(np.diff(th[:, 1], 2), 0, atol=1e-12)
+    np.testing.assert_allclose(th[:, 0], 0, atol=0)
 
 
 def test_transition_is_lifted_continuous_and_bounded(cell, plan):
@@ -267,3 +292,26 @@ def test_plan_plots_are_written(cell, plan, tmp_path):
         img = mpimg.imread(f)
         assert img.shape[0] > 300 and img.shape[1] > 300
         assert img[..., :3].std() > 0.05  # not a blank canvas
+
+
+def test_transition_continues_the_seams_angular_velocity(cell, plan):
+    """Where sewing stops and starts the needle's angular velocity (pbase) does not step:
+    one-sided finite differences of the transition's orientation equal the seams' rates."""
+    V = cell.process.V
+    sp = _seg(plan, "crown-to-brim")
+    crown, brim = _seg(plan, "crown"), _seg(plan, "brim")
+    w_a = crown.interp.angular_velocity(np.array([crown.samples.length]), V)[0]
+    w_b = brim.interp.angular_velocity(np.array([0.0]), V)[0]
+    assert np.linalg.norm(w_a) > 0.1 and np.linalg.norm(w_b) > 0.1  # rates worth keeping
+    h = 1e-6
+    D = sp.duration
+    R = lambda t: Rotation.from_quat(sp.path.orientation(np.atleast_1d(t))[0])  # noqa: E731
+    w0 = (R(h) * R(0.0).inv()).as_rotvec() / h
+    w1 = (R(D) * R(D - h).inv()).as_rotvec() / h
+    np.testing.assert_allclose(w0, w_a, atol=2e-5)
+    np.testing.assert_allclose(w1, w_b, atol=2e-5)
+    # and the orientation itself joins exactly
+    np.testing.assert_allclose(np.abs(np.sum(sp.path.orientation([0.0])[0] * crown.q_pbase[-1])),
+                               1, atol=1e-14)
+    np.testing.assert_allclose(np.abs(np.sum(sp.path.orientation([D])[0] * brim.q_pbase[0])),
+                               1, atol=1e-14)

@@ -338,16 +338,17 @@ def _process(ctx: _Ctx, v) -> ProcessSpec:
 
 
 def _schedule(ctx: _Ctx, v, path: str, m: int) -> Schedule:
-    v = ctx.mapping(v, path, ("hold_rad", "linear_rad", "velocity"))
+    v = ctx.mapping(v, path, ("hold_rad", "linear_rad", "blend_rad", "velocity"))
     if len(v) != 1:
-        raise ctx.err(path, "expected exactly one of hold_rad, linear_rad, velocity; got "
-                            f"{len(v)}: {', '.join(v) or 'none'}")
+        raise ctx.err(path, "expected exactly one of hold_rad, linear_rad, blend_rad, velocity; "
+                            f"got {len(v)}: {', '.join(v) or 'none'}")
     if "hold_rad" in v:
         return Schedule("hold", ctx.vector(v["hold_rad"], f"{path}.hold_rad", m, angle=True))
-    if "linear_rad" in v:
-        lv = ctx.mapping(v["linear_rad"], f"{path}.linear_rad", ("from", "to"), ("from", "to"))
-        return Schedule("linear", ctx.vector(lv["from"], f"{path}.linear_rad.from", m, angle=True),
-                        theta_b=ctx.vector(lv["to"], f"{path}.linear_rad.to", m, angle=True))
+    for key, kind in (("linear_rad", "linear"), ("blend_rad", "blend")):
+        if key in v:
+            lv = ctx.mapping(v[key], f"{path}.{key}", ("from", "to"), ("from", "to"))
+            return Schedule(kind, ctx.vector(lv["from"], f"{path}.{key}.from", m, angle=True),
+                            theta_b=ctx.vector(lv["to"], f"{path}.{key}.to", m, angle=True))
     vv = ctx.mapping(v["velocity"], f"{path}.velocity", ("start_rad", "rate_rad_per_s"),
                      ("start_rad", "rate_rad_per_s"))
     return Schedule("velocity", ctx.vector(vv["start_rad"], f"{path}.velocity.start_rad", m,
@@ -444,8 +445,8 @@ def _check_schedule_continuity(ctx: _Ctx, segs: list) -> None:
     # sampling; the planner checks those. Here: hold/linear starts against hold/linear ends.
     for i in range(1, len(segs)):
         prev, cur = segs[i - 1].schedule, segs[i].schedule
-        end = prev.theta_a if prev.kind == "hold" else prev.theta_b if prev.kind == "linear" \
-            else None
+        end = prev.theta_a if prev.kind == "hold" else prev.theta_b \
+            if prev.kind in ("linear", "blend") else None
         if end is not None and np.abs(cur.theta_a - end).max() > 1e-9:
             raise ctx.err(f"segments[{i}].positioner",
                           f"positioner jump: this segment starts at {np.round(cur.theta_a, 6).tolist()}"

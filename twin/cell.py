@@ -128,20 +128,38 @@ class Schedule:
     """Positioner joint schedule over one segment (local time t from the segment start).
 
     kind ``"hold"``: theta(t) = theta_a. ``"linear"``: theta_a -> theta_b over the segment's
-    duration. ``"velocity"``: theta(t) = theta_a + rate * t.
+    duration (the paper's transition). ``"velocity"``: theta(t) = theta_a + rate * t.
+    ``"blend"``: theta_a -> theta_b by the quintic Hermite polynomial whose joint speeds at the
+    ends are ``v_start`` and ``v_end`` (the neighbouring segments' speeds, set by the planner)
+    and whose accelerations there are zero, so the positioner's speed never steps.
 
     Attributes
     ----------
-    kind : {"hold", "linear", "velocity"}
+    kind : {"hold", "linear", "velocity", "blend"}
     theta_a : (m,) ndarray, rad
     theta_b : (m,) ndarray or None, rad
     rate : (m,) ndarray or None, rad/s
+    v_start, v_end : (m,) ndarray or None, rad/s
+        End speeds of a blend (None: zero).
     """
 
     kind: str
     theta_a: np.ndarray
     theta_b: np.ndarray | None = None
     rate: np.ndarray | None = None
+    v_start: np.ndarray | None = None
+    v_end: np.ndarray | None = None
+
+    def _blend(self, duration: float):
+        from scipy.interpolate import BPoly
+
+        m = len(self.theta_a)
+        va = np.zeros(m) if self.v_start is None else self.v_start
+        vb = np.zeros(m) if self.v_end is None else self.v_end
+        y = np.stack([np.stack([self.theta_a, va, np.zeros(m)], axis=1),
+                      np.stack([self.theta_b, vb, np.zeros(m)], axis=1)], axis=1)
+        # y[j, end, order]: one quintic per joint through value, speed and zero acceleration
+        return [BPoly.from_derivatives([0.0, duration], y[j]) for j in range(m)]
 
     def at(self, t, duration: float) -> np.ndarray:
         """Joint angles (n, m) in rad at local times ``t`` (n,) in s; ``duration`` in s."""
@@ -153,6 +171,9 @@ class Schedule:
             return self.theta_a + s * (self.theta_b - self.theta_a)
         if self.kind == "velocity":
             return self.theta_a + t[:, None] * self.rate
+        if self.kind == "blend":
+            tc = np.clip(t, 0.0, duration)
+            return np.column_stack([p(tc) for p in self._blend(duration)])
         raise ValueError(f"unknown schedule kind {self.kind!r}")
 
     def velocity(self, t, duration: float) -> np.ndarray:
@@ -164,6 +185,9 @@ class Schedule:
         if self.kind == "linear":
             v = (self.theta_b - self.theta_a) / duration if duration > 0 else np.zeros(m)
             return np.broadcast_to(v, (len(t), m)).copy()
+        if self.kind == "blend":
+            tc = np.clip(t, 0.0, duration)
+            return np.column_stack([p.derivative()(tc) for p in self._blend(duration)])
         return np.broadcast_to(self.rate, (len(t), m)).copy()
 
 

@@ -13,7 +13,7 @@ one seam's end to the next seam's start (:mod:`twin.path.transition`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -264,14 +264,25 @@ def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPl
     V = proc.V
     t_a = _unit(prev.curve.derivatives([1.0], order=1)[1][0])
     t_b = _unit(nxt.curve.derivatives([0.0], order=1)[1][0])
+    # The needle's angular velocity where the seams stop and start (pbase, rad/s).
+    w_a = prev.interp.angular_velocity(np.array([prev.samples.length]), V)[0]
+    w_b = nxt.interp.angular_velocity(np.array([0.0]), V)[0]
     path = plan_transition(prev.p_pbase[-1], V * t_a, prev.q_pbase[-1], nxt.p_pbase[0],
                            V * t_b, nxt.q_pbase[0], lift=seg.lift, via=seg.via,
-                           speed=proc.transition_speed, duration=seg.duration, T=proc.T)
+                           speed=proc.transition_speed, duration=seg.duration, T=proc.T,
+                           w_a=w_a, w_b=w_b)
     t = transition_times(path.duration, proc.T)
     p = path.position(t)
     v = path.position(t, 1)
     q = path.orientation(t)
-    theta = seg.schedule.at(t, path.duration)
+    sched = seg.schedule
+    if sched.kind == "blend":
+        # the positioner leaves and joins at the neighbouring segments' joint speeds
+        prev_cfg, next_cfg = cell.segments[i - 1], cell.segments[i + 1]
+        sched = replace(sched, v_start=prev_cfg.schedule.velocity([prev.duration],
+                                                                   prev.duration)[0],
+                        v_end=next_cfg.schedule.velocity([0.0], nxt.duration)[0])
+    theta = sched.at(t, path.duration)
     length = float(_polyline_length(path.position(np.linspace(0, path.duration, 4001))))
     stats = {"name": seg.name, "kind": "transition", "samples": int(len(t)),
              "duration_s": path.duration, "length_m": length,

@@ -72,7 +72,11 @@ segments:
       - {point: 9, label: '4', normal: [-0.207009, 0.000000, 0.978339]}
   - name: crown-to-brim               # needle lifted; key point 4 -> 5
     kind: transition
-    positioner: {linear_rad: {from: [0, -pi/2], to: [0, 0]}}
+    # The paper interpolates the joints linearly ({linear_rad: {from, to}} does that);
+    # a linear profile steps the positioner's speed at both ends, and with it the arm's
+    # joint speeds. blend_rad goes from -> to with the neighbouring segments' joint
+    # speeds at its ends (quintic, zero acceleration there), so nothing steps.
+    positioner: {blend_rad: {from: [0, -pi/2], to: [0, 0]}}
     duration_s: 4.0
     lift_m: 0.015
     via_m:                            # clearance waypoints over the crown, in pbase

@@ -4,19 +4,26 @@ Planned in the template frame pbase (the fabric's frame), so the needle keeps it
 from the template however the positioner turns meanwhile. Position: a C2 cubic spline in
 time through ``p_a, p_a + lift n_a, via..., p_b + lift n_b, p_b`` whose end velocities
 equal the seams' feed velocities (V along the tangents), so the needle's velocity relative
-to the fabric is continuous where sewing stops and starts. Orientation: Slerp from the seam
-end's orientation to the next seam start's with a quintic smoothstep in time, so it starts
-and ends at rest and has no jump in orientation.
+to the fabric is continuous where sewing stops and starts.
+
+Orientation: the seams' angular velocities continue into the transition too (a step in the
+needle's angular velocity is a step in the wrist's joint speeds). Near each end the frame is
+the seam's end frame rotated on at the seam's own body rate, fading out,
+``A(t) = R_a exp(tau_a(t) w_a)`` and ``B(t) = R_b exp(tau_b(t) w_b)`` with
+``tau_a = t (1 - x)^3`` and ``tau_b = (t - D) x^3`` (x = t/D: slope 1 at their own end, zero
+at the other), and the needle turns from A to B along the geodesic with a quintic smoothstep
+sigma(x): ``R(t) = A exp(sigma log(A^-1 B))``. Since sigma and its slope vanish at x = 0 and
+sigma = 1 with zero slope at x = 1, R and its angular velocity equal the seams' at both ends.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.interpolate import CubicSpline
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 __all__ = ["TransitionPath", "plan_transition", "transition_times"]
 
@@ -34,6 +41,8 @@ class TransitionPath:
         Needle orientations in pbase at the start and end (scalar-last).
     max_speed : float, m/s
         Largest needle speed relative to the template (sampled densely).
+    w_a, w_b : (3,) ndarray, rad/s
+        Angular velocities of the needle in pbase at the start and end (the seams').
     """
 
     duration: float
@@ -41,18 +50,29 @@ class TransitionPath:
     q_a: np.ndarray
     q_b: np.ndarray
     max_speed: float
+    w_a: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    w_b: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def orientation(self, t) -> np.ndarray:
         """Needle orientation (n, 4) in pbase at local times ``t`` (n,) in s."""
-        x = np.clip(np.asarray(t, dtype=float) / self.duration, 0.0, 1.0)
-        sigma = x ** 3 * (10.0 - 15.0 * x + 6.0 * x ** 2)  # quintic smoothstep: rest at both ends
-        q_b = self.q_b if np.dot(self.q_a, self.q_b) >= 0 else -self.q_b
-        slerp = Slerp([0.0, 1.0], Rotation.from_quat(np.vstack([self.q_a, q_b])))
-        return slerp(sigma).as_quat()
+        t = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
+        D = self.duration
+        x = t / D
+        sigma = x ** 3 * (10.0 - 15.0 * x + 6.0 * x ** 2)  # quintic smoothstep
+        R_a, R_b = Rotation.from_quat(self.q_a), Rotation.from_quat(self.q_b)
+        # body rates: R_a^T w_a (w_a is spatial, in pbase)
+        wa_body, wb_body = R_a.inv().apply(self.w_a), R_b.inv().apply(self.w_b)
+        tau_a = t * (1.0 - x) ** 3
+        tau_b = (t - D) * x ** 3
+        A = R_a * Rotation.from_rotvec(tau_a[:, None] * wa_body)
+        B = R_b * Rotation.from_rotvec(tau_b[:, None] * wb_body)
+        L = (A.inv() * B).as_rotvec()
+        return (A * Rotation.from_rotvec(sigma[:, None] * L)).as_quat()
 
 
 def plan_transition(p_a, v_a, q_a, p_b, v_b, q_b, *, lift: float, via=None,
-                    speed: float, duration: float | None, T: float) -> TransitionPath:
+                    speed: float, duration: float | None, T: float, w_a=None,
+                    w_b=None) -> TransitionPath:
     """Plan a lifted move in pbase between two seams.
 
     Parameters
@@ -68,6 +88,9 @@ def plan_transition(p_a, v_a, q_a, p_b, v_b, q_b, *, lift: float, via=None,
         Clearance along the fabric normal at both ends.
     via : (k, 3) array_like or None, m
         Clearance waypoints in pbase.
+    w_a, w_b : (3,) array_like or None, rad/s
+        Needle angular velocities in pbase at the seam end and the next seam start (None:
+        at rest).
     speed : float, m/s
         Nominal speed used to choose the duration when ``duration`` is None.
     duration : float or None, s
@@ -108,7 +131,9 @@ def plan_transition(p_a, v_a, q_a, p_b, v_b, q_b, *, lift: float, via=None,
     tt = np.linspace(0.0, duration, 2001)
     max_speed = float(np.linalg.norm(spline(tt, 1), axis=1).max())
     return TransitionPath(duration=float(duration), position=spline, q_a=q_a, q_b=q_b,
-                          max_speed=max_speed)
+                          max_speed=max_speed,
+                          w_a=np.zeros(3) if w_a is None else np.asarray(w_a, float),
+                          w_b=np.zeros(3) if w_b is None else np.asarray(w_b, float))
 
 
 def transition_times(duration: float, T: float) -> np.ndarray:
