@@ -11,7 +11,10 @@ needle's angular velocity is a step in the wrist's joint speeds). Near each end 
 the seam's end frame rotated on at the seam's own body rate, fading out,
 ``A(t) = R_a exp(tau_a(t) w_a)`` and ``B(t) = R_b exp(tau_b(t) w_b)`` with
 ``tau_a = t (1 - x)^3`` and ``tau_b = (t - D) x^3`` (x = t/D: slope 1 at their own end, zero
-at the other), and the needle turns from A to B along the geodesic with a quintic smoothstep
+at the other; the run-on is at most 0.105 D). Measured on the hat: a higher power (faster
+fade) keeps the wrist farther from its limit (joint 5 margin 0.065 rad with the cube, 0.149
+rad with the 6th power) but raises the joint accelerations the 250 Hz streamer sees past its
+10 rad/s^2 default (10.1 with the 4th power); the cube passes both), and the needle turns from A to B along the geodesic with a quintic smoothstep
 sigma(x): ``R(t) = A exp(sigma log(A^-1 B))``. Since sigma and its slope vanish at x = 0 and
 sigma = 1 with zero slope at x = 1, R and its angular velocity equal the seams' at both ends.
 """
