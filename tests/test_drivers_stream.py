@@ -323,3 +323,25 @@ def test_no_controller_on_the_bus_is_a_timeout_before_any_command(proto, tmp_pat
     # Only set-up traffic went out: no command frame, no SYNC.
     cmd_ids = set(range(D.JOINT_CMD, D.JOINT_CMD + 3)) | {0x200 + i for i in range(1, 7)} | {0x080}
     assert sent and not any(m.arbitration_id in cmd_ids for m in sent)
+
+
+def test_cli_logs_every_frame_toward_a_real_controller_without_being_asked(
+        tmp_path, capsys, monkeypatch):
+    """No --mock and no --log: the frames that left are still logged, in the working folder,
+    and the log holds exactly what a listener on the bus saw."""
+    monkeypatch.chdir(tmp_path)
+    good = tmp_path / "t.csv"
+    sine_trajectory(1.0, amplitude=0.05).write(good)
+    with can.Bus(interface="virtual", channel="cli-deflog", receive_own_messages=False) as ear:
+        code = main(["stream", str(good), "--interface", "virtual", "--channel", "cli-deflog",
+                     "--no-progress"])
+        heard = []
+        while (m := ear.recv(timeout=0.05)) is not None:
+            heard.append(m)
+    assert code == 2  # nobody answers on this bus: a timeout during bring-up
+    logs = list(tmp_path.glob("sewtwin-stream-*.log"))
+    assert len(logs) == 1
+    assert f"log           {logs[0].name}" in capsys.readouterr().err
+    sent = [m for m in can.LogReader(str(logs[0])) if not m.is_rx]
+    assert heard and [(m.arbitration_id, bytes(m.data)) for m in sent] == \
+        [(m.arbitration_id, bytes(m.data)) for m in heard]

@@ -63,7 +63,9 @@ def register(sub) -> None:
     p.add_argument("--max-bus-load", type=float, default=0.70, help="refuse above this fraction")
     p.add_argument("--following-error", type=float, default=0.05,
                    help="largest |actual - command| before stopping (rad; m in pose space)")
-    p.add_argument("--log", type=Path, help="CAN log of every frame (.log candump, .blf, .asc)")
+    p.add_argument("--log", type=Path,
+                   help="CAN log of every frame (.log candump, .blf, .asc); without --mock it "
+                        "defaults to ./sewtwin-stream-<UTC time>.log")
     p.add_argument("--mock", action="store_true",
                    help="simulated controller on python-can's virtual bus")
     p.add_argument("--fault", choices=_FAULT_NAMES, help="with --mock: inject this fault")
@@ -132,6 +134,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.fault and not args.mock:
         raise ConfigError("--fault needs --mock", field="--fault")
+    if args.log is None and not args.mock:
+        # Toward a real controller every frame is logged, asked for or not.
+        args.log = Path(time.strftime("sewtwin-stream-%Y%m%d-%H%M%S.log", time.gmtime()))
+        print(f"log           {args.log} (every frame; --log FILE to choose)", file=sys.stderr)
     if not 250.0 <= args.rate <= 1000.0:
         raise ConfigError(f"expected a controller rate of 250..1000 Hz, got {args.rate:g}",
                           field="--rate")
