@@ -13,7 +13,7 @@ from scipy.integrate import quad
 from scipy.optimize import brentq
 from scipy.spatial.transform import Rotation
 
-from twin.cell import load_cell
+from twin.cell import BUILTIN_HAT as BUILTIN, load_cell
 from twin.errors import TrajectoryFileError
 from twin.plan import make_plan
 from twin.positioner import forward_kinematics
@@ -208,6 +208,19 @@ def test_time_strictly_increases_and_segments_join(plan):
     assert traj.t[brim][0] == pytest.approx(crown.duration + 4.0, abs=1e-12)
 
 
+def test_transition_without_duration_runs_at_the_nominal_speed(tmp_path):
+    text = BUILTIN.read_text().replace("    duration_s: 4.0", "    # no duration")
+    p = tmp_path / "free.yaml"
+    p.write_text(text)
+    plan = make_plan(load_cell(p))
+    tr = _seg(plan, "crown-to-brim")
+    T, v = plan.cell.process.T, plan.cell.process.transition_speed
+    assert tr.duration == pytest.approx(
+        np.ceil(tr.stats["length_m"] / v / T - 1e-9) * T, abs=1e-12)
+    speed = np.linalg.norm(tr.path.position(np.linspace(0, tr.duration, 2001), 1), axis=1)
+    assert np.abs(speed - v).max() < 0.05 * v
+
+
 def test_world_pose_is_eq18(cell, plan):
     traj = plan.trajectory
     i = 120
@@ -315,3 +328,36 @@ def test_transition_continues_the_seams_angular_velocity(cell, plan):
                                1, atol=1e-14)
     np.testing.assert_allclose(np.abs(np.sum(sp.path.orientation([D])[0] * brim.q_pbase[0])),
                                1, atol=1e-14)
+
+
+def test_transition_speed_is_smooth_and_joins_the_feed(cell, plan):
+    """Relative to the fabric the lifted needle leaves and arrives at V and in between keeps
+    close to the nominal speed (no bumps from the waypoint spacing)."""
+    sp = _seg(plan, "crown-to-brim")
+    tt = np.linspace(0, sp.duration, 4001)
+    v = np.linalg.norm(sp.path.position(tt, 1), axis=1)
+    V = cell.process.V
+    assert v[0] == pytest.approx(V, rel=1e-12) and v[-1] == pytest.approx(V, rel=1e-12)
+    # one smooth rise and fall (the quintic arc-length profile), no bumps in between
+    turns = np.flatnonzero(np.diff(np.sign(np.diff(v))) != 0)
+    assert len(turns) == 1
+    assert v.max() < 1.5 * sp.stats["length_m"] / sp.duration
+    # the velocity is the derivative of the position (central differences)
+    h = 1e-6
+    mid = tt[100:-100:200]
+    fd = (sp.path.position(mid + h) - sp.path.position(mid - h)) / (2 * h)
+    np.testing.assert_allclose(fd, sp.path.position(mid, 1), atol=1e-7)
+    # and the arc length it travels is the path's length
+    p = sp.path.position(tt)
+    assert np.linalg.norm(np.diff(p, axis=0), axis=1).sum() == pytest.approx(
+        sp.stats["length_m"], rel=1e-6)
+
+
+def test_too_long_a_transition_is_a_planning_error(tmp_path):
+    from twin.errors import PlanningError
+    text = BUILTIN.read_text().replace("    duration_s: 4.0", "    duration_s: 60.0")
+    p = tmp_path / "slow.yaml"
+    p.write_text(text)
+    with pytest.raises(PlanningError) as ei:
+        make_plan(load_cell(p))
+    assert ei.value.field == "segments[1].duration_s" and "without stopping" in ei.value.message

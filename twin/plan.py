@@ -267,10 +267,13 @@ def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPl
     # The needle's angular velocity where the seams stop and start (pbase, rad/s).
     w_a = prev.interp.angular_velocity(np.array([prev.samples.length]), V)[0]
     w_b = nxt.interp.angular_velocity(np.array([0.0]), V)[0]
-    path = plan_transition(prev.p_pbase[-1], V * t_a, prev.q_pbase[-1], nxt.p_pbase[0],
-                           V * t_b, nxt.q_pbase[0], lift=seg.lift, via=seg.via,
-                           speed=proc.transition_speed, duration=seg.duration, T=proc.T,
-                           w_a=w_a, w_b=w_b)
+    try:
+        path = plan_transition(prev.p_pbase[-1], V * t_a, prev.q_pbase[-1], nxt.p_pbase[0],
+                               V * t_b, nxt.q_pbase[0], lift=seg.lift, via=seg.via,
+                               speed=proc.transition_speed, duration=seg.duration, T=proc.T,
+                               w_a=w_a, w_b=w_b)
+    except ValueError as e:
+        raise PlanningError(str(e), file=cell.path, field=f"segments[{i}].duration_s") from e
     t = transition_times(path.duration, proc.T)
     p = path.position(t)
     v = path.position(t, 1)
@@ -283,7 +286,7 @@ def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPl
                                                                    prev.duration)[0],
                         v_end=next_cfg.schedule.velocity([0.0], nxt.duration)[0])
     theta = sched.at(t, path.duration)
-    length = float(_polyline_length(path.position(np.linspace(0, path.duration, 4001))))
+    length = path.length
     stats = {"name": seg.name, "kind": "transition", "samples": int(len(t)),
              "duration_s": path.duration, "length_m": length,
              "max_speed_m_per_s": path.max_speed}
@@ -314,6 +317,3 @@ def _check_continuity(cell: Cell, segs: list) -> None:
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
-
-def _polyline_length(p: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())

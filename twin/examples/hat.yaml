@@ -77,7 +77,8 @@ segments:
     # joint speeds. blend_rad goes from -> to with the neighbouring segments' joint
     # speeds at its ends (quintic, zero acceleration there), so nothing steps.
     positioner: {blend_rad: {from: [0, -pi/2], to: [0, 0]}}
-    duration_s: 4.0
+    duration_s: 4.0                   # (none: length / transition speed, 5.1 s;
+                                      #  the wrist's joint 5 then runs out of range)
     lift_m: 0.015
     via_m:                            # clearance waypoints over the crown, in pbase
       - [-0.0608826, -0.0037333, 0.1624421]

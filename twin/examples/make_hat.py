@@ -126,7 +126,8 @@ def render() -> str:
         "    # joint speeds. blend_rad goes from -> to with the neighbouring segments' joint",
         "    # speeds at its ends (quintic, zero acceleration there), so nothing steps.",
         "    positioner: {blend_rad: {from: [0, -pi/2], to: [0, 0]}}",
-        "    duration_s: 4.0",
+        "    duration_s: 4.0                   # (none: length / transition speed, 5.1 s;",
+        "                                      #  the wrist's joint 5 then runs out of range)",
         f"    lift_m: {LIFT}",
         "    via_m:                            # clearance waypoints over the crown, in pbase",
     ]

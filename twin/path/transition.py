@@ -1,10 +1,14 @@
 """Transitions: the needle lifted, moving from one seam's end to the next seam's start.
 
 Planned in the template frame pbase (the fabric's frame), so the needle keeps its clearance
-from the template however the positioner turns meanwhile. Position: a C2 cubic spline in
-time through ``p_a, p_a + lift n_a, via..., p_b + lift n_b, p_b`` whose end velocities
-equal the seams' feed velocities (V along the tangents), so the needle's velocity relative
-to the fabric is continuous where sewing stops and starts.
+from the template however the positioner turns meanwhile. Position: geometry and timing
+apart. The path is a C2 cubic through ``p_a, p_a + lift n_a, via..., p_b + lift n_b, p_b``
+(chord-length parameter) leaving and arriving along the seams' tangents; it is travelled by
+arc length s(t), a quintic from s = 0 at the previous seam's feed to s = L at the next one's
+with zero tangential acceleration at both ends. So the needle's velocity relative to the
+fabric is continuous where sewing stops and starts, and its speed has no bumps from the
+waypoint spacing (a spline timed through the waypoints directly swung between 5 and 8.4
+cm/s on the hat). Without a given duration the transition runs at the nominal speed.
 
 Orientation: the seams' angular velocities continue into the transition too (a step in the
 needle's angular velocity is a step in the wrist's joint speeds). Near each end the frame is
@@ -25,7 +29,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import BPoly, CubicSpline
 from scipy.spatial.transform import Rotation
 
 __all__ = ["TransitionPath", "plan_transition", "transition_times"]
@@ -38,23 +42,27 @@ class TransitionPath:
     Attributes
     ----------
     duration : float, s
-    position : CubicSpline
-        t (s, local) -> p_pbase (3,) m; ``position(t, 1)`` is the velocity (m/s).
+    position : callable
+        ``position(t)`` -> p_pbase (n, 3) m at local times t (n,) s; ``position(t, 1)`` is the
+        velocity (m/s), like a scipy spline.
     q_a, q_b : (4,) ndarray
         Needle orientations in pbase at the start and end (scalar-last).
     max_speed : float, m/s
         Largest needle speed relative to the template (sampled densely).
     w_a, w_b : (3,) ndarray, rad/s
         Angular velocities of the needle in pbase at the start and end (the seams').
+    length : float, m
+        Arc length of the path.
     """
 
     duration: float
-    position: CubicSpline
+    position: object
     q_a: np.ndarray
     q_b: np.ndarray
     max_speed: float
     w_a: np.ndarray = field(default_factory=lambda: np.zeros(3))
     w_b: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    length: float = 0.0
 
     def orientation(self, t) -> np.ndarray:
         """Needle orientation (n, 4) in pbase at local times ``t`` (n,) in s."""
@@ -97,26 +105,36 @@ def plan_transition(p_a, v_a, q_a, p_b, v_b, q_b, *, lift: float, via=None,
     speed : float, m/s
         Nominal speed used to choose the duration when ``duration`` is None.
     duration : float or None, s
-        Duration of the move. None: the waypoint polyline's length / ``speed``, times 1.25 for
-        the curve's extra length, rounded up to a whole number of sampling periods.
+        Duration of the move. None: the path's length / ``speed``, rounded up to a whole number
+        of sampling periods.
     T : float, s
         Sampling time (the duration is rounded to it).
 
     Returns
     -------
     TransitionPath
+
+    Raises
+    ------
+    ValueError
+        A duration so long that the needle would have to stop or turn back on the way.
     """
     p_a, p_b = np.asarray(p_a, float), np.asarray(p_b, float)
     q_a, q_b = np.asarray(q_a, float), np.asarray(q_b, float)
     n_a = -Rotation.from_quat(q_a).as_matrix()[:, 2]
     n_b = -Rotation.from_quat(q_b).as_matrix()[:, 2]
     via = np.zeros((0, 3)) if via is None else np.asarray(via, float).reshape(-1, 3)
+    # The needle rises (and later sinks) along the fabric normal while it keeps moving along
+    # the seam: the lift points sit `lift` out and `lift` ahead (behind), so the path turns on
+    # a radius of about `lift` instead of folding back on itself.
+    ta0 = np.asarray(v_a, float) / max(float(np.linalg.norm(v_a)), 1e-300)
+    tb0 = np.asarray(v_b, float) / max(float(np.linalg.norm(v_b)), 1e-300)
     pts = [p_a]
     if lift > 0:
-        pts.append(p_a + lift * n_a)
+        pts.append(p_a + lift * (n_a + ta0))
     pts.extend(via)
     if lift > 0:
-        pts.append(p_b + lift * n_b)
+        pts.append(p_b + lift * (n_b - tb0))
     pts.append(p_b)
     pts = np.asarray(pts)
     chords = np.linalg.norm(np.diff(pts, axis=0), axis=1)
@@ -126,17 +144,92 @@ def plan_transition(p_a, v_a, q_a, p_b, v_b, q_b, *, lift: float, via=None,
         # Same start and end, nothing between: a pause in place.
         pts = np.vstack([p_a, p_b + 1e-12])
         chords = np.array([1e-12])
+    v_a, v_b = np.asarray(v_a, float), np.asarray(v_b, float)
+    sa, sb = float(np.linalg.norm(v_a)), float(np.linalg.norm(v_b))
+    # Geometry first: a C2 cubic through the waypoints in a chord-length parameter lam (m),
+    # leaving and arriving along the seams' feed directions with |dG/dlam| = 1 there.
+    lam = np.concatenate([[0.0], np.cumsum(chords)])
+    ta = v_a / sa if sa > 0 else (pts[1] - pts[0]) / chords[0]
+    tb = v_b / sb if sb > 0 else (pts[-1] - pts[-2]) / chords[-1]
+    geom = CubicSpline(lam, pts, bc_type=((1, ta), (1, tb)))
+    table = _ArcTable(geom, lam)
+    L = table.length
+    # Then timing: arc length s(t) from 0 to L, leaving at the previous seam's speed and
+    # arriving at the next one's, zero tangential acceleration at both ends (quintic).
     if duration is None:
-        duration = max(T, math.ceil(1.25 * chords.sum() / speed / T - 1e-9) * T)
-    knots = np.concatenate([[0.0], np.cumsum(chords)]) / chords.sum() * duration
-    spline = CubicSpline(knots, pts, bc_type=((1, np.asarray(v_a, float)),
-                                              (1, np.asarray(v_b, float))))
+        duration = max(T, math.ceil(L / speed / T - 1e-9) * T)
+    s_of_t = BPoly.from_derivatives([0.0, duration], [[0.0, sa, 0.0], [L, sb, 0.0]])
     tt = np.linspace(0.0, duration, 2001)
-    max_speed = float(np.linalg.norm(spline(tt, 1), axis=1).max())
-    return TransitionPath(duration=float(duration), position=spline, q_a=q_a, q_b=q_b,
+    sdot = s_of_t.derivative()(tt)
+    if sdot.min() <= 0:
+        lo = L / (2.0 * max(sa, sb, 1e-12))
+        raise ValueError(f"a {duration:.3g} s transition over {L:.4g} m cannot leave and arrive "
+                         f"at the seams' speeds without stopping; choose a duration under "
+                         f"about {lo * 1.6:.3g} s (or none)")
+    path = _TimedPath(geom, table, s_of_t, duration)
+    max_speed = float(np.abs(sdot).max())
+    return TransitionPath(duration=float(duration), position=path, q_a=q_a, q_b=q_b,
                           max_speed=max_speed,
                           w_a=np.zeros(3) if w_a is None else np.asarray(w_a, float),
-                          w_b=np.zeros(3) if w_b is None else np.asarray(w_b, float))
+                          w_b=np.zeros(3) if w_b is None else np.asarray(w_b, float),
+                          length=L)
+
+
+class _ArcTable:
+    """Arc length of a curve G(lam) and its inverse, to rounding (Gauss-Legendre + Newton)."""
+
+    _NODES = np.polynomial.legendre.leggauss(10)
+
+    def __init__(self, geom: CubicSpline, lam: np.ndarray, per_piece: int = 64):
+        self.geom = geom
+        grid = np.concatenate([np.linspace(a, b, per_piece, endpoint=False)
+                               for a, b in zip(lam[:-1], lam[1:])] + [lam[-1:]])
+        self.grid = grid
+        self.s_grid = np.concatenate([[0.0], np.cumsum(self._gl(grid[:-1], grid[1:]))])
+        self.length = float(self.s_grid[-1])
+
+    def _gl(self, a, b):
+        x, w = self._NODES
+        mid, half = 0.5 * (a + b), 0.5 * (b - a)
+        nodes = mid[None, :] + half[None, :] * x[:, None]
+        sp = np.linalg.norm(self.geom(nodes.ravel(), 1), axis=1).reshape(nodes.shape)
+        return half * (w[:, None] * sp).sum(axis=0)
+
+    def s(self, lam):
+        """Arc length (m) from the start to each lam (n,)."""
+        k = np.clip(np.searchsorted(self.grid, lam, side="right") - 1, 0, len(self.grid) - 2)
+        return self.s_grid[k] + self._gl(self.grid[k], lam)
+
+    def lam(self, s):
+        """Parameter (n,) at arc lengths s (n,) in m: table seed, then Newton on s(lam) = s."""
+        s = np.clip(np.asarray(s, float), 0.0, self.length)
+        lam = np.interp(s, self.s_grid, self.grid)
+        for _ in range(4):
+            lam = lam - (self.s(lam) - s) / np.linalg.norm(self.geom(lam, 1), axis=1)
+            lam = np.clip(lam, self.grid[0], self.grid[-1])
+        return lam
+
+
+class _TimedPath:
+    """p(t) = G(lam(s(t))) with its time derivative; called like a scipy spline: (t, nu)."""
+
+    def __init__(self, geom, table, s_of_t, duration):
+        self.geom, self.table, self.s_of_t, self.duration = geom, table, s_of_t, duration
+        self._sdot = s_of_t.derivative()
+
+    def __call__(self, t, nu: int = 0):
+        t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
+        scalar = t.ndim == 0
+        t = np.atleast_1d(t)
+        lam = self.table.lam(self.s_of_t(t))
+        if nu == 0:
+            out = self.geom(lam)
+        elif nu == 1:
+            d = self.geom(lam, 1)
+            out = d / np.linalg.norm(d, axis=1, keepdims=True) * self._sdot(t)[:, None]
+        else:
+            raise ValueError(f"Expected nu 0 or 1, got {nu}")
+        return out[0] if scalar else out
 
 
 def transition_times(duration: float, T: float) -> np.ndarray:
