@@ -87,6 +87,7 @@ class PositionerSpec:
 
     @property
     def n_joints(self) -> int:
+        """Number of positioner joints m."""
         return len(self.dh)
 
 

@@ -24,6 +24,7 @@ LIFT = 0.015                                     # m, needle clearance in the tr
 
 
 def crown_points():
+    """Crown seam points (10, 3) m in pbase and outward normals (10, 3), in the x-z plane."""
     b = np.radians(CROWN_BETA_DEG)
     p = np.column_stack([A * np.cos(b), np.zeros_like(b), ZB + H * np.sin(b)])
     n = np.column_stack([np.cos(b) / A, np.zeros_like(b), np.sin(b) / H])
@@ -31,6 +32,7 @@ def crown_points():
 
 
 def brim_points():
+    """Brim seam points (14, 3) m in pbase, clockwise round the oval, and outward normals."""
     f = np.radians(BRIM_PHI_DEG)
     p = np.column_stack([A * np.cos(f), B * np.sin(f), np.full_like(f, ZB)])
     n = np.column_stack([np.cos(f) / A, np.sin(f) / B, np.zeros_like(f)])
@@ -38,6 +40,7 @@ def brim_points():
 
 
 def transition_via():
+    """Clearance waypoints (3, 3) m in pbase for the crown-to-brim transition."""
     # Over the crown on an ellipsoid offset by the lift, from the crown seam's end
     # (longitude 180 deg, past the apex) down to the brim seam's start (longitude 212 deg).
     lon = np.radians([184, 194, 204])
@@ -53,6 +56,7 @@ def _vec(v, nd=7):
 
 
 def render() -> str:
+    """The text of hat.yaml."""
     cp, cn = crown_points()
     bp, bn = brim_points()
     lines = [
