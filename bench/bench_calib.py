@@ -1,12 +1,22 @@
 """Calibration accuracy bench: the issue's synthetic conditions over many seeds, and the twin.
 
-Run: ``python bench/bench_calib.py [--seeds 40] [--views 12] [--no-twin]``
+Run: ``python bench/bench_calib.py [--seeds 40] [--views 12] [--eye-in-hand-seeds 10] [--no-twin]``
 
 Per seed: a rendered fixed-camera session (1280x960, f = 1000 px, noise 2 grey levels, blur
 0.3-0.8 px, markers 0.4-0.8 m from the camera, joint 1 spread over its range), solved by the
 joint estimator and by the baseline (average of single-view solvePnP, best IPPE branch), then
 again with 20 % of the views corrupted. The camera pose is known to 0.2 mm / 0.02 deg per
 axis (and the solver is told so), so coverage tests the propagated uncertainty too.
+
+Eye-in-hand comparison (``--eye-in-hand-seeds``): the same image conditions, but the camera
+rides on the flange and every view has its own arm pose (camera around the template at any
+azimuth, 50 deg above the horizon, rolled +-40 deg). The joint eye-in-hand solve (T_world_temp
+and T_flange_cam, arm poses exact) is compared with the average of single-view solvePnP results
+``T_world_flange_k @ T_flange_cam @ T_cam_temp_k``, the baseline being told T_flange_cam exactly
+(as the fixed-camera baseline is told T_world_cam exactly) and averaged by the same function.
+The joint fit told T_flange_cam exactly is printed too (like for like with the baseline).
+The spread of viewing directions (camera to the detected points' centroid, world frame) is
+printed for both modes.
 """
 
 from __future__ import annotations
@@ -17,15 +27,137 @@ import time
 import numpy as np
 
 from calibration.layout import load_layout
-from calibration.solve import estimate_T_world_temp, pose_error, single_view_average
+from calibration.solve import (CameraModel, View, estimate_T_world_temp, pose_error,
+                               single_view_average)
 from calibration.synthetic import corrupt_views, make_session
 from twin.cell import load_cell
+from twin.positioner import forward_kinematics
+from twin.transforms import apply_transform, invert_transform
+
+
+def view_direction_spread_deg(T_world_cams, layout, views, T_world_pbases) -> tuple[float, float]:
+    """Spread of the viewing directions in world: (max pairwise angle, RMS angle to the mean), deg.
+
+    A view's direction is the unit vector from its camera centre to the centroid of its
+    detected layout points, in world.
+
+    Parameters
+    ----------
+    T_world_cams : (n, 4, 4) array_like, m
+        Camera pose of each view in world.
+    layout : MarkerLayout
+    views : sequence of n View
+        Their detections give the points used.
+    T_world_pbases : (n, 4, 4) array_like, m
+        Template frame of each view in world (T_world_temp @ FK(theta_k)).
+    """
+    d = []
+    for T_wc, v, T_wp in zip(T_world_cams, views, T_world_pbases):
+        c = apply_transform(T_wp, layout.points_pbase[v.detection.point_idx]).mean(axis=0)
+        u = c - T_wc[:3, 3]
+        d.append(u / np.linalg.norm(u))
+    d = np.array(d)
+    pair = np.degrees(np.arccos(np.clip(d @ d.T, -1.0, 1.0)))
+    m = d.mean(axis=0)
+    m /= np.linalg.norm(m)
+    to_mean = np.degrees(np.arccos(np.clip(d @ m, -1.0, 1.0)))
+    return float(pair.max()), float(np.sqrt(np.mean(to_mean ** 2)))
+
+
+def eye_in_hand_session(layout, dh, rng, *, n_views: int, T_last_pbase, blur_px=(0.3, 0.8),
+                        noise_sigma: float = 2.0, supersample: int = 3,
+                        dist_range=(0.4, 0.8), min_points: int = 20, max_tries: int = 2000):
+    """Rendered eye-in-hand session under make_session's image conditions.
+
+    The camera is on the flange at a fixed T_flange_cam; each view has its own arm pose,
+    placing the camera 0.35 m out and 0.42 m up from the template centre at a random azimuth
+    (full circle), looking at the centre (2 cm jitter) and rolled by +-40 deg. Joint 1 is
+    stratified over its range, joint 2 uniform in +-0.9 rad, as in make_session.
+
+    Parameters
+    ----------
+    layout : MarkerLayout
+    dh : positioner DH table
+    rng : numpy Generator
+    n_views : int
+    T_last_pbase : (4, 4) array_like
+    blur_px : (float, float)
+        Per-view Gaussian blur sigma drawn uniformly from this range, px.
+    noise_sigma : float
+        Grey-level noise.
+    supersample : int
+    dist_range : (float, float)
+        Every layout point of an accepted view lies this far from the camera, m.
+    min_points : int
+        Views with fewer detected points are re-drawn.
+    max_tries : int
+
+    Returns
+    -------
+    dict
+        T_world_temp (4, 4) truth, T_flange_cam (4, 4) truth, views (list of View with exact
+        T_world_flange), T_world_cams (n, 4, 4), T_world_pbases (n, 4, 4), distances_m (n, 2)
+        nearest and farthest layout point per view (m), camera (CameraModel).
+    """
+    from scipy.spatial.transform import Rotation
+
+    from calibration.detect import Detector
+    from calibration.render import PinholeCamera, render_view
+    from calibration.synthetic import _visible_ok, hat_occluder, look_at, perturb_transform
+    from twin.positioner import forward_kinematics
+
+    camera = PinholeCamera.simple()
+    T0 = np.eye(4)
+    T0[:3, 3] = [0.55, 0.0, 0.25]
+    T_world_temp = perturb_transform(T0, rng, 0.005, np.radians(2.0))
+    centre = apply_transform(T_world_temp, [0.0, 0.0, 0.1])
+    # Same camera mount as make_point_session's eye-in-hand default.
+    T_flange_cam = np.eye(4)
+    T_flange_cam[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    T_flange_cam[:3, 3] = [0.03, -0.02, 0.10]
+    detector, occluder = Detector(layout), hat_occluder()
+    lo, hi = np.array([-np.pi, -0.9]), np.array([np.pi, 0.9])
+    views, cams, pbases, dists = [], [], [], []
+    tries = 0
+    while len(views) < n_views:
+        tries += 1
+        if tries > max_tries:
+            raise RuntimeError(f"could only place {len(views)} of {n_views} views")
+        th = lo + (hi - lo) * rng.uniform(size=2)
+        th[0] = lo[0] + (hi[0] - lo[0]) * ((len(views) + rng.uniform()) / n_views)
+        az = rng.uniform(-np.pi, np.pi)
+        eye = centre + np.array([0.35 * np.cos(az), 0.35 * np.sin(az), 0.42])
+        T_wc = look_at(eye, centre + rng.normal(0, 0.02, 3))
+        T_wc[:3, :3] = T_wc[:3, :3] @ Rotation.from_euler(
+            "z", rng.uniform(-40, 40), degrees=True).as_matrix()
+        T_wp = T_world_temp @ forward_kinematics(dh, th, T_last_pbase)
+        T_cp = invert_transform(T_wc) @ T_wp
+        ok, d = _visible_ok(layout, camera, T_cp, np.cos(np.radians(55)), dist_range)
+        if not ok:
+            continue
+        img = render_view(layout, camera, T_cp, supersample=supersample,
+                          blur_sigma_px=rng.uniform(*blur_px), noise_sigma=noise_sigma,
+                          rng=rng, occluder=occluder)
+        det = detector(img)
+        if len(det) < min_points:
+            continue
+        views.append(View(f"view{len(views):02d}", det, th,
+                          T_world_flange=T_wc @ invert_transform(T_flange_cam)))
+        cams.append(T_wc)
+        pbases.append(T_wp)
+        dists.append(d)
+    return dict(T_world_temp=T_world_temp, T_flange_cam=T_flange_cam, views=views,
+                T_world_cams=np.array(cams), T_world_pbases=np.array(pbases),
+                distances_m=np.array(dists), camera=CameraModel(camera.K, camera.dist,
+                                                                camera.size))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=40)
     ap.add_argument("--views", type=int, default=12)
+    ap.add_argument("--eye-in-hand-seeds", type=int, default=10,
+                    help="seeds of the eye-in-hand joint-vs-average comparison (0: skip)")
     ap.add_argument("--no-twin", action="store_true")
     args = ap.parse_args()
     cell = load_cell()
@@ -39,7 +171,6 @@ def main() -> None:
         s = make_session(layout, dh, rng, n_views=args.views, T_last_pbase=T_lp,
                          camera_sigma_m=sm, camera_sigma_rad=sr)
         s_exact = s.T_world_cam   # for the accuracy figure, tell the solver the true camera
-        from calibration.solve import View
         exact = [View(v.name, v.detection, v.theta, T_world_cam=s_exact) for v in s.views]
         r0 = estimate_T_world_temp(layout, s.camera_model, exact, dh, T_lp)
         e0 = pose_error(r0.T_world_temp, s.T_world_temp)
@@ -57,12 +188,24 @@ def main() -> None:
                          cover0=r0.contains(s.T_world_temp), cover1=r1.contains(s.T_world_temp),
                          chi1=r1.mahalanobis2(s.T_world_temp),
                          c_mm=e2[0], c_deg=e2[1], cb_mm=b2[0], cb_deg=b2[1],
-                         dmin=s.distances_m.min(), dmax=s.distances_m.max()))
+                         dmin=s.distances_m.min(), dmax=s.distances_m.max(),
+                         spread=view_direction_spread_deg(
+                             [s.T_world_cam] * len(exact), layout, exact,
+                             s.T_world_temp @ forward_kinematics(dh, s.thetas, T_lp))[0]))
         print(f"seed {seed:2d}: err {e0[0]:.4f} mm {e0[1]:.5f} deg rms {r0.rms_px:.3f} px | "
               f"baseline {b0[0]:.4f} mm {b0[1]:.5f} deg | corrupted {e2[0]:.4f} mm "
               f"{e2[1]:.5f} deg (baseline {b2[0]:.2f} mm {b2[1]:.3f} deg) | 3-sigma "
               f"{'in' if rows[-1]['cover0'] else 'OUT'} / with camera sigma "
               f"{'in' if rows[-1]['cover1'] else 'OUT'}", flush=True)
+    if rows:
+        summary(rows, args, t0)
+    if args.eye_in_hand_seeds > 0:
+        eye_in_hand(layout, dh, T_lp, args.eye_in_hand_seeds, args.views)
+    if not args.no_twin:
+        twin(cell, layout)
+
+
+def summary(rows, args, t0) -> None:
     R = {k: np.array([r[k] for r in rows]) for k in rows[0]}
     n = len(rows)
     print(f"\n{n} seeds x {args.views} views, {time.time() - t0:.0f} s; markers "
@@ -80,8 +223,56 @@ def main() -> None:
           f"{R['b_deg'].mean() / R['e_deg'].mean():.1f}x rotation; corrupted: "
           f"{R['cb_mm'].mean() / R['c_mm'].mean():.0f}x position, "
           f"{R['cb_deg'].mean() / R['c_deg'].mean():.0f}x rotation")
-    if not args.no_twin:
-        twin(cell, layout)
+    print(f"fixed camera: viewing directions in world (camera to detected points' centroid) "
+          f"spread by at most {R['spread'].max():.1f} deg (max pairwise angle, worst seed; the "
+          f"camera axis itself never moves), so the views' depth-dominated errors line up")
+
+
+def eye_in_hand(layout, dh, T_lp, n_seeds: int, n_views: int) -> None:
+    """Joint eye-in-hand solve vs the average of single-view solvePnP, on rendered images."""
+    rows = []
+    t0 = time.time()
+    print(f"\neye-in-hand, {n_seeds} seeds x {n_views} views (baseline told T_flange_cam "
+          f"exactly, as the fixed-camera baseline is told T_world_cam exactly)")
+    for seed in range(n_seeds):
+        rng = np.random.default_rng(10_000 + seed)
+        s = eye_in_hand_session(layout, dh, rng, n_views=n_views, T_last_pbase=T_lp)
+        truth, T_fc, views = s["T_world_temp"], s["T_flange_cam"], s["views"]
+        r = estimate_T_world_temp(layout, s["camera"], views, dh, T_lp)
+        e = pose_error(r.T_world_temp, truth)
+        # Per-view camera poses with the true hand-eye: T_world_cam_k = T_world_flange_k @
+        # T_flange_cam, so single_view_average computes T_world_flange_k @ T_flange_cam @
+        # T_cam_temp_k and averages exactly as in the fixed-camera baseline.
+        told = [View(v.name, v.detection, v.theta, T_world_cam=v.T_world_flange @ T_fc)
+                for v in views]
+        b = pose_error(single_view_average(layout, s["camera"], told, dh, T_lp), truth)
+        k = pose_error(estimate_T_world_temp(layout, s["camera"], told, dh, T_lp).T_world_temp,
+                       truth)
+        spread, spread_rms = view_direction_spread_deg(s["T_world_cams"], layout, views,
+                                                       s["T_world_pbases"])
+        rows.append(dict(e_mm=e[0], e_deg=e[1], b_mm=b[0], b_deg=b[1], k_mm=k[0], k_deg=k[1],
+                         rms=r.rms_px, spread=spread, spread_rms=spread_rms,
+                         fc=pose_error(r.T_flange_cam, T_fc),
+                         dmin=s["distances_m"].min(), dmax=s["distances_m"].max()))
+        print(f"eye-in-hand seed {seed:2d}: joint {e[0]:.4f} mm {e[1]:.5f} deg rms "
+              f"{r.rms_px:.3f} px (T_flange_cam off {rows[-1]['fc'][0]:.3f} mm) | joint with "
+              f"T_flange_cam told {k[0]:.4f} mm {k[1]:.5f} deg | baseline {b[0]:.4f} mm "
+              f"{b[1]:.5f} deg | view spread {spread:.0f} deg", flush=True)
+    R = {k: np.array([r[k] for r in rows]) for k in rows[0] if k != "fc"}
+    print(f"eye-in-hand: {n_seeds} seeds, {time.time() - t0:.0f} s; markers "
+          f"{R['dmin'].min():.2f}-{R['dmax'].max():.2f} m from the camera; viewing directions "
+          f"in world spread by {np.median(R['spread']):.0f} deg (median max pairwise angle; "
+          f"RMS {np.median(R['spread_rms']):.0f} deg from the mean direction)")
+    print(f"eye-in-hand: joint mean error {R['e_mm'].mean():.4f} mm, {R['e_deg'].mean():.5f} deg "
+          f"(max {R['e_mm'].max():.4f} mm, {R['e_deg'].max():.5f} deg, max RMS "
+          f"{R['rms'].max():.3f} px); baseline mean {R['b_mm'].mean():.4f} mm, "
+          f"{R['b_deg'].mean():.5f} deg")
+    print(f"eye-in-hand baseline ratio (mean error of single-view average / joint), clean: "
+          f"{R['b_mm'].mean() / R['e_mm'].mean():.1f}x position, "
+          f"{R['b_deg'].mean() / R['e_deg'].mean():.1f}x rotation (joint also estimates "
+          f"T_flange_cam); joint told T_flange_cam like the baseline: "
+          f"{R['b_mm'].mean() / R['k_mm'].mean():.1f}x position, "
+          f"{R['b_deg'].mean() / R['k_deg'].mean():.1f}x rotation")
 
 
 def twin(cell, layout) -> None:

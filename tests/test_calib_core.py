@@ -153,3 +153,48 @@ def test_too_few_views_and_different_sizes(layout, session):
                v.theta, T_world_cam=v.T_world_cam)
     with pytest.raises(CalibrationError, match="different sizes"):
         estimate_T_world_temp(layout, session.camera_model, session.views[:4] + [odd], DH)
+
+
+def _bench_calib():
+    """bench/bench_calib.py as a module: its rendered eye-in-hand session is the bench's own."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "bench_calib.py"
+    spec = importlib.util.spec_from_file_location("bench_calib", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_eye_in_hand_joint_beats_single_view_average_on_rendered_views(layout):
+    """Two rendered eye-in-hand sessions (the issue's image conditions, 12 views each).
+
+    Baseline: single_view_average with T_world_cam_k = T_world_flange_k @ T_flange_cam (the
+    true hand-eye), i.e. the mean of T_world_flange_k @ T_flange_cam @ T_cam_temp_k. Measured
+    on these seeds: joint (also estimating T_flange_cam) 2.7x better in position, 1.7x in
+    rotation; joint told T_flange_cam 2.6x / 3.8x. Over 40 bench seeds a pair of seeds falls
+    below 1.57x (position) in 5 % of pairs; rotation of the 12-parameter joint fit has no
+    clear factor (5 % of pairs below 0.84x), so it is only required not to lose.
+    """
+    from calibration.solve import View
+
+    bc = _bench_calib()
+    rng = np.random.default_rng(1234)
+    joint, told_joint, base = [], [], []
+    for _ in range(2):
+        s = bc.eye_in_hand_session(layout, DH, rng, n_views=12, T_last_pbase=np.eye(4))
+        truth = s["T_world_temp"]
+        assert s["distances_m"].min() >= 0.4 and s["distances_m"].max() <= 0.8
+        r = estimate_T_world_temp(layout, s["camera"], s["views"], DH)
+        assert r.mode == "eye_in_hand" and r.n_views_used == 12
+        joint.append(pose_error(r.T_world_temp, truth))
+        told = [View(v.name, v.detection, v.theta, T_world_cam=v.T_world_flange @ s["T_flange_cam"])
+                for v in s["views"]]
+        base.append(pose_error(single_view_average(layout, s["camera"], told, DH), truth))
+        told_joint.append(pose_error(
+            estimate_T_world_temp(layout, s["camera"], told, DH).T_world_temp, truth))
+    joint, told_joint, base = (np.sum(a, axis=0) for a in (joint, told_joint, base))
+    assert base[0] >= 1.5 * joint[0], (base, joint)
+    assert base[1] >= joint[1], (base, joint)
+    assert np.all(base >= 1.5 * told_joint), (base, told_joint)
