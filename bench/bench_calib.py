@@ -27,129 +27,13 @@ import time
 import numpy as np
 
 from calibration.layout import load_layout
-from calibration.solve import (CameraModel, View, estimate_T_world_temp, pose_error,
+from calibration.solve import (View, estimate_T_world_temp, pose_error,
                                single_view_average)
-from calibration.synthetic import corrupt_views, make_session
+from calibration.synthetic import (corrupt_views, eye_in_hand_session, make_session,
+                                   view_direction_spread_deg)
 from twin.cell import load_cell
 from twin.positioner import forward_kinematics
-from twin.transforms import apply_transform, invert_transform
-
-
-def view_direction_spread_deg(T_world_cams, layout, views, T_world_pbases) -> tuple[float, float]:
-    """Spread of the viewing directions in world: (max pairwise angle, RMS angle to the mean), deg.
-
-    A view's direction is the unit vector from its camera centre to the centroid of its
-    detected layout points, in world.
-
-    Parameters
-    ----------
-    T_world_cams : (n, 4, 4) array_like, m
-        Camera pose of each view in world.
-    layout : MarkerLayout
-    views : sequence of n View
-        Their detections give the points used.
-    T_world_pbases : (n, 4, 4) array_like, m
-        Template frame of each view in world (T_world_temp @ FK(theta_k)).
-    """
-    d = []
-    for T_wc, v, T_wp in zip(T_world_cams, views, T_world_pbases):
-        c = apply_transform(T_wp, layout.points_pbase[v.detection.point_idx]).mean(axis=0)
-        u = c - T_wc[:3, 3]
-        d.append(u / np.linalg.norm(u))
-    d = np.array(d)
-    pair = np.degrees(np.arccos(np.clip(d @ d.T, -1.0, 1.0)))
-    m = d.mean(axis=0)
-    m /= np.linalg.norm(m)
-    to_mean = np.degrees(np.arccos(np.clip(d @ m, -1.0, 1.0)))
-    return float(pair.max()), float(np.sqrt(np.mean(to_mean ** 2)))
-
-
-def eye_in_hand_session(layout, dh, rng, *, n_views: int, T_last_pbase, blur_px=(0.3, 0.8),
-                        noise_sigma: float = 2.0, supersample: int = 3,
-                        dist_range=(0.4, 0.8), min_points: int = 20, max_tries: int = 2000):
-    """Rendered eye-in-hand session under make_session's image conditions.
-
-    The camera is on the flange at a fixed T_flange_cam; each view has its own arm pose,
-    placing the camera 0.35 m out and 0.42 m up from the template centre at a random azimuth
-    (full circle), looking at the centre (2 cm jitter) and rolled by +-40 deg. Joint 1 is
-    stratified over its range, joint 2 uniform in +-0.9 rad, as in make_session.
-
-    Parameters
-    ----------
-    layout : MarkerLayout
-    dh : positioner DH table
-    rng : numpy Generator
-    n_views : int
-    T_last_pbase : (4, 4) array_like
-    blur_px : (float, float)
-        Per-view Gaussian blur sigma drawn uniformly from this range, px.
-    noise_sigma : float
-        Grey-level noise.
-    supersample : int
-    dist_range : (float, float)
-        Every layout point of an accepted view lies this far from the camera, m.
-    min_points : int
-        Views with fewer detected points are re-drawn.
-    max_tries : int
-
-    Returns
-    -------
-    dict
-        T_world_temp (4, 4) truth, T_flange_cam (4, 4) truth, views (list of View with exact
-        T_world_flange), T_world_cams (n, 4, 4), T_world_pbases (n, 4, 4), distances_m (n, 2)
-        nearest and farthest layout point per view (m), camera (CameraModel).
-    """
-    from scipy.spatial.transform import Rotation
-
-    from calibration.detect import Detector
-    from calibration.render import PinholeCamera, render_view
-    from calibration.synthetic import _visible_ok, hat_occluder, look_at, perturb_transform
-    from twin.positioner import forward_kinematics
-
-    camera = PinholeCamera.simple()
-    T0 = np.eye(4)
-    T0[:3, 3] = [0.55, 0.0, 0.25]
-    T_world_temp = perturb_transform(T0, rng, 0.005, np.radians(2.0))
-    centre = apply_transform(T_world_temp, [0.0, 0.0, 0.1])
-    # Same camera mount as make_point_session's eye-in-hand default.
-    T_flange_cam = np.eye(4)
-    T_flange_cam[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
-    T_flange_cam[:3, 3] = [0.03, -0.02, 0.10]
-    detector, occluder = Detector(layout), hat_occluder()
-    lo, hi = np.array([-np.pi, -0.9]), np.array([np.pi, 0.9])
-    views, cams, pbases, dists = [], [], [], []
-    tries = 0
-    while len(views) < n_views:
-        tries += 1
-        if tries > max_tries:
-            raise RuntimeError(f"could only place {len(views)} of {n_views} views")
-        th = lo + (hi - lo) * rng.uniform(size=2)
-        th[0] = lo[0] + (hi[0] - lo[0]) * ((len(views) + rng.uniform()) / n_views)
-        az = rng.uniform(-np.pi, np.pi)
-        eye = centre + np.array([0.35 * np.cos(az), 0.35 * np.sin(az), 0.42])
-        T_wc = look_at(eye, centre + rng.normal(0, 0.02, 3))
-        T_wc[:3, :3] = T_wc[:3, :3] @ Rotation.from_euler(
-            "z", rng.uniform(-40, 40), degrees=True).as_matrix()
-        T_wp = T_world_temp @ forward_kinematics(dh, th, T_last_pbase)
-        T_cp = invert_transform(T_wc) @ T_wp
-        ok, d = _visible_ok(layout, camera, T_cp, np.cos(np.radians(55)), dist_range)
-        if not ok:
-            continue
-        img = render_view(layout, camera, T_cp, supersample=supersample,
-                          blur_sigma_px=rng.uniform(*blur_px), noise_sigma=noise_sigma,
-                          rng=rng, occluder=occluder)
-        det = detector(img)
-        if len(det) < min_points:
-            continue
-        views.append(View(f"view{len(views):02d}", det, th,
-                          T_world_flange=T_wc @ invert_transform(T_flange_cam)))
-        cams.append(T_wc)
-        pbases.append(T_wp)
-        dists.append(d)
-    return dict(T_world_temp=T_world_temp, T_flange_cam=T_flange_cam, views=views,
-                T_world_cams=np.array(cams), T_world_pbases=np.array(pbases),
-                distances_m=np.array(dists), camera=CameraModel(camera.K, camera.dist,
-                                                                camera.size))
+from twin.transforms import apply_transform
 
 
 def main() -> None:

@@ -155,18 +155,6 @@ def test_too_few_views_and_different_sizes(layout, session):
         estimate_T_world_temp(layout, session.camera_model, session.views[:4] + [odd], DH)
 
 
-def _bench_calib():
-    """bench/bench_calib.py as a module: its rendered eye-in-hand session is the bench's own."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "bench" / "bench_calib.py"
-    spec = importlib.util.spec_from_file_location("bench_calib", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_eye_in_hand_joint_beats_single_view_average_on_rendered_views(layout):
     """Two rendered eye-in-hand sessions (the issue's image conditions, 12 views each).
 
@@ -178,12 +166,12 @@ def test_eye_in_hand_joint_beats_single_view_average_on_rendered_views(layout):
     clear factor (5 % of pairs below 0.84x), so it is only required not to lose.
     """
     from calibration.solve import View
+    from calibration.synthetic import eye_in_hand_session
 
-    bc = _bench_calib()
     rng = np.random.default_rng(1234)
     joint, told_joint, base = [], [], []
     for _ in range(2):
-        s = bc.eye_in_hand_session(layout, DH, rng, n_views=12, T_last_pbase=np.eye(4))
+        s = eye_in_hand_session(layout, DH, rng, n_views=12, T_last_pbase=np.eye(4))
         truth = s["T_world_temp"]
         assert s["distances_m"].min() >= 0.4 and s["distances_m"].max() <= 0.8
         r = estimate_T_world_temp(layout, s["camera"], s["views"], DH)
