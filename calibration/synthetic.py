@@ -138,6 +138,14 @@ class Session:
         return CameraModel(self.camera.K, self.camera.dist, self.camera.size)
 
 
+def _random_truth(rng: np.random.Generator) -> np.ndarray:
+    """A true T_world_temp (4, 4) for a synthetic session: the positioner about 0.55 m ahead
+    of the arm and 0.25 m up, perturbed by 5 mm and 2 deg (1-sigma per axis)."""
+    T0 = np.eye(4)
+    T0[:3, 3] = [0.55, 0.0, 0.25]
+    return perturb_transform(T0, rng, 0.005, np.radians(2.0))
+
+
 def _visible_ok(layout, camera, T_cam_pbase, min_cos: float, dist_range) -> tuple[bool, tuple]:
     """Boards facing the camera enough, inside the image, within the distance range."""
     p_cam = apply_transform(T_cam_pbase, layout.points_pbase)
@@ -199,9 +207,7 @@ def make_session(layout: MarkerLayout, dh_rows, rng: np.random.Generator, *, n_v
     camera = camera or PinholeCamera.simple()
     T_last_pbase = np.eye(4) if T_last_pbase is None else np.asarray(T_last_pbase, float)
     if T_world_temp is None:
-        T0 = np.eye(4)
-        T0[:3, 3] = [0.55, 0.0, 0.25]
-        T_world_temp = perturb_transform(T0, rng, 0.005, np.radians(2.0))
+        T_world_temp = _random_truth(rng)
     T_world_temp = np.asarray(T_world_temp, float)
     centre = apply_transform(T_world_temp, [0.0, 0.0, 0.1])   # pbase origin at theta = 0
     eye = centre + np.array([0.08, -0.33, 0.45]) + rng.normal(0, 0.02, 3)
@@ -326,9 +332,7 @@ def make_point_session(layout: MarkerLayout, dh_rows, rng: np.random.Generator, 
     camera = camera or PinholeCamera.simple()
     T_last_pbase = np.eye(4) if T_last_pbase is None else np.asarray(T_last_pbase, float)
     if T_world_temp is None:
-        T0 = np.eye(4)
-        T0[:3, 3] = [0.55, 0.0, 0.25]
-        T_world_temp = perturb_transform(T0, rng, 0.005, np.radians(2.0))
+        T_world_temp = _random_truth(rng)
     T_world_temp = np.asarray(T_world_temp, float)
     centre = apply_transform(T_world_temp, [0.0, 0.0, 0.1])
     if T_flange_cam is None:
@@ -446,9 +450,7 @@ def eye_in_hand_session(layout, dh, rng, *, n_views: int, T_last_pbase, blur_px=
         nearest and farthest layout point per view (m), camera (CameraModel).
     """
     camera = PinholeCamera.simple()
-    T0 = np.eye(4)
-    T0[:3, 3] = [0.55, 0.0, 0.25]
-    T_world_temp = perturb_transform(T0, rng, 0.005, np.radians(2.0))
+    T_world_temp = _random_truth(rng)
     centre = apply_transform(T_world_temp, [0.0, 0.0, 0.1])
     # Same camera mount as make_point_session's eye-in-hand default.
     T_flange_cam = np.eye(4)
