@@ -381,7 +381,7 @@ def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) ->
         names.add(name)
         sched = _schedule(ctx, s["positioner"], f"{p}.positioner", m)
         if kind == "transition":
-            if i == 0 or i == len(v) - 1 or s is None:
+            if i == 0 or i == len(v) - 1:
                 raise ctx.err(p, "a transition must stand between two sewing segments")
             dur = None
             if "duration_s" in s:
@@ -392,8 +392,6 @@ def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) ->
                 lift=ctx.number(s.get("lift_m", 0.015), f"{p}.lift_m", nonneg=True),
                 via=via, duration=dur))
             continue
-        if isinstance(out[-1] if out else None, SewSegment):
-            pass  # two seams back to back: the second starts where the first ends (checked below)
         pts = ctx.points(s["points_m"], f"{p}.points_m")
         need = process.degree + 1 if process.fit != "interpolate" else max(2, process.degree + 1)
         if len(pts) < need:
