@@ -393,7 +393,7 @@ def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) ->
                 via=via, duration=dur))
             continue
         pts = ctx.points(s["points_m"], f"{p}.points_m")
-        need = process.degree + 1 if process.fit != "interpolate" else max(2, process.degree + 1)
+        need = process.degree + 1  # a degree-p NURBS needs p + 1 control points
         if len(pts) < need:
             raise ctx.err(f"{p}.points_m", f"expected at least {need} seam points for a degree "
                                            f"{process.degree} NURBS fit, got {len(pts)}")
