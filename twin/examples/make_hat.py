@@ -55,6 +55,15 @@ def _vec(v, nd=7):
     return "[" + ", ".join(f"{x:.{nd}f}" for x in v) + "]"
 
 
+def _seam_lines(points, normals, keys, *, first_label: int, key_comment: str = "") -> list:
+    """YAML lines of a seam's points and its key poses (labels counted from first_label)."""
+    lines = [f"      - {_vec(p)}" for p in points]
+    lines.append("    key_poses:" + key_comment)
+    lines += [f"      - {{point: {i}, label: '{k + first_label}', normal: {_vec(normals[i], 6)}}}"
+              for k, i in enumerate(keys)]
+    return lines
+
+
 def render() -> str:
     """The text of hat.yaml."""
     cp, cn = crown_points()
@@ -118,10 +127,8 @@ def render() -> str:
         "    positioner: {hold_rad: [0, -pi/2]}  # template tilted: the cap's front faces up",
         "    points_m:                         # seam points in pbase",
     ]
-    lines += [f"      - {_vec(p)}" for p in cp]
-    lines += ["    key_poses:                        # normal: outward fabric normal in pbase"]
-    for k, i in enumerate(CROWN_KEYS):
-        lines.append(f"      - {{point: {i}, label: '{k + 1}', normal: {_vec(cn[i], 6)}}}")
+    lines += _seam_lines(cp, cn, CROWN_KEYS, first_label=1,
+                         key_comment="                        # normal: outward fabric normal in pbase")
     lines += [
         "  - name: crown-to-brim               # needle lifted; key point 4 -> 5",
         "    kind: transition",
@@ -144,10 +151,7 @@ def render() -> str:
         "    positioner: {velocity: {start_rad: [0, 0], rate_rad_per_s: [50/360*pi, 0]}}",
         "    points_m:",
     ]
-    lines += [f"      - {_vec(p)}" for p in bp]
-    lines += ["    key_poses:"]
-    for k, i in enumerate(BRIM_KEYS):
-        lines.append(f"      - {{point: {i}, label: '{k + 5}', normal: {_vec(bn[i], 6)}}}")
+    lines += _seam_lines(bp, bn, BRIM_KEYS, first_label=len(CROWN_KEYS) + 1)
     return "\n".join(lines) + "\n"
 
 
