@@ -128,8 +128,6 @@ def make_plan(cell: Cell, *, feed_method: str | None = None,
     proc = cell.process
     feed_method = feed_method or proc.feed_method
     orientation = orientation or proc.orientation
-    file = cell.path
-    segs: list[SegmentPlan] = []
     # Sewing segments first (transitions need both neighbours' end states).
     planned: dict[int, SegmentPlan] = {}
     for i, seg in enumerate(cell.segments):
@@ -143,28 +141,31 @@ def make_plan(cell: Cell, *, feed_method: str | None = None,
 
     # Stitch the segments end to end in time. Sewing segments keep both ends; transitions
     # hold only interior samples; two seams back to back share the joining sample.
-    parts, t0 = [], 0.0
+    parts, starts, t0 = [], [], 0.0
     for i, sp in enumerate(segs):
-        t_local, keep = sp.t, np.ones(len(sp.t), bool)
+        keep = np.ones(len(sp.t), bool)
         if i > 0 and sp.kind == "sew" and segs[i - 1].kind == "sew":
             keep[0] = False
-        parts.append((sp, t0 + t_local[keep], keep))
+        parts.append((sp, keep))
+        starts.append(t0)
         t0 += sp.duration
-    t = np.concatenate([p[1] for p in parts])
-    name = np.concatenate([np.full(int(p[2].sum()), p[0].name, dtype=object) for p in parts])
-    sewing = np.concatenate([np.full(int(p[2].sum()), p[0].kind == "sew") for p in parts])
-    u = np.concatenate([p[0].u[p[2]] for p in parts])
-    p_pbase = np.concatenate([p[0].p_pbase[p[2]] for p in parts])
-    q_pbase = make_continuous(np.concatenate([p[0].q_pbase[p[2]] for p in parts]))
-    theta = np.concatenate([p[0].theta[p[2]] for p in parts])
-    feed = np.concatenate([p[0].feed[p[2]] for p in parts])
+
+    def cat(values) -> np.ndarray:
+        return np.concatenate([values(sp)[keep] for sp, keep in parts])
+
+    t = np.concatenate([t_start + sp.t[keep] for (sp, keep), t_start in zip(parts, starts)])
+    name = cat(lambda sp: np.full(len(sp.t), sp.name, dtype=object))
+    sewing = cat(lambda sp: np.full(len(sp.t), sp.kind == "sew"))
+    u, p_pbase, theta, feed = (cat(lambda sp, a=a: getattr(sp, a))
+                               for a in ("u", "p_pbase", "theta", "feed"))
+    q_pbase = make_continuous(cat(lambda sp: sp.q_pbase))
 
     T_temp_pbase = forward_kinematics(cell.positioner.dh, theta, cell.positioner.T_last_pbase)
     T_pbase_needle = transforms_from_poses(p_pbase, q_pbase)
     T_world_needle = cell.T_world_temp @ T_temp_pbase @ T_pbase_needle  # eq. 18
     q_world = make_continuous(Rotation.from_matrix(T_world_needle[:, :3, :3]).as_quat())
     if np.any(np.diff(t) <= 0):
-        raise PlanningError("internal: sample times do not increase", file=file)
+        raise PlanningError("internal: sample times do not increase", file=cell.path)
     needle_rate = np.where(sewing, 60.0 * feed / proc.d, 0.0)
     meta = {
         "cell": cell.name,
