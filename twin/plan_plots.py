@@ -21,6 +21,31 @@ def _plt():
     return plt
 
 
+def _seam_figure(cell, out_dir, filename: str, variants, draw, decorate) -> Path:
+    """One panel per sewing seam, one curve per planning variant, saved as a PNG.
+
+    variants : sequence of (label, line style, keyword arguments of make_plan)
+    draw(ax, seam_plan, label, style) and decorate(ax, seam_name) fill each panel.
+    """
+    from twin.plan import make_plan
+
+    plt = _plt()
+    sews = [s.name for s in cell.segments if s.kind == "sew"]
+    fig, axes = plt.subplots(len(sews), 1, figsize=(9, 3.2 * len(sews)), squeeze=False,
+                             layout="constrained")
+    for label, style, kwargs in variants:
+        plan = make_plan(cell, **kwargs)
+        for ax, name in zip(axes[:, 0], sews):
+            draw(ax, next(s for s in plan.segments if s.name == name), label, style)
+    for ax, name in zip(axes[:, 0], sews):
+        decorate(ax, name)
+        ax.legend(loc="best")
+    path = Path(out_dir) / filename
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_feed_methods(cell, out_dir) -> Path:
     """Relative step-length error |dS_i - V T| / (V T) along each seam for exact, taylor1
     and taylor2 (dS from Gauss-Legendre arc length; the last clamped step excluded).
@@ -35,30 +60,22 @@ def plot_feed_methods(cell, out_dir) -> Path:
     -------
     Path of ``feed_methods.png``.
     """
-    from twin.plan import make_plan
-
-    plt = _plt()
     V, T = cell.process.V, cell.process.T
-    sews = [s.name for s in cell.segments if s.kind == "sew"]
-    fig, axes = plt.subplots(len(sews), 1, figsize=(9, 3.2 * len(sews)), squeeze=False,
-                             layout="constrained")
-    for method, style in (("exact", "-"), ("taylor1", "--"), ("taylor2", ":")):
-        plan = make_plan(cell, feed_method=method)
-        for ax, name in zip(axes[:, 0], sews):
-            sp = next(s for s in plan.segments if s.name == name)
-            err = np.abs(np.diff(sp.samples.s)[:-1] - V * T) / (V * T)
-            ax.semilogy(sp.samples.t[1:-1], np.maximum(err, 1e-17), style, label=method)
-    for ax, name in zip(axes[:, 0], sews):
+
+    def draw(ax, sp, label, style):
+        err = np.abs(np.diff(sp.samples.s)[:-1] - V * T) / (V * T)
+        ax.semilogy(sp.samples.t[1:-1], np.maximum(err, 1e-17), style, label=label)
+
+    def decorate(ax, name):
         ax.set_title(f"seam '{name}': step length error (V = {V * 100:g} cm/s, T = {T:g} s)")
         ax.set_xlabel("time in seam (s)")
         ax.set_ylabel("|dS - VT| / VT")
         ax.axhline(1e-10, color="k", lw=0.6)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(loc="best")
-    path = Path(out_dir) / "feed_methods.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+
+    variants = [(m, st, {"feed_method": m})
+                for m, st in (("exact", "-"), ("taylor1", "--"), ("taylor2", ":"))]
+    return _seam_figure(cell, out_dir, "feed_methods.png", variants, draw, decorate)
 
 
 def plot_orientation_methods(cell, out_dir) -> Path:
@@ -69,35 +86,26 @@ def plot_orientation_methods(cell, out_dir) -> Path:
     -------
     Path of ``orientation_methods.png``.
     """
-    from twin.plan import make_plan
-
-    plt = _plt()
     V = cell.process.V
-    sews = [s.name for s in cell.segments if s.kind == "sew"]
-    fig, axes = plt.subplots(len(sews), 1, figsize=(9, 3.2 * len(sews)), squeeze=False,
-                             layout="constrained")
-    for method, style in (("slerp", "-"), ("spline", "-")):
-        plan = make_plan(cell, orientation=method)
-        for ax, name in zip(axes[:, 0], sews):
-            sp = next(s for s in plan.segments if s.name == name)
-            s = np.linspace(0.0, sp.samples.length, 2000)
-            w = np.linalg.norm(sp.interp.angular_velocity(s, V), axis=1)
-            ax.plot(s / V, w, style, label=method)
-            if method == "spline":
-                for lab, sk in zip(sp.stats["key_labels"], sp.stats["key_s_m"]):
-                    ax.axvline(sk / V, color="0.7", lw=0.6)
-                    ax.text(sk / V, 1.0, f"key {lab}", fontsize=7, ha="center", va="bottom",
-                            transform=ax.get_xaxis_transform())
-    for ax, name in zip(axes[:, 0], sews):
+
+    def draw(ax, sp, label, style):
+        s = np.linspace(0.0, sp.samples.length, 2000)
+        w = np.linalg.norm(sp.interp.angular_velocity(s, V), axis=1)
+        ax.plot(s / V, w, style, label=label)
+        if label == "spline":
+            for lab, sk in zip(sp.stats["key_labels"], sp.stats["key_s_m"]):
+                ax.axvline(sk / V, color="0.7", lw=0.6)
+                ax.text(sk / V, 1.0, f"key {lab}", fontsize=7, ha="center", va="bottom",
+                        transform=ax.get_xaxis_transform())
+
+    def decorate(ax, name):
         ax.set_title(f"seam '{name}': needle angular speed between key poses", pad=14)
         ax.set_xlabel("time in seam (s)")
         ax.set_ylabel("|omega| (rad/s)")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="best")
-    path = Path(out_dir) / "orientation_methods.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+
+    variants = [(m, "-", {"orientation": m}) for m in ("slerp", "spline")]
+    return _seam_figure(cell, out_dir, "orientation_methods.png", variants, draw, decorate)
 
 
 def plot_plan(plan, out_dir) -> Path:
