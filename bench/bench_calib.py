@@ -33,7 +33,6 @@ from calibration.synthetic import (corrupt_views, eye_in_hand_session, make_sess
                                    view_direction_spread_deg)
 from twin.cell import load_cell
 from twin.positioner import forward_kinematics
-from twin.transforms import apply_transform
 
 
 def main() -> None:
@@ -166,18 +165,13 @@ def twin(cell, layout) -> None:
 
     from calibration.intrinsics import CameraIntrinsics, save_intrinsics
     from calibration.render import PinholeCamera
-    from calibration.synthetic import look_at
     from twin.cli import main as cli
-    from twin.sim.camera import render_calibration_session
-    from twin.transforms import apply_transform
+    from twin.sim.camera import render_calibration_session, twin_calibration_views
 
     rng = np.random.default_rng(1234)
     cam = PinholeCamera.simple()
-    centre = apply_transform(cell.T_world_temp, [0.0, 0.0, 0.1])
-    T_world_cam = look_at(centre + np.array([0.08, -0.33, 0.45]), centre)
     n = 12
-    th = np.column_stack([np.linspace(-np.pi, np.pi, n, endpoint=False) + rng.uniform(0, 0.3, n),
-                          rng.uniform(-0.6, 0.6, n)])
+    T_world_cam, th = twin_calibration_views(cell, n, rng)
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         for ss in (1, 2):

@@ -12,8 +12,9 @@ from calibration.solve import pose_error
 from calibration.synthetic import look_at
 from twin.cell import load_cell
 from twin.cli import main
-from twin.sim.camera import projection_matrix, render_calibration_session, view_matrix
-from twin.transforms import apply_transform, invert_transform
+from twin.sim.camera import (projection_matrix, render_calibration_session, twin_calibration_views,
+                             view_matrix)
+from twin.transforms import invert_transform
 
 
 def test_view_and_projection_matrices_match_opencv_projection():
@@ -40,11 +41,7 @@ def test_twin_images_to_sewtwin_calibrate_write(tmp_path, capsys):
     cell = load_cell()
     layout = load_layout()
     cam = PinholeCamera.simple()
-    centre = apply_transform(cell.T_world_temp, [0.0, 0.0, 0.1])
-    T_world_cam = look_at(centre + np.array([0.08, -0.33, 0.45]), centre)
-    n = 8
-    th = np.column_stack([np.linspace(-np.pi, np.pi, n, endpoint=False) + rng.uniform(0, 0.3, n),
-                          rng.uniform(-0.6, 0.6, n)])
+    T_world_cam, th = twin_calibration_views(cell, 8, rng)
     img_dir = tmp_path / "img"
     info = render_calibration_session(cell, layout, th, T_world_cam, cam.K, cam.size, img_dir,
                                       use_scene=True, supersample=1)

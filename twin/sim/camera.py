@@ -22,7 +22,8 @@ import numpy as np
 
 from twin.transforms import invert_transform
 
-__all__ = ["view_matrix", "projection_matrix", "render", "render_calibration_session"]
+__all__ = ["view_matrix", "projection_matrix", "render", "render_calibration_session",
+           "twin_calibration_views"]
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 TINY_SAMPLE_OFFSET_PX = (0.5, -0.5)   # where TinyRenderer samples, relative to pixel centres
@@ -101,6 +102,36 @@ def render(client: int, T_world_cam, K, size, *, supersample: int = 2,
     grey = rgb @ np.array([0.299, 0.587, 0.114])
     grey = grey.reshape(h, s, w, s).mean(axis=(1, 3))
     return np.clip(np.rint(grey), 0, 255).astype(np.uint8)
+
+
+def twin_calibration_views(cell, n: int, rng: np.random.Generator):
+    """A fixed camera and n positioner angles for rendering calibration views of the cell.
+
+    The camera stands 0.08 m along world x, 0.33 m behind and 0.45 m above the pbase origin
+    at theta = 0, looking at it; joint 1 is spread over its whole turn (jittered by up to
+    0.3 rad), joint 2 uniform in +-0.6 rad, so the boards stay in view.
+
+    Parameters
+    ----------
+    cell : twin.cell.Cell
+    n : int
+        Number of views.
+    rng : numpy Generator
+
+    Returns
+    -------
+    T_world_cam : (4, 4) ndarray, m
+        OpenCV camera frame in world.
+    thetas : (n, 2) ndarray, rad
+    """
+    from calibration.synthetic import look_at
+    from twin.transforms import apply_transform
+
+    centre = apply_transform(cell.T_world_temp, [0.0, 0.0, 0.1])
+    T_world_cam = look_at(centre + np.array([0.08, -0.33, 0.45]), centre)
+    thetas = np.column_stack([np.linspace(-np.pi, np.pi, n, endpoint=False)
+                              + rng.uniform(0, 0.3, n), rng.uniform(-0.6, 0.6, n)])
+    return T_world_cam, thetas
 
 
 def render_calibration_session(cell, layout, thetas, T_world_cam, K, size, out_dir, *,
