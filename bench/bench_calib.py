@@ -26,13 +26,13 @@ import time
 
 import numpy as np
 
-from calibration.layout import load_layout
-from calibration.solve import (View, estimate_T_world_temp, pose_error,
+from sewtwin.calibration.layout import load_layout
+from sewtwin.calibration.solve import (View, estimate_T_world_temp, pose_error,
                                single_view_average)
-from calibration.synthetic import (corrupt_views, eye_in_hand_session, make_session,
+from sewtwin.calibration.synthetic import (corrupt_views, eye_in_hand_session, make_session,
                                    view_direction_spread_deg)
-from twin.cell import load_cell
-from twin.positioner import forward_kinematics
+from sewtwin.cell import load_cell
+from sewtwin.positioner import forward_kinematics
 
 
 def main() -> None:
@@ -163,10 +163,10 @@ def twin(cell, layout) -> None:
     import tempfile
     from pathlib import Path
 
-    from calibration.intrinsics import CameraIntrinsics, save_intrinsics
-    from calibration.render import PinholeCamera
-    from twin.cli import main as cli
-    from twin.sim.camera import render_calibration_session, twin_calibration_views
+    from sewtwin.calibration.intrinsics import CameraIntrinsics, save_intrinsics
+    from sewtwin.calibration.render import PinholeCamera
+    from sewtwin.cli import main as cli
+    from sewtwin.sim.camera import render_calibration_session, twin_calibration_views
 
     rng = np.random.default_rng(1234)
     cam = PinholeCamera.simple()
@@ -184,7 +184,7 @@ def twin(cell, layout) -> None:
             cli(["calibrate", "--images", str(d / "img"), "--intrinsics",
                  str(d / "img" / "camera.yaml"), "--cell", str(d / "cell.yaml"), "--write",
                  "--out", str(d / "res.yaml")])
-            from twin.cell import load_cell as lc
+            from sewtwin.cell import load_cell as lc
             e = pose_error(lc(d / "cell.yaml").T_world_temp, cell.T_world_temp)
             print(f"twin (pybullet TinyRenderer, supersample {ss}, {n} views): error "
                   f"{e[0]:.3f} mm, {e[1]:.4f} deg ({time.time() - t:.0f} s)")

@@ -30,9 +30,9 @@ import numpy as np
 import yaml
 from scipy.integrate import quad
 
-from twin.path.feed import FEED_METHODS, feed_errors, sample_feed
-from twin.path.fit import fit_curve
-from twin.path.nurbs import NurbsCurve
+from sewtwin.path.feed import FEED_METHODS, feed_errors, sample_feed
+from sewtwin.path.fit import fit_curve
+from sewtwin.path.nurbs import NurbsCurve
 
 V_DEFAULT = 0.05
 T_DEFAULT = 0.1
@@ -48,7 +48,7 @@ def _synthetic() -> NurbsCurve:
 
 def _hat_curves() -> tuple[list[tuple[str, NurbsCurve]], float, float]:
     try:
-        text = importlib.resources.files("twin.examples").joinpath("hat.yaml").read_text()
+        text = importlib.resources.files("sewtwin.examples").joinpath("hat.yaml").read_text()
     except (FileNotFoundError, ModuleNotFoundError):
         return [], V_DEFAULT, T_DEFAULT
     cell = yaml.safe_load(text)

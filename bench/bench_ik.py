@@ -18,11 +18,11 @@ import numpy as np
 import pybullet as p
 from scipy.spatial.transform import Rotation
 
-from twin.cell import load_cell
-from twin.plan import plan_cell
-from twin.sim.ik import solve_path
-from twin.sim.scene import Scene
-from twin.transforms import pose_from_transform
+from sewtwin.cell import load_cell
+from sewtwin.plan import plan_cell
+from sewtwin.sim.ik import solve_path
+from sewtwin.sim.scene import Scene
+from sewtwin.transforms import pose_from_transform
 
 ROUNDS = 50
 

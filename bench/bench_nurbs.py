@@ -16,7 +16,7 @@ import time
 import numpy as np
 from geomdl import NURBS
 
-from twin.path.nurbs import NurbsCurve
+from sewtwin.path.nurbs import NurbsCurve
 
 N_OURS = 100_000
 N_GEOMDL = 2_000
@@ -59,7 +59,7 @@ def main() -> int:
     print(f"NURBS degree {DEGREE}, {N_CTRL} control points, random weights 0.5..2, "
           f"random knots; C, C', C'' at {N_OURS} parameters")
     print(f"{'implementation':<34}{'time (s)':>12}")
-    print(f"{'twin.path.NurbsCurve (best of 5)':<34}{best:>12.4f}")
+    print(f"{'sewtwin.path.NurbsCurve (best of 5)':<34}{best:>12.4f}")
     print(f"{'geomdl 5.4 NURBS.Curve.derivatives':<34}{t_geomdl:>12.2f}   "
           f"(timed on {N_GEOMDL} parameters: {t_geomdl_sub:.3f} s, scaled x{N_OURS // N_GEOMDL})")
     print(f"speed ratio geomdl/ours: {ratio:.0f}x  (required >= 100x)")

@@ -17,7 +17,7 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation, RotationSpline, Slerp
 
-from twin.path.orientation import KeyPoseInterpolator, frame_from_tangent_normal, omega_at_keys, \
+from sewtwin.path.orientation import KeyPoseInterpolator, frame_from_tangent_normal, omega_at_keys, \
     omega_jump_at_keys
 
 V = 0.05  # m/s, the paper's feed
@@ -45,8 +45,8 @@ def random_case(rng: np.random.Generator, k: int = 10):
 
 def hat_cases():
     """(name, s_keys, q_keys) for each sewing segment of the built-in hat cell."""
-    from twin.cell import SewSegment, load_cell
-    from twin.path.fit import fit_curve
+    from sewtwin.cell import SewSegment, load_cell
+    from sewtwin.path.fit import fit_curve
 
     cell = load_cell(None)
     proc = cell.process

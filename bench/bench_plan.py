@@ -13,10 +13,10 @@ import time
 import numpy as np
 from scipy.integrate import quad
 
-from twin.cell import load_cell
-from twin.plan import make_plan
-from twin.positioner import forward_kinematics
-from twin.transforms import invert_transform
+from sewtwin.cell import load_cell
+from sewtwin.plan import make_plan
+from sewtwin.positioner import forward_kinematics
+from sewtwin.transforms import invert_transform
 
 
 def best_of(fn, n=7):
@@ -34,7 +34,7 @@ def spiral_cell(cell, turns: int):
     per turn), the positioner holding still."""
     from dataclasses import replace
 
-    from twin.cell import KeyPose, Schedule, SewSegment
+    from sewtwin.cell import KeyPose, Schedule, SewSegment
 
     a, b = cell.template.semi_axes
     phi = np.radians(np.linspace(0.0, -360.0 * turns, 14 * turns + 1))

@@ -22,11 +22,11 @@ import time
 import can
 import numpy as np
 
-from drivers.bus import open_bus
-from drivers.mock import MockController
-from drivers.protocols.dbc import JOINT_CMD, DbcProtocol
-from drivers.streamer import StreamConfig, Streamer
-from drivers.testing import sine_trajectory
+from sewtwin.drivers.bus import open_bus
+from sewtwin.drivers.mock import MockController
+from sewtwin.drivers.protocols.dbc import JOINT_CMD, DbcProtocol
+from sewtwin.drivers.streamer import StreamConfig, Streamer
+from sewtwin.drivers.testing import sine_trajectory
 
 
 class _Listener(threading.Thread):
@@ -114,10 +114,10 @@ def bench(rate: float, seconds: float, realtime: bool) -> dict:
 
 def fault_table() -> None:
     """Every injected fault on both protocols at 250 Hz: detection, stop ramp, resume."""
-    from drivers.mock import FAULTS, FaultSpec, FaultyBus
-    from drivers.mock_cia402 import MockCia402Controller
-    from drivers.protocols.cia402 import Cia402Protocol
-    from drivers.safety import JointLimits, limit_violations
+    from sewtwin.drivers.mock import FAULTS, FaultSpec, FaultyBus
+    from sewtwin.drivers.mock_cia402 import MockCia402Controller
+    from sewtwin.drivers.protocols.cia402 import Cia402Protocol
+    from sewtwin.drivers.safety import JointLimits, limit_violations
 
     print("\nfaults at 250 Hz (6 axes, injected at command 60; periods = first command not sent "
           "- command at which the fault was injected; heartbeat 50 ms)")

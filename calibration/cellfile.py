@@ -2,8 +2,8 @@
 
 The edit is textual: only the top-level ``T_world_temp:`` block (and a
 ``T_world_temp_sigma:`` block if present) is replaced, so comments and formatting elsewhere
-survive. The new text is checked by loading it with :func:`twin.cell.load_cell` before the
-original is replaced (atomically, :func:`twin.fileio.atomic_write`), and the original is
+survive. The new text is checked by loading it with :func:`sewtwin.cell.load_cell` before the
+original is replaced (atomically, :func:`sewtwin.fileio.atomic_write`), and the original is
 kept as ``CELL.yaml.bak``.
 """
 
@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.errors import CalibrationError, ConfigError
-from twin.fileio import atomic_write
-from twin.transforms import pose_from_transform
+from sewtwin.errors import CalibrationError, ConfigError
+from sewtwin.fileio import atomic_write
+from sewtwin.transforms import pose_from_transform
 
 __all__ = ["replace_T_world_temp_text", "write_T_world_temp"]
 
@@ -64,7 +64,7 @@ def replace_T_world_temp_text(text: str, T_world_temp, sigma_position_mm, sigma_
 
     Raises
     ------
-    twin.errors.ConfigError
+    sewtwin.errors.ConfigError
         No top-level ``T_world_temp:`` block in the text.
     """
     lines = text.splitlines(keepends=True)
@@ -99,11 +99,11 @@ def write_T_world_temp(cell_path, T_world_temp, sigma_position_mm, sigma_rotatio
 
     Raises
     ------
-    twin.errors.ConfigError
+    sewtwin.errors.ConfigError
         The file cannot be read, has no T_world_temp block, or the edited file does not
         load back with the new pose (then nothing is written).
     """
-    from twin.cell import load_cell
+    from sewtwin.cell import load_cell
 
     path = Path(cell_path)
     try:

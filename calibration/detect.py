@@ -3,7 +3,7 @@
 Markers of each dictionary are detected once per image (:class:`cv2.aruco.ArucoDetector`),
 then each ChArUco board interpolates and sub-pixel refines its chessboard corners from its
 own markers (:meth:`cv2.aruco.CharucoDetector.detectBoard`). The result maps every found
-point to its global index in :attr:`calibration.layout.MarkerLayout.points_pbase`.
+point to its global index in :attr:`sewtwin.calibration.layout.MarkerLayout.points_pbase`.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calibration.layout import MarkerLayout, aruco_dictionary
+from sewtwin.calibration.layout import MarkerLayout, aruco_dictionary
 
 __all__ = ["Detection", "Detector", "detect"]
 

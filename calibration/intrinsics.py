@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from calibration.layout import BoardSpec
-from twin.errors import CalibrationError, ConfigError
-from twin.fileio import atomic_write
+from sewtwin.calibration.layout import BoardSpec
+from sewtwin.errors import CalibrationError, ConfigError
+from sewtwin.fileio import atomic_write
 
 __all__ = ["CameraIntrinsics", "calibrate_intrinsics", "save_intrinsics", "load_intrinsics",
            "read_image", "default_intrinsics_board"]
@@ -60,7 +60,7 @@ def read_image(path) -> np.ndarray:
 
     Raises
     ------
-    twin.errors.CalibrationError
+    sewtwin.errors.CalibrationError
         Missing or unreadable file.
     """
     import cv2
@@ -98,7 +98,7 @@ def calibrate_intrinsics(images, board: BoardSpec | None = None, *, min_corners:
 
     Raises
     ------
-    twin.errors.CalibrationError
+    sewtwin.errors.CalibrationError
         Fewer than ``min_views`` usable views, or images of different sizes.
     """
     import cv2
@@ -191,7 +191,7 @@ def load_intrinsics(path) -> CameraIntrinsics:
 
     Raises
     ------
-    twin.errors.ConfigError
+    sewtwin.errors.ConfigError
         Missing file or malformed fields (names the field).
     """
     path = Path(path)

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from twin.errors import ConfigError
-from twin.transforms import apply_transform, transform_from_pose
+from sewtwin.errors import ConfigError
+from sewtwin.transforms import apply_transform, transform_from_pose
 
 __all__ = [
     "BoardSpec", "MarkerSpec", "MarkerLayout", "load_layout", "layout_to_yaml",
@@ -39,7 +39,7 @@ def aruco_dictionary(name: str, *, file=None, field: str | None = None):
 
     Raises
     ------
-    twin.errors.ConfigError
+    sewtwin.errors.ConfigError
         Unknown dictionary name.
     """
     import cv2
@@ -205,7 +205,7 @@ def build_layout(name: str, boards, markers, path=None) -> MarkerLayout:
 
     Raises
     ------
-    twin.errors.ConfigError
+    sewtwin.errors.ConfigError
         The same (dictionary, id) used twice, an id outside its dictionary, or a board whose
         markers are larger than its squares.
     """
@@ -273,7 +273,7 @@ def load_layout(path=None) -> MarkerLayout:
 
     Raises
     ------
-    twin.errors.ConfigError
+    sewtwin.errors.ConfigError
         Unreadable file, malformed fields, duplicate ids (message names file and field).
     """
     path = DEFAULT_LAYOUT if path is None else Path(path)
@@ -321,7 +321,7 @@ def load_layout(path=None) -> MarkerLayout:
 
 
 def _pose_node(T) -> dict:
-    from twin.transforms import pose_from_transform
+    from sewtwin.transforms import pose_from_transform
 
     p, q = pose_from_transform(T)
     return {"position_m": [round(float(v), 9) for v in p],

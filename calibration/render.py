@@ -19,7 +19,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from calibration.layout import BoardSpec, MarkerLayout, MarkerSpec, aruco_dictionary
+from sewtwin.calibration.layout import BoardSpec, MarkerLayout, MarkerSpec, aruco_dictionary
 
 __all__ = ["PinholeCamera", "render_view", "project_points", "WHITE", "BLACK", "BACKGROUND"]
 

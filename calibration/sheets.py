@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.layout import BoardSpec, MarkerLayout, aruco_dictionary
+from sewtwin.calibration.layout import BoardSpec, MarkerLayout, aruco_dictionary
 
 __all__ = ["item_image", "write_sheets", "A4_M"]
 

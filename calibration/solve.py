@@ -39,11 +39,11 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from calibration.detect import Detection
-from calibration.layout import MarkerLayout
-from twin.errors import CalibrationError
-from twin.positioner import forward_kinematics
-from twin.transforms import invert_transform
+from sewtwin.calibration.detect import Detection
+from sewtwin.calibration.layout import MarkerLayout
+from sewtwin.errors import CalibrationError
+from sewtwin.positioner import forward_kinematics
+from sewtwin.transforms import invert_transform
 
 __all__ = ["View", "CameraModel", "CalibrationResult", "estimate_T_world_temp",
            "pose_error", "single_view_average", "candidate_poses"]
@@ -295,7 +295,7 @@ def estimate_T_world_temp(layout: MarkerLayout, camera: CameraModel, views, dh_r
     camera : CameraModel
     views : sequence of View
         All with ``T_world_cam`` (fixed camera) or all with ``T_world_flange`` (eye-in-hand).
-    dh_rows : positioner DH table (see :func:`twin.positioner.forward_kinematics`)
+    dh_rows : positioner DH table (see :func:`sewtwin.positioner.forward_kinematics`)
     T_last_pbase : (4, 4) array_like, optional
     sigma_extrinsic_m, sigma_extrinsic_rad : float
         1-sigma of each axis of the known camera pose (fixed) or of each arm pose
@@ -321,7 +321,7 @@ def estimate_T_world_temp(layout: MarkerLayout, camera: CameraModel, views, dh_r
 
     Raises
     ------
-    twin.errors.CalibrationError
+    sewtwin.errors.CalibrationError
         Too few usable views, no consistent initial pose, or inconsistent view data.
     """
     import cv2

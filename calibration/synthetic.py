@@ -3,7 +3,7 @@
 Used by the tests, ``bench/bench_calib.py`` and ``sewtwin calibrate rehearse``. A session is
 a fixed camera looking down at the template from about 0.6 m, the positioner stepped through
 joint angles across its range, and one rendered image per accepted angle
-(:func:`calibration.render.render_view`).
+(:func:`sewtwin.calibration.render.render_view`).
 """
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from calibration.detect import Detection, Detector
-from calibration.layout import MarkerLayout
-from calibration.render import PinholeCamera, project_points, render_view
-from calibration.solve import CameraModel, View, candidate_poses
-from twin.positioner import forward_kinematics
-from twin.transforms import apply_transform, invert_transform
+from sewtwin.calibration.detect import Detection, Detector
+from sewtwin.calibration.layout import MarkerLayout
+from sewtwin.calibration.render import PinholeCamera, project_points, render_view
+from sewtwin.calibration.solve import CameraModel, View, candidate_poses
+from sewtwin.positioner import forward_kinematics
+from sewtwin.transforms import apply_transform, invert_transform
 
 __all__ = ["Session", "look_at", "make_session", "corrupt_views", "perturb_transform",
            "hat_occluder", "eye_in_hand_session", "view_direction_spread_deg"]
@@ -28,9 +28,9 @@ def hat_occluder(semi_axes=(0.100, 0.084), height: float = 0.12, brim_z: float =
                  band_height: float = 0.025):
     """Ray caster for the hat template (half-ellipsoid crown on an elliptic band), in pbase.
 
-    Parameters follow :class:`twin.cell.TemplateSpec` (m). Returns
+    Parameters follow :class:`sewtwin.cell.TemplateSpec` (m). Returns
     ``occluder(origin (3,), dirs (k, 3)) -> (k,)``: the ray parameter of the first hit of the
-    crown or band (``inf`` for a miss), for :func:`calibration.render.render_view`.
+    crown or band (``inf`` for a miss), for :func:`sewtwin.calibration.render.render_view`.
     """
     a, b = float(semi_axes[0]), float(semi_axes[1])
     z0 = brim_z - band_height

@@ -30,12 +30,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from calibration.detect import Detector
-from calibration.intrinsics import read_image
-from calibration.layout import MarkerLayout, _pose
-from calibration.solve import View
-from twin.errors import CalibrationError, ConfigError
-from twin.transforms import pose_from_transform
+from sewtwin.calibration.detect import Detector
+from sewtwin.calibration.intrinsics import read_image
+from sewtwin.calibration.layout import MarkerLayout, _pose
+from sewtwin.calibration.solve import View
+from sewtwin.errors import CalibrationError, ConfigError
+from sewtwin.transforms import pose_from_transform
 
 __all__ = ["Session", "load_session", "write_views_yaml"]
 
@@ -79,7 +79,7 @@ class Session:
         One per image (detections done), in file order.
     images : list of Path
     sigma_extrinsic_m, sigma_extrinsic_rad, sigma_theta_rad : float
-        1-sigma inputs for :func:`calibration.solve.estimate_T_world_temp`.
+        1-sigma inputs for :func:`sewtwin.calibration.solve.estimate_T_world_temp`.
     mode : {"fixed", "eye_in_hand"}
     """
 
@@ -112,9 +112,9 @@ def load_session(folder, layout: MarkerLayout, *, n_joints: int = 2, camera_matr
 
     Raises
     ------
-    twin.errors.ConfigError
+    sewtwin.errors.ConfigError
         Missing or malformed views.yaml.
-    twin.errors.CalibrationError
+    sewtwin.errors.CalibrationError
         Unreadable or missing images, images of different sizes or not matching the
         intrinsics, or no markers found in any image.
     """
@@ -214,7 +214,7 @@ def write_views_yaml(folder, files, thetas, *, T_world_cam=None, T_world_flange=
     T_world_flange : (n, 4, 4) array_like, optional
         Eye-in-hand arm poses.
     """
-    from twin.fileio import atomic_write
+    from sewtwin.fileio import atomic_write
 
     doc: dict = {}
     views = []

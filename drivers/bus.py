@@ -3,7 +3,7 @@
 :func:`open_bus` passes on only what the caller gave, so python-can's own configuration
 (``~/can.conf``, ``can.ini``, the ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE``/... environment
 variables) fills in the rest exactly as it does for python-can's own tools. Any failure becomes
-one :class:`twin.errors.HardwareInitError` raised ``from`` the original exception.
+one :class:`sewtwin.errors.HardwareInitError` raised ``from`` the original exception.
 
 Bus load (:func:`frame_bits`, :func:`bus_load`) uses the worst-case bit-stuffing bound for
 classic CAN frames (Davis, Burns, Bril, Lukkien 2007: ``g + 8 s + 13 + floor((g + 8 s - 1)/4)``
@@ -21,7 +21,7 @@ from typing import Iterable
 
 import can
 
-from twin.errors import HardwareInitError
+from sewtwin.errors import HardwareInitError
 
 __all__ = ["open_bus", "FrameSpec", "frame_bits", "frame_time", "bus_load",
            "CAN_FD_LENGTHS"]

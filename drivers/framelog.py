@@ -37,7 +37,7 @@ class FrameLog:
         try:
             self._writer = can.Logger(str(self.path))
         except (ValueError, OSError) as e:
-            from twin.errors import ConfigError
+            from sewtwin.errors import ConfigError
             raise ConfigError(f"cannot write a CAN log here: {e}", file=self.path) from e
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self.sent = 0
@@ -83,7 +83,7 @@ class FrameLog:
         self._thread.join()
         self._writer.stop()
         if self.error is not None:
-            from twin.errors import HardwareOperationError
+            from sewtwin.errors import HardwareOperationError
             raise HardwareOperationError(f"CAN log incomplete: writing failed "
                                          f"({self.error.__class__.__name__}: {self.error})",
                                          file=self.path) from self.error

@@ -6,7 +6,7 @@ the previous command: one tick of latency), answers every command set with posit
 sends its heartbeat, watches the command stream (E2E counter/CRC, watchdog) and can inject the
 faults listed in :data:`FAULTS`. ``protocol="dbc"`` speaks the sewtwin.dbc stream;
 ``protocol="cia402"`` is a CANopen CiA 402 drive per axis built on canopen's ``LocalNode`` (see
-:mod:`drivers.mock_cia402`).
+:mod:`sewtwin.drivers.mock_cia402`).
 
 Faults on the wire of the streamer's own bus (send errors, bus-off) are injected by wrapping the
 streamer's bus in :class:`FaultyBus`.
@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import can
 import numpy as np
 
-from drivers.protocols import dbc as D
-from drivers.safety import JointLimits
+from sewtwin.drivers.protocols import dbc as D
+from sewtwin.drivers.safety import JointLimits
 
 __all__ = ["FAULTS", "FaultSpec", "MockController", "FaultyBus", "Servo"]
 

@@ -6,7 +6,7 @@ PDO maps -- read from the mapping the host wrote over SDO -- decode every RPDO t
 and encode the TPDOs. So what the streamer sends is checked by an independent CANopen stack.
 The drive model adds the CiA 402 state machine (controlword -> statusword), cyclic
 synchronous position with one SYNC of latency, rate- and acceleration-limited dynamics, an
-RPDO watchdog (EMCY 0x8250), and the faults of :data:`drivers.mock.FAULTS`.
+RPDO watchdog (EMCY 0x8250), and the faults of :data:`sewtwin.drivers.mock.FAULTS`.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ import can
 import canopen
 import numpy as np
 
-from drivers.mock import FaultSpec, Servo
-from drivers.protocols.cia402 import EDS_PATH
-from drivers.safety import JointLimits
+from sewtwin.drivers.mock import FaultSpec, Servo
+from sewtwin.drivers.protocols.cia402 import EDS_PATH
+from sewtwin.drivers.safety import JointLimits
 
 __all__ = ["MockCia402Controller"]
 
@@ -70,7 +70,7 @@ class _Drive:
 class MockCia402Controller:
     """n simulated CiA 402 drives (node ids 1..n) on a virtual bus channel.
 
-    Parameters match :class:`drivers.mock.MockController` (``space`` must be ``"joint"``).
+    Parameters match :class:`sewtwin.drivers.mock.MockController` (``space`` must be ``"joint"``).
     A drive in operation that sees no SYNC for ``max(watchdog_periods, 20 ms)`` faults and
     stops (EMCY 0x8100), as a drive's SYNC monitoring would.
     """

@@ -18,7 +18,7 @@ import yaml
 from scipy.interpolate import PchipInterpolator
 from scipy.spatial.transform import Rotation, Slerp
 
-from twin.errors import ConfigError, SafetyError
+from sewtwin.errors import ConfigError, SafetyError
 
 __all__ = ["JointLimits", "resample", "resample_poses", "check_limits", "limit_violations",
            "approach", "stop_ramp", "retime"]

@@ -19,7 +19,7 @@ Order of work, and why:
    from the held position into the plan's own state (position, velocity, acceleration), so
    there is no jump.
 
-Every frame sent and received goes to the :class:`drivers.framelog.FrameLog`.
+Every frame sent and received goes to the :class:`sewtwin.drivers.framelog.FrameLog`.
 """
 
 from __future__ import annotations
@@ -34,13 +34,13 @@ from typing import Callable
 import can
 import numpy as np
 
-from drivers.bus import bus_load
-from drivers.framelog import FrameLog
-from drivers.protocols import Feedback, Protocol, ProtocolFault, Status
-from drivers.safety import (JointLimits, approach, check_limits, resample, resample_poses,
+from sewtwin.drivers.bus import bus_load
+from sewtwin.drivers.framelog import FrameLog
+from sewtwin.drivers.protocols import Feedback, Protocol, ProtocolFault, Status
+from sewtwin.drivers.safety import (JointLimits, approach, check_limits, resample, resample_poses,
                             stop_ramp)
-from drivers.safety import retime as retime_fn
-from twin.errors import ConfigError, HardwareInitError, SafetyError
+from sewtwin.drivers.safety import retime as retime_fn
+from sewtwin.errors import ConfigError, HardwareInitError, SafetyError
 
 __all__ = ["StreamConfig", "CommandPlan", "StreamResult", "Streamer", "POSE_LIMITS"]
 
@@ -215,7 +215,7 @@ class Streamer:
     Parameters
     ----------
     bus : can.BusABC
-        Open bus (see :func:`drivers.bus.open_bus`).
+        Open bus (see :func:`sewtwin.drivers.bus.open_bus`).
     protocol : Protocol
         Host side of the protocol (``dbc`` or ``cia402``).
     limits : JointLimits
@@ -252,7 +252,7 @@ class Streamer:
     # ------------------------------------------------------------------ planning
     def prepare(self, trajectory, time_scale: float = 1.0, ease: bool = True,
                 retime: bool = False) -> CommandPlan:
-        """Resample and check a :class:`twin.trajectory.Trajectory`; nothing is sent.
+        """Resample and check a :class:`sewtwin.trajectory.Trajectory`; nothing is sent.
 
         Raises
         ------
@@ -282,9 +282,9 @@ class Streamer:
 
         ``time_scale`` >= 1 slows the whole trajectory down (speed override 1/time_scale);
         ``ease`` lets a trajectory that starts or ends in motion start and end at rest along
-        the same path (see :func:`drivers.safety.resample`); ``retime`` (joint space) slows the
+        the same path (see :func:`sewtwin.drivers.safety.resample`); ``retime`` (joint space) slows the
         trajectory down locally where it would exceed a velocity or acceleration limit
-        (:func:`drivers.safety.retime`) instead of refusing it.
+        (:func:`sewtwin.drivers.safety.retime`) instead of refusing it.
         """
         caps = self.protocol.capabilities
         t = np.asarray(t, dtype=float)

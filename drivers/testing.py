@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from twin.trajectory import Trajectory
+from sewtwin.trajectory import Trajectory
 
 __all__ = ["sine_trajectory"]
 

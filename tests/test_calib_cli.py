@@ -10,17 +10,17 @@ import numpy as np
 import pytest
 import yaml
 
-from calibration.intrinsics import (CameraIntrinsics, calibrate_intrinsics,
+from sewtwin.calibration.intrinsics import (CameraIntrinsics, calibrate_intrinsics,
                                     default_intrinsics_board, load_intrinsics, save_intrinsics)
-from calibration.layout import build_layout, load_layout
-from calibration.render import PinholeCamera, render_view
-from calibration.solve import pose_error
-from calibration.synthetic import look_at, make_session
-from calibration.viewsfile import write_views_yaml
-from twin.cell import load_cell
-from twin.cli import main
-from twin.positioner import paper_table1
-from twin.transforms import invert_transform
+from sewtwin.calibration.layout import build_layout, load_layout
+from sewtwin.calibration.render import PinholeCamera, render_view
+from sewtwin.calibration.solve import pose_error
+from sewtwin.calibration.synthetic import look_at, make_session
+from sewtwin.calibration.viewsfile import write_views_yaml
+from sewtwin.cell import load_cell
+from sewtwin.cli import main
+from sewtwin.positioner import paper_table1
+from sewtwin.transforms import invert_transform
 from scipy.spatial.transform import Rotation
 
 
@@ -64,7 +64,7 @@ def test_solve_prints_and_writes_result(folder, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "1-sigma position" in text and "6 of 6 views" in text
     doc = yaml.safe_load(out.read_text())
-    from twin.transforms import transform_from_pose
+    from sewtwin.transforms import transform_from_pose
     T = transform_from_pose(doc["T_world_temp"]["position_m"],
                             doc["T_world_temp"]["quaternion_xyzw"])
     dp, da = pose_error(T, s.T_world_temp)

@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from calibration.detect import Detector
-from calibration.layout import BoardSpec, build_layout, layout_to_yaml, load_layout
-from calibration.render import PinholeCamera, project_points, render_view
-from calibration.solve import estimate_T_world_temp, pose_error, single_view_average
-from calibration.synthetic import (corrupt_views, look_at, make_point_session, make_session)
-from twin.errors import CalibrationError, ConfigError
-from twin.positioner import paper_table1
-from twin.transforms import apply_transform, invert_transform
+from sewtwin.calibration.detect import Detector
+from sewtwin.calibration.layout import BoardSpec, build_layout, layout_to_yaml, load_layout
+from sewtwin.calibration.render import PinholeCamera, project_points, render_view
+from sewtwin.calibration.solve import estimate_T_world_temp, pose_error, single_view_average
+from sewtwin.calibration.synthetic import (corrupt_views, look_at, make_point_session, make_session)
+from sewtwin.errors import CalibrationError, ConfigError
+from sewtwin.positioner import paper_table1
+from sewtwin.transforms import apply_transform, invert_transform
 
 DH = paper_table1()
 
@@ -146,8 +146,8 @@ def test_eye_in_hand_recovers_both_transforms(layout):
 def test_too_few_views_and_different_sizes(layout, session):
     with pytest.raises(CalibrationError, match="too few usable views"):
         estimate_T_world_temp(layout, session.camera_model, session.views[:2], DH)
-    from calibration.detect import Detection
-    from calibration.solve import View
+    from sewtwin.calibration.detect import Detection
+    from sewtwin.calibration.solve import View
     v = session.views[0]
     odd = View("odd", Detection(v.detection.point_idx, v.detection.uv, {}, (640, 480)),
                v.theta, T_world_cam=v.T_world_cam)
@@ -165,8 +165,8 @@ def test_eye_in_hand_joint_beats_single_view_average_on_rendered_views(layout):
     below 1.57x (position) in 5 % of pairs; rotation of the 12-parameter joint fit has no
     clear factor (5 % of pairs below 0.84x), so it is only required not to lose.
     """
-    from calibration.solve import View
-    from calibration.synthetic import eye_in_hand_session
+    from sewtwin.calibration.solve import View
+    from sewtwin.calibration.synthetic import eye_in_hand_session
 
     rng = np.random.default_rng(1234)
     joint, told_joint, base = [], [], []

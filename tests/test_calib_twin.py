@@ -5,16 +5,16 @@ import shutil
 import numpy as np
 import yaml
 
-from calibration.intrinsics import CameraIntrinsics, save_intrinsics
-from calibration.layout import load_layout
-from calibration.render import PinholeCamera
-from calibration.solve import pose_error
-from calibration.synthetic import look_at
-from twin.cell import load_cell
-from twin.cli import main
-from twin.sim.camera import (projection_matrix, render_calibration_session, twin_calibration_views,
+from sewtwin.calibration.intrinsics import CameraIntrinsics, save_intrinsics
+from sewtwin.calibration.layout import load_layout
+from sewtwin.calibration.render import PinholeCamera
+from sewtwin.calibration.solve import pose_error
+from sewtwin.calibration.synthetic import look_at
+from sewtwin.cell import load_cell
+from sewtwin.cli import main
+from sewtwin.sim.camera import (projection_matrix, render_calibration_session, twin_calibration_views,
                              view_matrix)
-from twin.transforms import invert_transform
+from sewtwin.transforms import invert_transform
 
 
 def test_view_and_projection_matrices_match_opencv_projection():
@@ -47,7 +47,7 @@ def test_twin_images_to_sewtwin_calibrate_write(tmp_path, capsys):
                                       use_scene=True, supersample=1)
     assert info["used_scene"]
     # The markers were posed by pybullet's pbase link; it must agree with the DH chain.
-    from twin.positioner import forward_kinematics
+    from sewtwin.positioner import forward_kinematics
     np.testing.assert_allclose(info["T_world_pbase"], cell.T_world_temp @ forward_kinematics(
         cell.positioner.dh, th, cell.positioner.T_last_pbase), atol=1e-5)
     save_intrinsics(img_dir / "camera.yaml", CameraIntrinsics(cam.K, cam.dist, cam.size, 0.0))

@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from twin.cell import BUILTIN_HAT, load_cell
-from twin.errors import ConfigError, PlanningError
-from twin.plan import plan_cell
+from sewtwin.cell import BUILTIN_HAT, load_cell
+from sewtwin.errors import ConfigError, PlanningError
+from sewtwin.plan import plan_cell
 
 HAT = yaml.safe_load(BUILTIN_HAT.read_text())
 
@@ -205,7 +205,7 @@ def test_normal_parallel_to_tangent_is_a_planning_error(tmp_path):
 
 def _run_cli(*args, cwd):
     env = dict(os.environ)
-    return subprocess.run([sys.executable, "-m", "twin.cli", *args], cwd=cwd, env=env,
+    return subprocess.run([sys.executable, "-m", "sewtwin.cli", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=120)
 
 

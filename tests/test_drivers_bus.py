@@ -3,8 +3,8 @@
 import can
 import pytest
 
-from drivers.bus import FrameSpec, bus_load, frame_bits, open_bus
-from twin.errors import HardwareInitError
+from sewtwin.drivers.bus import FrameSpec, bus_load, frame_bits, open_bus
+from sewtwin.errors import HardwareInitError
 
 
 def test_open_virtual_bus_passes_only_given_arguments():

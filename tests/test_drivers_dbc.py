@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from crccheck.crc import Crc8Autosar
 
-from drivers.protocols import Feedback, ProtocolFault, Status, get_protocol
-from drivers.protocols import dbc as D
-from twin.errors import HardwareInitError
+from sewtwin.drivers.protocols import Feedback, ProtocolFault, Status, get_protocol
+from sewtwin.drivers.protocols import dbc as D
+from sewtwin.errors import HardwareInitError
 
 
 @pytest.fixture(scope="module")

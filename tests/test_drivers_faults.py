@@ -13,15 +13,15 @@ import can
 import numpy as np
 import pytest
 
-from drivers.bus import open_bus
-from drivers.framelog import FrameLog
-from drivers.mock import FaultSpec, FaultyBus, MockController
-from drivers.mock_cia402 import MockCia402Controller
-from drivers.protocols import dbc as D
-from drivers.protocols.cia402 import EDS_PATH, Cia402Protocol
-from drivers.safety import JointLimits, limit_violations
-from drivers.streamer import StreamConfig, Streamer
-from drivers.testing import sine_trajectory
+from sewtwin.drivers.bus import open_bus
+from sewtwin.drivers.framelog import FrameLog
+from sewtwin.drivers.mock import FaultSpec, FaultyBus, MockController
+from sewtwin.drivers.mock_cia402 import MockCia402Controller
+from sewtwin.drivers.protocols import dbc as D
+from sewtwin.drivers.protocols.cia402 import EDS_PATH, Cia402Protocol
+from sewtwin.drivers.safety import JointLimits, limit_violations
+from sewtwin.drivers.streamer import StreamConfig, Streamer
+from sewtwin.drivers.testing import sine_trajectory
 
 AT = 60
 HB = 0.05

@@ -6,14 +6,14 @@ import can
 import numpy as np
 import pytest
 
-from drivers.bus import open_bus
-from drivers.protocols.cia402 import Cia402Protocol
-from drivers.protocols.dbc import DbcProtocol
-from drivers.safety import (JointLimits, approach, limit_violations, resample, resample_poses,
+from sewtwin.drivers.bus import open_bus
+from sewtwin.drivers.protocols.cia402 import Cia402Protocol
+from sewtwin.drivers.protocols.dbc import DbcProtocol
+from sewtwin.drivers.safety import (JointLimits, approach, limit_violations, resample, resample_poses,
                             stop_ramp)
-from drivers.streamer import StreamConfig, Streamer
-from drivers.testing import sine_trajectory
-from twin.errors import ConfigError, SafetyError
+from sewtwin.drivers.streamer import StreamConfig, Streamer
+from sewtwin.drivers.testing import sine_trajectory
+from sewtwin.errors import ConfigError, SafetyError
 
 
 def test_pchip_resampling_never_leaves_the_bracketing_samples():
@@ -128,8 +128,8 @@ def test_nan_and_wrong_joint_count_are_clear_errors():
 
 
 def test_malformed_trajectory_file_is_a_clear_error(tmp_path):
-    from twin.errors import TrajectoryFileError
-    from twin.trajectory import Trajectory
+    from sewtwin.errors import TrajectoryFileError
+    from sewtwin.trajectory import Trajectory
 
     path = tmp_path / "bad.csv"
     sine_trajectory(1.0).write(path)
@@ -193,7 +193,7 @@ def test_approach_joins_the_plan_state_without_a_jump():
 
 
 def test_retime_slows_down_locally_until_within_limits_without_overshoot():
-    from drivers.safety import retime
+    from sewtwin.drivers.safety import retime
 
     # A corner: joint 1 reverses sharply after a short last interval (as at a seam junction).
     t = np.array([0.0, 0.1, 0.2, 0.3, 0.3126, 0.4126, 0.5126, 0.7])

@@ -10,15 +10,15 @@ import cantools
 import numpy as np
 import pytest
 
-from drivers.bus import open_bus
-from drivers.framelog import FrameLog
-from drivers.mock import MockController
-from drivers.mock_cia402 import MockCia402Controller
-from drivers.protocols import dbc as D
-from drivers.protocols.cia402 import Cia402Protocol
-from drivers.streamer import StreamConfig, Streamer
-from drivers.testing import sine_trajectory
-from twin.cli import main
+from sewtwin.drivers.bus import open_bus
+from sewtwin.drivers.framelog import FrameLog
+from sewtwin.drivers.mock import MockController
+from sewtwin.drivers.mock_cia402 import MockCia402Controller
+from sewtwin.drivers.protocols import dbc as D
+from sewtwin.drivers.protocols.cia402 import Cia402Protocol
+from sewtwin.drivers.streamer import StreamConfig, Streamer
+from sewtwin.drivers.testing import sine_trajectory
+from sewtwin.cli import main
 
 
 def _run(channel, proto, mock_cls, traj, log_path, space="joint", rate=250.0):
@@ -132,8 +132,8 @@ def test_cli_streams_a_trajectory_to_the_mock(tmp_path, capsys):
 
 
 def test_cli_fault_names_are_the_mock_faults():
-    from drivers.mock import FAULTS
-    from twin.commands.stream import _FAULT_NAMES
+    from sewtwin.drivers.mock import FAULTS
+    from sewtwin.commands.stream import _FAULT_NAMES
 
     assert set(_FAULT_NAMES) == set(FAULTS)
 
@@ -180,12 +180,12 @@ def test_builtin_hat_is_checked_against_the_urdf_limits_and_retimed(tmp_path):
     # transition blends the positioner and the needle's rates, so it streams as planned.
     # The paper's linear transition steps the positioner's speed; the wrist then needs far
     # more than 10 rad/s^2, which is refused, and --retime slows it down instead.
-    from twin.cell import load_cell
-    from twin.plan import plan_cell
-    from twin.sim.ik import solve_trajectory
-    from twin.sim.scene import resolve_urdf
-    from drivers.safety import JointLimits, limit_violations
-    from twin.errors import SafetyError
+    from sewtwin.cell import load_cell
+    from sewtwin.plan import plan_cell
+    from sewtwin.sim.ik import solve_trajectory
+    from sewtwin.sim.scene import resolve_urdf
+    from sewtwin.drivers.safety import JointLimits, limit_violations
+    from sewtwin.errors import SafetyError
 
     cell = load_cell()
     traj = solve_trajectory(cell, plan_cell(cell))
@@ -221,10 +221,10 @@ def test_cli_resume_after_a_fault_completes(tmp_path, capsys):
 def test_shadow_compares_the_twin_needle_with_the_commands(capsys):
     # Feedback equal to the previous command (a drive one tick late): zero deviation against
     # that command, and against the acknowledged one the chain's FK step between them.
-    from twin.cell import load_cell
-    from twin.commands.stream import _LiveShadow
-    from twin.sim.run import needle_poses
-    from twin.sim.scene import Scene
+    from sewtwin.cell import load_cell
+    from sewtwin.commands.stream import _LiveShadow
+    from sewtwin.sim.run import needle_poses
+    from sewtwin.sim.scene import Scene
 
     cell = load_cell()
     rng = np.random.default_rng(1234)
@@ -255,7 +255,7 @@ def test_ctrl_c_gives_a_controlled_stop_in_a_subprocess(tmp_path):
     path = tmp_path / "t.csv"
     sine_trajectory(4.0, amplitude=0.1).write(path)
     log = tmp_path / "int.log"
-    proc = subprocess.Popen([sys.executable, "-m", "twin.cli", "stream", str(path), "--mock",
+    proc = subprocess.Popen([sys.executable, "-m", "sewtwin.cli", "stream", str(path), "--mock",
                              "--no-progress", "--log", str(log)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -309,7 +309,7 @@ def test_dbc_velocity_feedback_decodes_with_cantools(tmp_path):
 
 @pytest.mark.parametrize("proto", [D.DbcProtocol(6), Cia402Protocol(6)], ids=["dbc", "cia402"])
 def test_no_controller_on_the_bus_is_a_timeout_before_any_command(proto, tmp_path):
-    from twin.errors import HardwareTimeoutError
+    from sewtwin.errors import HardwareTimeoutError
 
     traj = sine_trajectory(1.0, amplitude=0.05)
     with open_bus("virtual", f"stream-empty-{proto.name}") as bus:

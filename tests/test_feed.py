@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from twin.path.feed import feed_errors, sample_feed, MIN_LAST_STEP_S
-from twin.path.fit import fit_curve
-from twin.path.nurbs import NurbsCurve
+from sewtwin.path.feed import feed_errors, sample_feed, MIN_LAST_STEP_S
+from sewtwin.path.fit import fit_curve
+from sewtwin.path.nurbs import NurbsCurve
 
 V = 0.05   # m/s, the paper's 5 cm/s
 T = 0.1    # s
@@ -157,7 +157,7 @@ def test_inverse_seed_is_the_quintic_hermite_of_scipy() -> None:
     # same Hermite interpolant is the oracle.
     from scipy.interpolate import BPoly
 
-    from twin.path.feed import _inverse_seed
+    from sewtwin.path.feed import _inverse_seed
 
     rng = np.random.default_rng(1234)
     c = _seam_curve(rng)

@@ -11,7 +11,7 @@ import pytest
 from geomdl import BSpline as GBSpline
 from geomdl import fitting
 
-from twin.path.fit import fit_curve, MIN_CHORD_M
+from sewtwin.path.fit import fit_curve, MIN_CHORD_M
 
 
 def _seam(rng: np.random.Generator, k: int = 24, noise: float = 0.0) -> np.ndarray:

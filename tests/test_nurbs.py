@@ -7,7 +7,7 @@ import pytest
 from geomdl import NURBS
 from scipy.integrate import quad
 
-from twin.path.nurbs import NurbsCurve
+from sewtwin.path.nurbs import NurbsCurve
 
 
 def _random_curve(rng: np.random.Generator, p: int) -> tuple[np.ndarray, ...]:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from twin.path.orientation import (
+from sewtwin.path.orientation import (
     KeyPoseInterpolator,
     frame_from_tangent_normal,
     make_continuous,

@@ -13,12 +13,12 @@ from scipy.integrate import quad
 from scipy.optimize import brentq
 from scipy.spatial.transform import Rotation
 
-from twin.cell import BUILTIN_HAT as BUILTIN, load_cell
-from twin.errors import TrajectoryFileError
-from twin.plan import make_plan
-from twin.positioner import forward_kinematics
-from twin.trajectory import Trajectory, read_trajectory
-from twin.transforms import invert_transform
+from sewtwin.cell import BUILTIN_HAT as BUILTIN, load_cell
+from sewtwin.errors import TrajectoryFileError
+from sewtwin.plan import make_plan
+from sewtwin.positioner import forward_kinematics
+from sewtwin.trajectory import Trajectory, read_trajectory
+from sewtwin.transforms import invert_transform
 
 
 @pytest.fixture(scope="module")
@@ -253,7 +253,7 @@ def test_joint_columns_round_trip(plan, tmp_path):
 def test_failed_write_leaves_previous_file(plan, tmp_path, monkeypatch):
     path = tmp_path / "plan.csv"
     path.write_text("previous\n")
-    import twin.trajectory as tmod
+    import sewtwin.trajectory as tmod
 
     def boom(x):
         raise RuntimeError("disk full")
@@ -280,7 +280,7 @@ def test_malformed_trajectory_files(plan, tmp_path, edit, fragment):
 
 def test_cli_plan_default_cell(tmp_path):
     out = tmp_path / "plan.csv"
-    r = subprocess.run([sys.executable, "-m", "twin.cli", "plan", "--out", str(out)],
+    r = subprocess.run([sys.executable, "-m", "sewtwin.cli", "plan", "--out", str(out)],
                        capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "max feed err" in r.stdout
@@ -288,7 +288,7 @@ def test_cli_plan_default_cell(tmp_path):
     assert header == ["t", "u", "segment", "sewing", "px", "py", "pz", "x", "y", "z", "qx", "qy",
                       "qz", "qw", "theta1", "theta2", "feed", "needle_rate"]
     out_j = tmp_path / "plan.json"
-    r = subprocess.run([sys.executable, "-m", "twin.cli", "plan", "--out", str(out_j),
+    r = subprocess.run([sys.executable, "-m", "sewtwin.cli", "plan", "--out", str(out_j),
                         "--feed-method", "taylor2", "--orientation", "slerp"],
                        capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
@@ -298,7 +298,7 @@ def test_cli_plan_default_cell(tmp_path):
 def test_plan_plots_are_written(cell, plan, tmp_path):
     import matplotlib.image as mpimg
 
-    from twin.plan_plots import plot_feed_methods, plot_orientation_methods, plot_plan
+    from sewtwin.plan_plots import plot_feed_methods, plot_orientation_methods, plot_plan
 
     for f in (plot_plan(plan, tmp_path), plot_feed_methods(cell, tmp_path),
               plot_orientation_methods(cell, tmp_path)):
@@ -354,7 +354,7 @@ def test_transition_speed_is_smooth_and_joins_the_feed(cell, plan):
 
 
 def test_too_long_a_transition_is_a_planning_error(tmp_path):
-    from twin.errors import PlanningError
+    from sewtwin.errors import PlanningError
     text = BUILTIN.read_text().replace("    duration_s: 4.0", "    duration_s: 60.0")
     p = tmp_path / "slow.yaml"
     p.write_text(text)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from twin.cell import DHRow
-from twin.positioner import (
+from sewtwin.cell import DHRow
+from sewtwin.positioner import (
     dh_transform,
     dh_transforms,
     forward_kinematics,

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from twin.cell import load_cell
-from twin.report import FIGURES, write_report
-from twin.sim.simulate import simulate
-from twin.trajectory import read_trajectory
+from sewtwin.cell import load_cell
+from sewtwin.report import FIGURES, write_report
+from sewtwin.sim.simulate import simulate
+from sewtwin.trajectory import read_trajectory
 
 
 @pytest.fixture(scope="module")

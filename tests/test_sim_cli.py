@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from twin.cell import BUILTIN_HAT
-from twin.cli import main
+from sewtwin.cell import BUILTIN_HAT
+from sewtwin.cli import main
 
 HAT = BUILTIN_HAT.read_text()
 
@@ -84,7 +84,7 @@ def test_failing_check_exits_1_and_says_which(tmp_path, capsys):
     # demand more clearance than the head has (about 5 mm): that one check fails
     f = tmp_path / "c.yaml"
     f.write_text(HAT)
-    from twin.sim import simulate as sim_mod
+    from sewtwin.sim import simulate as sim_mod
 
     old = dict(sim_mod.LIMITS)
     sim_mod.LIMITS["clearance_m"] = 0.05        # demand 5 cm: the head is closer
@@ -101,7 +101,7 @@ def test_failing_check_exits_1_and_says_which(tmp_path, capsys):
 
 def test_console_script_on_the_builtin_cell(tmp_path):
     out = tmp_path / "rep"
-    proc = subprocess.run([sys.executable, "-m", "twin.cli", "simulate", "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "sewtwin.cli", "simulate", "--out", str(out),
                            "--mode", "kinematic", "--quiet"], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
@@ -110,8 +110,8 @@ def test_console_script_on_the_builtin_cell(tmp_path):
 
 
 def test_gui_without_display_falls_back_to_direct(monkeypatch):
-    from twin.cell import load_cell
-    from twin.sim.scene import Scene
+    from sewtwin.cell import load_cell
+    from sewtwin.sim.scene import Scene
 
     monkeypatch.delenv("DISPLAY", raising=False)
     with pytest.warns(UserWarning, match="no display"):

@@ -8,11 +8,11 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from twin.cell import load_cell
-from twin.plan import plan_cell
-from twin.sim.feasibility import time_scale
-from twin.sim.ik import solve_trajectory
-from twin.sim.scene import Scene
+from sewtwin.cell import load_cell
+from sewtwin.plan import plan_cell
+from sewtwin.sim.feasibility import time_scale
+from sewtwin.sim.ik import solve_trajectory
+from sewtwin.sim.scene import Scene
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +76,7 @@ def test_solve_trajectory_fills_joints_for_plan_joints(hat, tmp_path):
 def test_joint_spline_exact_per_seam_and_c1(hat):
     from scipy.interpolate import CubicSpline
 
-    from twin.sim.feasibility import joint_spline, spline_breaks
+    from sewtwin.sim.feasibility import joint_spline, spline_breaks
 
     traj = plan_cell(hat)
     rng = np.random.default_rng(1234)

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from twin.cell import ArmSpec, load_cell
-from twin.errors import ReachabilityError
-from twin.sim.ik import solve_path
-from twin.sim.scene import Scene
+from sewtwin.cell import ArmSpec, load_cell
+from sewtwin.errors import ReachabilityError
+from sewtwin.sim.ik import solve_path
+from sewtwin.sim.scene import Scene
 
 
 @pytest.fixture(scope="module")
@@ -127,8 +127,8 @@ def test_joint_limit_is_reported(scene, hat):
 
 
 def test_first_node_candidates_are_distinct_exact_solutions(scene, hat):
-    from twin.plan import plan_cell
-    from twin.sim.ik import first_node_candidates
+    from sewtwin.plan import plan_cell
+    from sewtwin.sim.ik import first_node_candidates
 
     T = plan_cell(hat).T_world_needle[0]
     sols = first_node_candidates(scene, T)

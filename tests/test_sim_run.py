@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twin.cell import load_cell
-from twin.plan import plan_cell
-from twin.sim.simulate import simulate
+from sewtwin.cell import load_cell
+from sewtwin.plan import plan_cell
+from sewtwin.sim.simulate import simulate
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +42,7 @@ def test_measured_relative_speed_recomputed_independently(physics, hat):
 
     Independent of the twin's own chain: pybullet computes the needle and pbase poses.
     """
-    from twin.sim.scene import Scene
+    from sewtwin.sim.scene import Scene
 
     r = physics
     tr, rec = r.trajectory, r.recording
@@ -132,9 +132,9 @@ def test_time_scaling_keeps_stitch_length(hat):
 
 
 def test_clearance_detects_a_head_pushed_into_the_template(hat):
-    from twin.sim.collision import check_path, collision_pairs
-    from twin.sim.ik import solve_path
-    from twin.sim.scene import Scene
+    from sewtwin.sim.collision import check_path, collision_pairs
+    from sewtwin.sim.ik import solve_path
+    from sewtwin.sim.scene import Scene
 
     traj = plan_cell(hat)
     i = 100
@@ -156,9 +156,9 @@ def test_clearance_detects_a_head_pushed_into_the_template(hat):
 
 def test_physics_engages_weak_motors_sag(hat):
     """With a fifth of the URDF efforts the arm cannot hold the head up: tracking fails."""
-    from twin.sim.ik import solve_path
-    from twin.sim.run import needle_poses, run
-    from twin.sim.scene import Scene
+    from sewtwin.sim.ik import solve_path
+    from sewtwin.sim.run import needle_poses, run
+    from sewtwin.sim.scene import Scene
 
     traj = plan_cell(hat)
     n = 30                                    # the first 3 s of the crown

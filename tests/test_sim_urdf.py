@@ -11,12 +11,12 @@ import pybullet as p
 import pytest
 from scipy.spatial.transform import Rotation
 
-from twin.cell import load_cell
-from twin.positioner import forward_kinematics
-from twin.sim import urdfgen
-from twin.sim.chain import read_chain
+from sewtwin.cell import load_cell
+from sewtwin.positioner import forward_kinematics
+from sewtwin.sim import urdfgen
+from sewtwin.sim.chain import read_chain
 
-URDF_DIR = Path(str(importlib.resources.files("urdf")))
+URDF_DIR = Path(str(importlib.resources.files("sewtwin.urdf")))
 
 
 def _link_T(body, link, client):
@@ -37,7 +37,7 @@ def client():
 def test_shipped_files_are_what_the_generator_writes():
     for rel, text in urdfgen.shipped_files().items():
         assert (URDF_DIR / rel).read_text() == text, \
-            f"{rel} is stale: run python -m twin.sim.urdfgen"
+            f"{rel} is stale: run python -m sewtwin.sim.urdfgen"
 
 
 def _random_table(rng, m):

@@ -1,4 +1,4 @@
-"""Validate a cell YAML document into :class:`twin.cell.Cell`.
+"""Validate a cell YAML document into :class:`sewtwin.cell.Cell`.
 
 Every error names the file, the line (from the YAML node marks), the field path and what was
 expected, e.g. ``cell.yaml:42: segments[0].points_m[3]: expected 3 numbers, got 2``.
@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from twin.cell import (ArmSpec, Cell, DHRow, KeyPose, PositionerSpec, ProcessSpec, Schedule,
+from sewtwin.cell import (ArmSpec, Cell, DHRow, KeyPose, PositionerSpec, ProcessSpec, Schedule,
                        SewSegment, TemplateSpec, TransitionSegment)
-from twin.errors import ConfigError
+from sewtwin.errors import ConfigError
 
 FIT_MODES = ("control", "interpolate", "approximate")
 PARAMETRIZATIONS = ("chord", "centripetal")
@@ -170,7 +170,7 @@ class _Ctx:
         return q / nq
 
     def pose(self, v, path: str) -> np.ndarray:
-        from twin.transforms import transform_from_pose
+        from sewtwin.transforms import transform_from_pose
 
         v = self.mapping(v, path, ("position_m", "quaternion_xyzw"),
                          ("position_m", "quaternion_xyzw"))
@@ -224,7 +224,7 @@ def _build(ctx: _Ctx, d: dict, path: Path) -> Cell:
 
 
 def _arm(ctx: _Ctx, v, cell_path: Path) -> ArmSpec:
-    from twin.transforms import transform_from_pose
+    from sewtwin.transforms import transform_from_pose
 
     v = ctx.mapping(v, "arm", ("urdf", "base", "flange_link", "tool", "home_rad"))
     urdf = ctx.string(v.get("urdf", "builtin:sewtwin_arm.urdf"), "arm.urdf")
@@ -242,7 +242,7 @@ def _arm(ctx: _Ctx, v, cell_path: Path) -> ArmSpec:
 
 
 def _positioner(ctx: _Ctx, v) -> PositionerSpec:
-    from twin.transforms import transform_from_pose
+    from sewtwin.transforms import transform_from_pose
 
     v = ctx.mapping(v, "positioner", ("dh", "pbase", "lower_rad", "upper_rad",
                                       "max_velocity_rad_per_s"), ("dh",))

@@ -338,10 +338,10 @@ def load_cell(path=None) -> Cell:
 
     Raises
     ------
-    twin.errors.ConfigError
+    sewtwin.errors.ConfigError
         One error naming the file, the line where known, the field path and what was
         expected.
     """
-    from twin._cellload import load  # the validator lives apart from the types
+    from sewtwin._cellload import load  # the validator lives apart from the types
 
     return load(BUILTIN_HAT if path is None else Path(path))

@@ -1,6 +1,6 @@
 """The ``sewtwin`` command line.
 
-Each subcommand lives in its own module under :mod:`twin.commands` exposing
+Each subcommand lives in its own module under :mod:`sewtwin.commands` exposing
 ``register(subparsers)``, which adds an :class:`argparse.ArgumentParser` whose ``func``
 default takes the parsed arguments and returns the exit code. Modules import their heavy
 dependencies (pybullet, OpenCV, python-can) inside ``func``, so ``sewtwin --help`` is fast and
@@ -16,22 +16,22 @@ import argparse
 import importlib
 import sys
 
-from twin.errors import SewTwinError
+from sewtwin.errors import SewTwinError
 
 __all__ = ["main", "build_parser"]
 
 # Subcommand name -> module implementing it (in the order shown in --help).
 COMMANDS = {
-    "plan": "twin.commands.plan",
-    "simulate": "twin.commands.simulate",
-    "calibrate": "twin.commands.calibrate",
-    "stream": "twin.commands.stream",
+    "plan": "sewtwin.commands.plan",
+    "simulate": "sewtwin.commands.simulate",
+    "calibrate": "sewtwin.commands.calibrate",
+    "stream": "sewtwin.commands.stream",
 }
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every subcommand that imports cleanly."""
-    from twin import __version__
+    from sewtwin import __version__
 
     parser = argparse.ArgumentParser(
         prog="sewtwin",

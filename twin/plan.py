@@ -8,7 +8,7 @@ length, not raw u), run the positioner schedule theta(t), and compose eq. 18::
 
 The needle moves at V relative to the fabric (pbase) whatever the positioner does; the
 world-frame speed is whatever results (paper Fig. 10). Transitions lift the needle and join
-one seam's end to the next seam's start (:mod:`twin.path.transition`).
+one seam's end to the next seam's start (:mod:`sewtwin.path.transition`).
 """
 
 from __future__ import annotations
@@ -18,16 +18,16 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from twin.cell import Cell, SewSegment, TransitionSegment
-from twin.errors import PlanningError
-from twin.path.feed import feed_errors, sample_feed
-from twin.path.fit import fit_curve
-from twin.path.orientation import KeyPoseInterpolator, frame_from_tangent_normal, \
+from sewtwin.cell import Cell, SewSegment, TransitionSegment
+from sewtwin.errors import PlanningError
+from sewtwin.path.feed import feed_errors, sample_feed
+from sewtwin.path.fit import fit_curve
+from sewtwin.path.orientation import KeyPoseInterpolator, frame_from_tangent_normal, \
     make_continuous, omega_jump_at_keys
-from twin.path.transition import plan_transition, transition_times
-from twin.positioner import forward_kinematics
-from twin.trajectory import Trajectory
-from twin.transforms import transforms_from_poses
+from sewtwin.path.transition import plan_transition, transition_times
+from sewtwin.positioner import forward_kinematics
+from sewtwin.trajectory import Trajectory
+from sewtwin.transforms import transforms_from_poses
 
 __all__ = ["plan_cell", "make_plan", "Plan", "SegmentPlan"]
 

@@ -27,7 +27,7 @@ def _seam_figure(cell, out_dir, filename: str, variants, draw, decorate) -> Path
     variants : sequence of (label, line style, keyword arguments of make_plan)
     draw(ax, seam_plan, label, style) and decorate(ax, seam_name) fill each panel.
     """
-    from twin.plan import make_plan
+    from sewtwin.plan import make_plan
 
     plt = _plt()
     sews = [s.name for s in cell.segments if s.kind == "sew"]
@@ -52,7 +52,7 @@ def plot_feed_methods(cell, out_dir) -> Path:
 
     Parameters
     ----------
-    cell : twin.cell.Cell
+    cell : sewtwin.cell.Cell
     out_dir : path-like
         Existing folder.
 

@@ -99,7 +99,7 @@ def dh_table(dh_rows) -> np.ndarray:
     Parameters
     ----------
     dh_rows : sequence of objects with attributes ``alpha, a, d, theta_offset``
-        (:class:`twin.cell.DHRow`), or an ``(m, 4)`` array_like ``[alpha (rad), a (m),
+        (:class:`sewtwin.cell.DHRow`), or an ``(m, 4)`` array_like ``[alpha (rad), a (m),
         d (m), theta_offset (rad)]``.
 
     Returns
@@ -193,7 +193,7 @@ def forward_kinematics(dh_rows, theta, T_last_pbase=None) -> np.ndarray:
 
     Parameters
     ----------
-    dh_rows : sequence of :class:`twin.cell.DHRow` or (m, 4) array_like
+    dh_rows : sequence of :class:`sewtwin.cell.DHRow` or (m, 4) array_like
         ``[alpha (rad), a (m), d (m), theta_offset (rad)]`` per joint, base first.
     theta : (m,) or (n, m) array_like, rad
         Joint angles.

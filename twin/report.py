@@ -1,6 +1,6 @@
 """The simulate report: metrics JSON and PNG figures (matplotlib, Agg backend).
 
-:func:`write_report` takes a :class:`twin.sim.simulate.SimResult` and writes into a folder:
+:func:`write_report` takes a :class:`sewtwin.sim.simulate.SimResult` and writes into a folder:
 
 - ``metrics.json``: every number and every check (pass/fail, value, limit, unit);
 - ``speed.png``: TCP speed magnitude from the arm Jacobian in world (paper Fig. 10) beside
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.fileio import atomic_write
+from sewtwin.fileio import atomic_write
 
 __all__ = ["write_report", "FIGURES"]
 
@@ -74,7 +74,7 @@ def write_report(result, out_dir) -> list[Path]:
 
     Parameters
     ----------
-    result : twin.sim.simulate.SimResult
+    result : sewtwin.sim.simulate.SimResult
     out_dir : path-like
         Created if missing.
 
@@ -130,7 +130,7 @@ def write_report(result, out_dir) -> list[Path]:
 
     # ---- joints against limits
     names, lo, hi = s["joint_names"], s["lower"], s["upper"]
-    from twin.sim.feasibility import joint_spline
+    from sewtwin.sim.feasibility import joint_spline
 
     qd = joint_spline(tr.t, result.ik.q, tr.sewing)(tr.t, 1)
     vlim = result.timing.qd_limit
@@ -201,7 +201,7 @@ def write_report(result, out_dir) -> list[Path]:
                 ls="-" if tr.sewing[sl].any() else "--", label=name)
     # key frames: needle axes in pbase = R_pbase_world R_world_needle
     pos = result.cell.positioner
-    from twin.positioner import forward_kinematics
+    from sewtwin.positioner import forward_kinematics
 
     T_wp = result.cell.T_world_temp @ forward_kinematics(pos.dh, tr.theta, pos.T_last_pbase)
     R_pn = np.einsum("nji,njk->nik", T_wp[:, :3, :3], Rotation.from_quat(tr.q_world).as_matrix())

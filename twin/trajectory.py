@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.errors import TrajectoryFileError
-from twin.fileio import atomic_write
-from twin.transforms import transforms_from_poses
+from sewtwin.errors import TrajectoryFileError
+from sewtwin.fileio import atomic_write
+from sewtwin.transforms import transforms_from_poses
 
 __all__ = ["Trajectory", "BASE_COLUMNS", "read_trajectory"]
 

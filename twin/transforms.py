@@ -132,7 +132,7 @@ def poses_from_transforms(T) -> tuple[np.ndarray, np.ndarray]:
     """Batch of ``(n, 4, 4)`` transforms to positions ``(n, 3)`` and quaternions ``(n, 4)``.
 
     Quaternion signs are not canonicalised here: callers that need a continuous sign along a
-    path should use :func:`twin.path.orientation.make_continuous` (or flip by the dot product).
+    path should use :func:`sewtwin.path.orientation.make_continuous` (or flip by the dot product).
     """
     T = np.asarray(T, dtype=float)
     return T[:, :3, 3].copy(), Rotation.from_matrix(T[:, :3, :3]).as_quat()

@@ -1,4 +1,4 @@
-"""Generate the default marker layout ``hat_markers.yaml`` (run: ``python -m calibration.examples.make_hat_markers``).
+"""Generate the default marker layout ``hat_markers.yaml`` (run: ``python -m sewtwin.calibration.examples.make_hat_markers``).
 
 Four 9 x 3 ChArUco boards (20 mm squares, 15 mm markers, DICT_4X4_100, ids 0-51) lie face up
 on the template's mounting plate, one on each side of the hat: the plate top is the plane
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.layout import BoardSpec, build_layout, layout_to_yaml
+from sewtwin.calibration.layout import BoardSpec, build_layout, layout_to_yaml
 
 PLATE_Z = 0.005                 # m, plate top in pbase
 SQUARES = (9, 3)

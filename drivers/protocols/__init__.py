@@ -17,14 +17,14 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from twin.errors import HardwareInitError
+from sewtwin.errors import HardwareInitError
 
 __all__ = ["PROTOCOLS", "get_protocol", "Protocol", "Feedback", "Status", "ProtocolFault"]
 
 #: Protocol name -> "module:Class".
 PROTOCOLS: dict[str, str] = {
-    "dbc": "drivers.protocols.dbc:DbcProtocol",
-    "cia402": "drivers.protocols.cia402:Cia402Protocol",
+    "dbc": "sewtwin.drivers.protocols.dbc:DbcProtocol",
+    "cia402": "sewtwin.drivers.protocols.cia402:Cia402Protocol",
 }
 
 
@@ -185,7 +185,7 @@ class Protocol(ABC):
 
     @abstractmethod
     def frame_set(self, rate_hz: float, feedback_divider: int) -> list:
-        """The :class:`drivers.bus.FrameSpec` list this protocol puts on the bus."""
+        """The :class:`sewtwin.drivers.bus.FrameSpec` list this protocol puts on the bus."""
 
     def ack_of(self, sample: int) -> int:
         """The ack value the controller reports after applying ``sample``."""

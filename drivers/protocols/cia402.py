@@ -29,8 +29,8 @@ from pathlib import Path
 import can
 import numpy as np
 
-from drivers.bus import FrameSpec
-from drivers.protocols import Capabilities, Feedback, Protocol, ProtocolFault, Status
+from sewtwin.drivers.bus import FrameSpec
+from sewtwin.drivers.protocols import Capabilities, Feedback, Protocol, ProtocolFault, Status
 
 __all__ = ["EDS_PATH", "Cia402Protocol", "CW", "SW_MASK", "SW_STATES", "sw_state",
            "NMT_HEARTBEAT_STATES"]
@@ -150,7 +150,7 @@ class Cia402Protocol(Protocol):
     # ------------------------------------------------------------------ set-up
     def bring_up(self, bus, period, link, timeout):
         import canopen
-        from twin.errors import HardwareInitError, HardwareTimeoutError
+        from sewtwin.errors import HardwareInitError, HardwareTimeoutError
 
         self._sync = 0
         self._sent_syncs = 0
@@ -215,7 +215,7 @@ class Cia402Protocol(Protocol):
         tpdo.save()
 
     def _wait_state(self, node, want: str, timeout: float) -> int:
-        from twin.errors import HardwareTimeoutError
+        from sewtwin.errors import HardwareTimeoutError
         end = time.monotonic() + timeout
         while True:
             sw = node.sdo[0x6041].raw

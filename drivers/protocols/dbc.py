@@ -34,8 +34,8 @@ import can
 import numpy as np
 from crccheck.crc import Crc8Autosar
 
-from drivers.bus import FrameSpec
-from drivers.protocols import Capabilities, Feedback, Protocol, ProtocolFault, Status
+from sewtwin.drivers.bus import FrameSpec
+from sewtwin.drivers.protocols import Capabilities, Feedback, Protocol, ProtocolFault, Status
 
 __all__ = [
     "DBC_PATH", "DbcProtocol", "crc8", "pack_pair", "unpack_pair", "pack_bytes",
@@ -232,7 +232,7 @@ class DbcProtocol(Protocol):
         return can.Message(arbitration_id=HOST_CONTROL, data=data, is_extended_id=False)
 
     def bring_up(self, bus, period, link, timeout):
-        from twin.errors import HardwareInitError, HardwareTimeoutError
+        from sewtwin.errors import HardwareInitError, HardwareTimeoutError
 
         self._period_us = int(round(period * 1e6))
         self._fb_counter.clear()

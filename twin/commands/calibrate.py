@@ -9,7 +9,7 @@ Forms::
     sewtwin calibrate rehearse [--views 12] [--seed 0] [--corrupt 0.2] [--out DIR]
 
 The first form (no subcommand) solves: DIR holds the images and ``views.yaml`` (angles and
-camera pose per image, see :mod:`calibration.viewsfile`). Exit 0 on success, 2 on bad input
+camera pose per image, see :mod:`sewtwin.calibration.viewsfile`). Exit 0 on success, 2 on bad input
 (nothing is written then), 1 when ``rehearse`` misses its accuracy limits.
 """
 
@@ -80,7 +80,7 @@ def _solve_args(p) -> None:
 
 
 def _fmt_T(T) -> str:
-    from twin.transforms import pose_from_transform
+    from sewtwin.transforms import pose_from_transform
 
     p, q = pose_from_transform(T)
     rows = "\n".join("    [" + ", ".join(f"{v: .6f}" for v in r) + "]" for r in T)
@@ -115,7 +115,7 @@ def _report(res) -> str:
 def _result_yaml(res, note: str) -> str:
     import yaml
 
-    from twin.transforms import pose_from_transform
+    from sewtwin.transforms import pose_from_transform
 
     p, q = pose_from_transform(res.T_world_temp)
     doc = {"T_world_temp": {"position_m": [float(v) for v in p],
@@ -136,14 +136,14 @@ def _result_yaml(res, note: str) -> str:
 def _run_solve(args) -> int:
     from datetime import datetime, timezone
 
-    from calibration.cellfile import write_T_world_temp
-    from calibration.intrinsics import load_intrinsics
-    from calibration.layout import load_layout
-    from calibration.solve import CameraModel, estimate_T_world_temp
-    from calibration.viewsfile import load_session
-    from twin.cell import load_cell
-    from twin.errors import ConfigError
-    from twin.fileio import atomic_write
+    from sewtwin.calibration.cellfile import write_T_world_temp
+    from sewtwin.calibration.intrinsics import load_intrinsics
+    from sewtwin.calibration.layout import load_layout
+    from sewtwin.calibration.solve import CameraModel, estimate_T_world_temp
+    from sewtwin.calibration.viewsfile import load_session
+    from sewtwin.cell import load_cell
+    from sewtwin.errors import ConfigError
+    from sewtwin.fileio import atomic_write
 
     if not args.images:
         raise ConfigError("expected --images DIR (a folder with the images and views.yaml); "
@@ -181,7 +181,7 @@ def _run_solve(args) -> int:
 def _image_files(folder):
     from pathlib import Path
 
-    from twin.errors import CalibrationError
+    from sewtwin.errors import CalibrationError
 
     d = Path(folder)
     if not d.is_dir():
@@ -196,8 +196,8 @@ def _image_files(folder):
 def _run_intrinsics(args) -> int:
     import numpy as np
 
-    from calibration.intrinsics import calibrate_intrinsics, save_intrinsics
-    from calibration.layout import BoardSpec, build_layout
+    from sewtwin.calibration.intrinsics import calibrate_intrinsics, save_intrinsics
+    from sewtwin.calibration.layout import BoardSpec, build_layout
 
     board = BoardSpec("intrinsics", args.dictionary, tuple(args.squares), args.square_m,
                       args.marker_m, 0, np.eye(4))
@@ -219,9 +219,9 @@ def _run_intrinsics(args) -> int:
 
 
 def _run_markers(args) -> int:
-    from calibration.intrinsics import default_intrinsics_board
-    from calibration.layout import load_layout
-    from calibration.sheets import write_sheets
+    from sewtwin.calibration.intrinsics import default_intrinsics_board
+    from sewtwin.calibration.layout import load_layout
+    from sewtwin.calibration.sheets import write_sheets
 
     layout = load_layout(args.layout)
     extra = [default_intrinsics_board()] if args.with_intrinsics_board else []
@@ -233,10 +233,10 @@ def _run_markers(args) -> int:
 def _run_rehearse(args) -> int:
     import numpy as np
 
-    from calibration.layout import load_layout
-    from calibration.solve import estimate_T_world_temp, pose_error, single_view_average
-    from calibration.synthetic import corrupt_views, make_session
-    from twin.cell import load_cell
+    from sewtwin.calibration.layout import load_layout
+    from sewtwin.calibration.solve import estimate_T_world_temp, pose_error, single_view_average
+    from sewtwin.calibration.synthetic import corrupt_views, make_session
+    from sewtwin.cell import load_cell
 
     cell = load_cell(args.cell)
     layout = load_layout(args.layout)
@@ -275,8 +275,8 @@ def _write_rehearsal(out, sess) -> None:
 
     import cv2
 
-    from calibration.intrinsics import CameraIntrinsics, save_intrinsics
-    from calibration.viewsfile import write_views_yaml
+    from sewtwin.calibration.intrinsics import CameraIntrinsics, save_intrinsics
+    from sewtwin.calibration.viewsfile import write_views_yaml
 
     d = Path(out)
     d.mkdir(parents=True, exist_ok=True)
@@ -284,7 +284,7 @@ def _write_rehearsal(out, sess) -> None:
     for v, img in zip(sess.views, sess.images):
         f = f"{v.name}.png"
         if not cv2.imwrite(str(d / f), img):
-            from twin.errors import CalibrationError
+            from sewtwin.errors import CalibrationError
             raise CalibrationError("could not write image", file=d / f)
         files.append(f)
     write_views_yaml(d, files, sess.thetas, T_world_cam=sess.T_world_cam_told,

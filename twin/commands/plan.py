@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from twin.errors import ConfigError
+from sewtwin.errors import ConfigError
 
 __all__ = ["register", "run"]
 
@@ -36,8 +36,8 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Plan and write; print a summary. Returns the exit code."""
-    from twin.cell import load_cell
-    from twin.plan import make_plan
+    from sewtwin.cell import load_cell
+    from sewtwin.plan import make_plan
 
     out = Path(args.out)
     if out.suffix.lower() not in (".csv", ".json"):
@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     plan = make_plan(cell, feed_method=args.feed_method, orientation=args.orientation)
     traj = plan.trajectory
     if args.joints:
-        from twin.sim.ik import solve_trajectory  # pybullet only when asked for
+        from sewtwin.sim.ik import solve_trajectory  # pybullet only when asked for
 
         traj = solve_trajectory(cell, traj)
     traj.write(out)
@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     if args.compare:
         _compare(cell)
     if args.plot:
-        from twin.plan_plots import plot_feed_methods, plot_orientation_methods, plot_plan
+        from sewtwin.plan_plots import plot_feed_methods, plot_orientation_methods, plot_plan
 
         args.plot.mkdir(parents=True, exist_ok=True)
         for f in (plot_plan(plan, args.plot), plot_feed_methods(cell, args.plot),
@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _compare(cell) -> None:
     """Print the paper's methods beside the corrected ones on this cell."""
-    from twin.plan import make_plan
+    from sewtwin.plan import make_plan
 
     print("compare (sewing segments; step error and drift from Gauss-Legendre arc length):")
     print(f"  {'feed':<8} {'orient':<7} {'samples':>7} {'max |dS-VT|/VT':>15} {'drift m':>10} "

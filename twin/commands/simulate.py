@@ -39,18 +39,18 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from twin.cell import load_cell
-    from twin.report import write_report
-    from twin.sim.simulate import simulate
+    from sewtwin.cell import load_cell
+    from sewtwin.report import write_report
+    from sewtwin.sim.simulate import simulate
 
     cell = load_cell(args.cell)
     traj = None
     if args.trajectory is not None:
-        from twin.trajectory import read_trajectory
+        from sewtwin.trajectory import read_trajectory
 
         traj = read_trajectory(args.trajectory)
     if traj is None:
-        from twin.plan import plan_cell
+        from sewtwin.plan import plan_cell
 
         traj = plan_cell(cell)
     # one bar step per stage, then one per executed sample (1 kHz)

@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from twin.errors import ConfigError, SafetyError
+from sewtwin.errors import ConfigError, SafetyError
 
 __all__ = ["register", "run"]
 
@@ -84,16 +84,16 @@ def register(sub) -> None:
 
 def _load_source(args):
     """(trajectory, limits or None, note, cell or None) from the SOURCE argument."""
-    from twin.trajectory import Trajectory
+    from sewtwin.trajectory import Trajectory
 
     src = args.source
     if src is not None and src.suffix.lower() in (".csv", ".json"):
         return Trajectory.read(src), None, f"trajectory {src}", None
-    from twin.cell import load_cell
+    from sewtwin.cell import load_cell
 
     cell = load_cell(src)
     try:
-        from twin.plan import plan_cell
+        from sewtwin.plan import plan_cell
     except ImportError as e:
         raise ConfigError(f"cannot plan a cell here (planner unavailable: {e}); give a "
                           f"trajectory file", file=src) from e
@@ -103,8 +103,8 @@ def _load_source(args):
     want_joints = args.space in (None, "joint")
     if want_joints:
         try:
-            from twin.sim.ik import solve_trajectory
-            from twin.sim.scene import resolve_urdf
+            from sewtwin.sim.ik import solve_trajectory
+            from sewtwin.sim.scene import resolve_urdf
         except ImportError as e:
             if args.space == "joint":
                 raise ConfigError(f"joint streaming needs the twin's IK, which is unavailable "
@@ -114,7 +114,7 @@ def _load_source(args):
             return traj, None, note, cell
         traj = solve_trajectory(cell, traj)
         note += ", IK solved in the twin"
-        from drivers.safety import JointLimits
+        from sewtwin.drivers.safety import JointLimits
 
         limits = JointLimits.from_urdf(resolve_urdf(cell.arm.urdf, cell.path),
                                        acceleration=args.max_acceleration)
@@ -125,12 +125,12 @@ def run(args: argparse.Namespace) -> int:
     """Stream and report. Returns the exit code."""
     import numpy as np
 
-    from drivers.bus import open_bus
-    from drivers.framelog import FrameLog
-    from drivers.mock import FaultSpec, FaultyBus
-    from drivers.protocols import get_protocol
-    from drivers.safety import JointLimits
-    from drivers.streamer import StreamConfig, Streamer
+    from sewtwin.drivers.bus import open_bus
+    from sewtwin.drivers.framelog import FrameLog
+    from sewtwin.drivers.mock import FaultSpec, FaultyBus
+    from sewtwin.drivers.protocols import get_protocol
+    from sewtwin.drivers.safety import JointLimits
+    from sewtwin.drivers.streamer import StreamConfig, Streamer
 
     if args.fault and not args.mock:
         raise ConfigError("--fault needs --mock", field="--fault")
@@ -213,11 +213,11 @@ def run(args: argparse.Namespace) -> int:
                            feedback_divider=args.feedback_divider,
                            fault=None if fault and fault.name in ("send-error", "bus-off") else fault)
         if args.protocol == "cia402":
-            from drivers.mock_cia402 import MockCia402Controller
+            from sewtwin.drivers.mock_cia402 import MockCia402Controller
             mock = MockCia402Controller(channel, **mock_kwargs)
             mock.start()
         else:
-            from drivers.mock import MockController
+            from sewtwin.drivers.mock import MockController
             mock = MockController(channel, **mock_kwargs)
             mock.start()
     bus = None
@@ -392,7 +392,7 @@ class _LiveShadow:
         import numpy as np
         from scipy.spatial.transform import Rotation
 
-        from twin.sim.scene import Scene
+        from sewtwin.sim.scene import Scene
 
         try:
             scene = Scene(self.cell)            # pybullet lives in this thread only

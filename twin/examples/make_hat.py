@@ -1,4 +1,4 @@
-"""Generate the built-in hat cell ``hat.yaml`` (run: ``python -m twin.examples.make_hat``).
+"""Generate the built-in hat cell ``hat.yaml`` (run: ``python -m sewtwin.examples.make_hat``).
 
 The template is designed from a real work cap with a 58 cm head circumference: the brim
 seam is an oval (head shape) with semi-axes a = 0.100 m front-back and b = 0.084 m side to

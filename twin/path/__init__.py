@@ -3,9 +3,9 @@
 numpy and scipy only (design.md's dependency rule).
 """
 
-from twin.path.feed import FeedSamples, feed_errors, sample_feed
-from twin.path.fit import FitResult, fit_curve
-from twin.path.nurbs import NurbsCurve
+from sewtwin.path.feed import FeedSamples, feed_errors, sample_feed
+from sewtwin.path.fit import FitResult, fit_curve
+from sewtwin.path.nurbs import NurbsCurve
 
 __all__ = [
     "NurbsCurve",
@@ -17,7 +17,7 @@ __all__ = [
 ]
 
 # Orientation along the seam (key poses: slerp or C2 rotation spline).
-from twin.path.orientation import (  # noqa: E402
+from sewtwin.path.orientation import (  # noqa: E402
     KeyPoseInterpolator,
     frame_from_tangent_normal,
     make_continuous,

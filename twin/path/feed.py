@@ -31,8 +31,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import BPoly
 
-from twin.errors import PlanningError
-from twin.path.nurbs import NurbsCurve
+from sewtwin.errors import PlanningError
+from sewtwin.path.nurbs import NurbsCurve
 
 __all__ = ["FeedSamples", "sample_feed", "feed_errors", "FEED_METHODS", "MIN_LAST_STEP_S"]
 
@@ -245,7 +245,7 @@ def sample_feed(curve: NurbsCurve, V: float, T: float, method: str = "exact") ->
     ------
     ValueError
         Non-positive or non-finite V or T, an unknown method, or a curve with zero speed.
-    twin.errors.PlanningError
+    sewtwin.errors.PlanningError
         If the sampling fails to converge (taylor2: a non-positive step).
     """
     V = _check_positive(V, "V", "m/s")

@@ -27,7 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import BSpline, make_interp_spline
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
-from twin.path.nurbs import NurbsCurve
+from sewtwin.path.nurbs import NurbsCurve
 
 __all__ = ["FitResult", "fit_curve", "FIT_MODES", "PARAMETRIZATIONS", "MIN_CHORD_M"]
 

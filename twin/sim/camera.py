@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.transforms import invert_transform
+from sewtwin.transforms import invert_transform
 
 __all__ = ["view_matrix", "projection_matrix", "render", "render_calibration_session",
            "twin_calibration_views"]
@@ -113,7 +113,7 @@ def twin_calibration_views(cell, n: int, rng: np.random.Generator):
 
     Parameters
     ----------
-    cell : twin.cell.Cell
+    cell : sewtwin.cell.Cell
     n : int
         Number of views.
     rng : numpy Generator
@@ -124,8 +124,8 @@ def twin_calibration_views(cell, n: int, rng: np.random.Generator):
         OpenCV camera frame in world.
     thetas : (n, 2) ndarray, rad
     """
-    from calibration.synthetic import look_at
-    from twin.transforms import apply_transform
+    from sewtwin.calibration.synthetic import look_at
+    from sewtwin.transforms import apply_transform
 
     centre = apply_transform(cell.T_world_temp, [0.0, 0.0, 0.1])
     T_world_cam = look_at(centre + np.array([0.08, -0.33, 0.45]), centre)
@@ -140,13 +140,13 @@ def render_calibration_session(cell, layout, thetas, T_world_cam, K, size, out_d
     """Render calibration images of the twin and write them with ``views.yaml``.
 
     The markers are posed by pybullet itself: at the positioner's ``pbase`` link when the
-    full scene (:class:`twin.sim.scene.Scene`) loads, else by the cell's DH chain. Either
+    full scene (:class:`sewtwin.sim.scene.Scene`) loads, else by the cell's DH chain. Either
     way the truth is ``cell.T_world_temp``.
 
     Parameters
     ----------
-    cell : twin.cell.Cell
-    layout : calibration.layout.MarkerLayout
+    cell : sewtwin.cell.Cell
+    layout : sewtwin.calibration.layout.MarkerLayout
     thetas : (n, m) array_like, rad
     T_world_cam : (4, 4) array_like
         Fixed OpenCV camera in world.
@@ -165,21 +165,21 @@ def render_calibration_session(cell, layout, thetas, T_world_cam, K, size, out_d
     import cv2
     import pybullet as p
 
-    from calibration.viewsfile import write_views_yaml
-    from twin.positioner import forward_kinematics
+    from sewtwin.calibration.viewsfile import write_views_yaml
+    from sewtwin.positioner import forward_kinematics
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     thetas = np.atleast_2d(np.asarray(thetas, float))
     scene = None
     if use_scene:
-        from twin.sim.scene import Scene
+        from sewtwin.sim.scene import Scene
 
         scene = Scene(cell)
         client = scene.client
     else:
         client = p.connect(p.DIRECT)
-    from twin.sim.markers import MarkerBodies
+    from sewtwin.sim.markers import MarkerBodies
 
     bodies = MarkerBodies(client, layout)
     files, poses = [], []
@@ -211,5 +211,5 @@ def render_calibration_session(cell, layout, thetas, T_world_cam, K, size, out_d
         else:
             p.disconnect(client)
     write_views_yaml(out, files, thetas, T_world_cam=T_world_cam,
-                     comment="rendered by the pybullet twin (twin.sim.camera)")
+                     comment="rendered by the pybullet twin (sewtwin.sim.camera)")
     return {"files": files, "used_scene": scene is not None, "T_world_pbase": np.array(poses)}

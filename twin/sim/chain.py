@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from twin.errors import ConfigError
+from sewtwin.errors import ConfigError
 
 __all__ = ["ChainJoint", "Chain", "read_chain"]
 

@@ -121,7 +121,7 @@ def check_path(scene, q, theta, *, radius: float = SEARCH_RADIUS,
 
     Parameters
     ----------
-    scene : twin.sim.scene.Scene
+    scene : sewtwin.sim.scene.Scene
     q : (n, k) array_like, rad
         Arm joints per node.
     theta : (n, m) array_like, rad

@@ -105,7 +105,7 @@ class TimingResult:
 
     Attributes
     ----------
-    trajectory : twin.trajectory.Trajectory
+    trajectory : sewtwin.trajectory.Trajectory
         The (possibly time-scaled) trajectory, joints filled.
     qd_max : (k,) ndarray, rad/s
         Largest joint speed over the path (spline).
@@ -183,8 +183,8 @@ def check_timing(scene, traj, q, *, velocity_limits=None, effort_limits=None) ->
 
     Parameters
     ----------
-    scene : twin.sim.scene.Scene
-    traj : twin.trajectory.Trajectory
+    scene : sewtwin.sim.scene.Scene
+    traj : sewtwin.trajectory.Trajectory
     q : (n, k) array_like, rad
     velocity_limits, effort_limits : (k,) array_like, optional
         Override the URDF's limits (rad/s, N m).
@@ -203,8 +203,8 @@ def time_scale(scene, traj, q, *, velocity_limits=None, effort_limits=None,
 
     Parameters
     ----------
-    scene : twin.sim.scene.Scene
-    traj : twin.trajectory.Trajectory
+    scene : sewtwin.sim.scene.Scene
+    traj : sewtwin.trajectory.Trajectory
     q : (n, k) array_like, rad
         Arm joints at the nodes.
     velocity_limits, effort_limits : (k,) array_like, optional

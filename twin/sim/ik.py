@@ -2,7 +2,7 @@
 
 Each node is solved by Newton iterations on the pose error (position in m, rotation vector in
 rad, both in world) with the geometric Jacobian of the double-precision chain
-(:mod:`twin.sim.chain`), warm-started from the previous node's solution extrapolated
+(:mod:`sewtwin.sim.chain`), warm-started from the previous node's solution extrapolated
 linearly. For more than six joints the step is the least-norm one (``J^T (J J^T)^-1 e``), so
 the redundant arm moves as little as possible between nodes and never jumps branch. The first
 node starts from the cell's ``arm.home`` (or, without one, from pybullet's
@@ -11,7 +11,7 @@ node starts from the cell's ``arm.home`` (or, without one, from pybullet's
 Every node is solved to ``tol_pos`` (1e-12 m by default, below the 1e-9 m the twin promises)
 and ``tol_rot`` (1e-12 rad, promise 1e-8 rad); joint limits and the joint step between nodes
 are checked. Nodes that fail are collected and raised together as
-:class:`twin.errors.ReachabilityError` naming index, segment and reason; nothing is ever
+:class:`sewtwin.errors.ReachabilityError` naming index, segment and reason; nothing is ever
 approximated silently.
 """
 
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from twin.errors import ReachabilityError
+from sewtwin.errors import ReachabilityError
 
 __all__ = ["IKResult", "pose_error", "solve_path", "solve_trajectory", "solve_node",
            "first_node_candidates", "MAX_JOINT_STEP"]
@@ -103,7 +103,7 @@ def solve_node(chain, T_base_target, q0, T_tip_tool=None, *, tol_pos: float = 1e
 
     Parameters
     ----------
-    chain : twin.sim.chain.Chain
+    chain : sewtwin.sim.chain.Chain
     T_base_target : (4, 4) ndarray
         Target pose of the tool frame in the chain's base frame (m).
     q0 : (k,) ndarray, rad
@@ -189,7 +189,7 @@ def first_node_candidates(scene, T_world_target, count: int = 8) -> list[np.ndar
 
     Parameters
     ----------
-    scene : twin.sim.scene.Scene
+    scene : sewtwin.sim.scene.Scene
     T_world_target : (4, 4) ndarray
         Needle pose in world (m).
     count : int
@@ -222,7 +222,7 @@ def first_node_candidates(scene, T_world_target, count: int = 8) -> list[np.ndar
 def _pybullet_seed(scene, T_world_target, rest=None) -> np.ndarray:
     import pybullet as p
 
-    from twin.transforms import pose_from_transform
+    from sewtwin.transforms import pose_from_transform
 
     T_flange = T_world_target @ np.linalg.inv(scene.T_flange_needle)
     pos, quat = pose_from_transform(T_flange)
@@ -247,7 +247,7 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
 
     Parameters
     ----------
-    scene : twin.sim.scene.Scene
+    scene : sewtwin.sim.scene.Scene
         Supplies the chain, base pose and tool transform.
     T_world_needle : (n, 4, 4) array_like
         Needle poses in world (m).
@@ -393,21 +393,21 @@ def solve_trajectory(cell, traj, *, scene=None, **kwargs):
 
     Parameters
     ----------
-    cell : twin.cell.Cell
-    traj : twin.trajectory.Trajectory
-    scene : twin.sim.scene.Scene, optional
+    cell : sewtwin.cell.Cell
+    traj : sewtwin.trajectory.Trajectory
+    scene : sewtwin.sim.scene.Scene, optional
     **kwargs
         Passed to :func:`solve_path` (``tol_pos``, ``tol_rot``, ``max_step``).
 
     Returns
     -------
-    twin.trajectory.Trajectory
+    sewtwin.trajectory.Trajectory
 
     Raises
     ------
     ReachabilityError, ConfigError
     """
-    from twin.sim.scene import Scene
+    from sewtwin.sim.scene import Scene
 
     own = scene is None
     sc = Scene(cell) if own else scene

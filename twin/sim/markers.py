@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.transforms import pose_from_transform
+from sewtwin.transforms import pose_from_transform
 
 __all__ = ["write_texture", "MarkerBodies", "SURFACE_LIFT_M"]
 
@@ -26,7 +26,7 @@ def write_texture(item, path, texels_per_bit: int = 32) -> tuple[float, float, f
 
     Parameters
     ----------
-    item : calibration.layout.BoardSpec or MarkerSpec
+    item : sewtwin.calibration.layout.BoardSpec or MarkerSpec
     path : path-like
     texels_per_bit : int
 
@@ -37,7 +37,7 @@ def write_texture(item, path, texels_per_bit: int = 32) -> tuple[float, float, f
     """
     import cv2
 
-    from calibration.layout import BoardSpec, aruco_dictionary
+    from sewtwin.calibration.layout import BoardSpec, aruco_dictionary
 
     d = aruco_dictionary(item.dictionary)
     bits = d.markerSize + 2
@@ -70,7 +70,7 @@ class MarkerBodies:
     ----------
     client : int
         pybullet physics client id.
-    layout : calibration.layout.MarkerLayout
+    layout : sewtwin.calibration.layout.MarkerLayout
     plate : bool
         Also add a grey mounting plate (5 mm thick, top at the boards' plane) under them.
     texture_dir : path-like, optional

@@ -1,7 +1,7 @@
 """Executing a joint trajectory in the twin: physics (position control at 1 kHz) or kinematic.
 
 Physics mode: the arm joints under pybullet ``POSITION_CONTROL`` (target positions from the
-joint spline of :mod:`twin.sim.feasibility` (exact per seam, C1 throughout), force capped
+joint spline of :mod:`sewtwin.sim.feasibility` (exact per seam, C1 throughout), force capped
 at the URDF effort), the positioner's joints under the same control following its schedule (linear
 between the nodes: exact for hold, linear and constant-velocity schedules), gravity on,
 stepping at ``1 / rate``. The run starts with the joints at the first node and moving at the
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from twin.sim.feasibility import joint_spline
+from sewtwin.sim.feasibility import joint_spline
 
 __all__ = ["Recording", "run", "needle_poses"]
 
@@ -73,8 +73,8 @@ def run(scene, traj, q_nodes, *, mode: str = "physics", rate: float = 1000.0,
 
     Parameters
     ----------
-    scene : twin.sim.scene.Scene
-    traj : twin.trajectory.Trajectory
+    scene : sewtwin.sim.scene.Scene
+    traj : sewtwin.trajectory.Trajectory
         Node times ``t`` (s) and positioner joints ``theta`` (n, m).
     q_nodes : (n, k) array_like, rad
         Arm joints at the nodes.

@@ -12,7 +12,7 @@
 Public attributes (stable API, used by the calibration tools too): ``client``, ``arm_id``,
 ``positioner_id``, ``floor_id``, ``pbase_link_index``, ``flange_link_index``,
 ``needle_link_index``, ``arm_joint_indices``, ``positioner_joint_indices``, ``chain``
-(double-precision kinematics of the arm, :class:`twin.sim.chain.Chain`), ``cell``, ``gui``
+(double-precision kinematics of the arm, :class:`sewtwin.sim.chain.Chain`), ``cell``, ``gui``
 (True when the GUI really opened).
 Methods: :meth:`set_arm`, :meth:`set_positioner`, :meth:`close` (also a context manager).
 """
@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.errors import ConfigError
-from twin.sim import urdfgen
-from twin.sim.chain import Chain, read_chain
-from twin.transforms import invert_transform, pose_from_transform
+from sewtwin.errors import ConfigError
+from sewtwin.sim import urdfgen
+from sewtwin.sim.chain import Chain, read_chain
+from sewtwin.transforms import invert_transform, pose_from_transform
 
 __all__ = ["Scene", "resolve_urdf", "FLOOR_HALF_EXTENT"]
 
@@ -57,7 +57,7 @@ def resolve_urdf(spec: str, cell_file=None) -> Path:
         The file does not exist.
     """
     if spec.startswith("builtin:"):
-        path = Path(str(importlib.resources.files("urdf"))) / spec[len("builtin:"):]
+        path = Path(str(importlib.resources.files("sewtwin.urdf"))) / spec[len("builtin:"):]
     elif spec.startswith("pybullet_data:"):
         import pybullet_data
 
@@ -77,7 +77,7 @@ class Scene:
 
     Parameters
     ----------
-    cell : twin.cell.Cell
+    cell : sewtwin.cell.Cell
     gui : bool
         Open the pybullet GUI (falls back to DIRECT with a warning when no display exists).
     time_step : float, s
@@ -301,7 +301,7 @@ class Scene:
 
     def T_world_pbase(self, theta) -> np.ndarray:
         """Template frame (4, 4) in world at positioner joints ``theta`` (m,), double (m)."""
-        from twin.positioner import forward_kinematics
+        from sewtwin.positioner import forward_kinematics
 
         pos = self.cell.positioner
         return self.T_world_temp @ forward_kinematics(pos.dh, np.asarray(theta, dtype=float),

@@ -2,7 +2,7 @@
 
 :func:`simulate` runs the whole proof of one cell and returns a :class:`SimResult` whose
 ``metrics`` dict is JSON-ready and whose ``checks`` list says what passed. Figures are drawn
-by :mod:`twin.report` from the same result.
+by :mod:`sewtwin.report` from the same result.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from twin.transforms import invert_transform
+from sewtwin.transforms import invert_transform
 
 __all__ = ["Check", "SimResult", "simulate", "relative_speed", "tcp_speed", "LIMITS"]
 
@@ -81,8 +81,8 @@ def tcp_speed(scene, traj, q) -> tuple[np.ndarray, np.ndarray]:
 
     Parameters
     ----------
-    scene : twin.sim.scene.Scene
-    traj : twin.trajectory.Trajectory
+    scene : sewtwin.sim.scene.Scene
+    traj : sewtwin.trajectory.Trajectory
     q : (n, k) ndarray, rad
 
     Returns
@@ -92,10 +92,10 @@ def tcp_speed(scene, traj, q) -> tuple[np.ndarray, np.ndarray]:
     v_rel : (n,) ndarray, m/s
         Needle speed relative to the template: the world velocity minus the velocity of the
         fabric point under the needle (positioner motion), by
-        :func:`twin.positioner.point_velocity`.
+        :func:`sewtwin.positioner.point_velocity`.
     """
-    from twin.positioner import point_velocity
-    from twin.sim.feasibility import joint_spline
+    from sewtwin.positioner import point_velocity
+    from sewtwin.sim.feasibility import joint_spline
 
     qd = joint_spline(traj.t, q, traj.sewing)(traj.t, 1)
     pos = scene.cell.positioner
@@ -115,10 +115,10 @@ def relative_speed(scene, traj, rec, q_nodes) -> tuple[np.ndarray, np.ndarray, n
 
     Parameters
     ----------
-    scene : twin.sim.scene.Scene
-    traj : twin.trajectory.Trajectory
+    scene : sewtwin.sim.scene.Scene
+    traj : sewtwin.trajectory.Trajectory
         The executed (time-scaled) trajectory.
-    rec : twin.sim.run.Recording
+    rec : sewtwin.sim.run.Recording
     q_nodes : (n, k) ndarray, rad
         The commanded arm joints at the nodes.
 
@@ -131,7 +131,7 @@ def relative_speed(scene, traj, rec, q_nodes) -> tuple[np.ndarray, np.ndarray, n
     p_world_nodes : (n, 3) ndarray, m
         Measured needle position in world at the node times.
     """
-    from twin.sim.run import needle_poses
+    from sewtwin.sim.run import needle_poses
 
     # Joints at the node times: the command there (exact) plus the tracking deviation
     # interpolated between the bracketing samples. Interpolating the joints themselves would
@@ -144,7 +144,7 @@ def relative_speed(scene, traj, rec, q_nodes) -> tuple[np.ndarray, np.ndarray, n
     q = q_nodes + dq[idx] * (1 - w) + dq[idx + 1] * w
     th = traj.theta + dth[idx] * (1 - w) + dth[idx + 1] * w
     Pw = needle_poses(scene, q)[:, :3, 3]
-    from twin.positioner import forward_kinematics
+    from sewtwin.positioner import forward_kinematics
 
     pos = scene.cell.positioner
     T_wp = scene.T_world_temp @ forward_kinematics(pos.dh, th, pos.T_last_pbase)
@@ -160,8 +160,8 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
 
     Parameters
     ----------
-    cell : twin.cell.Cell
-    traj : twin.trajectory.Trajectory, optional
+    cell : sewtwin.cell.Cell
+    traj : sewtwin.trajectory.Trajectory, optional
         Planned trajectory; planned from the cell when None.
     mode : {"physics", "kinematic"}
     gui : bool
@@ -179,11 +179,11 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
     ConfigError, ReachabilityError
         Bad input or unreachable nodes (the CLI's exit 2).
     """
-    from twin.sim.collision import check_path
-    from twin.sim.feasibility import time_scale
-    from twin.sim.ik import MAX_JOINT_STEP, solve_path
-    from twin.sim.run import needle_poses, run
-    from twin.sim.scene import Scene
+    from sewtwin.sim.collision import check_path
+    from sewtwin.sim.feasibility import time_scale
+    from sewtwin.sim.ik import MAX_JOINT_STEP, solve_path
+    from sewtwin.sim.run import needle_poses, run
+    from sewtwin.sim.scene import Scene
 
     def tick(stage, n=1):
         if progress is not None:
@@ -192,7 +192,7 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
     timings = {}
     t0 = time.perf_counter()
     if traj is None:
-        from twin.plan import plan_cell
+        from sewtwin.plan import plan_cell
 
         traj = plan_cell(cell)
     timings["plan_s"] = time.perf_counter() - t0
@@ -230,7 +230,7 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
         P_rel, v_rel_meas, P_w_nodes = relative_speed(sc, ttraj, rec, ik.q)
         snapshot = None
         try:
-            from twin.sim.snapshot import render_cell
+            from sewtwin.sim.snapshot import render_cell
 
             sc.set_arm(ik.q[len(ik.q) // 2])
             sc.set_positioner(traj.theta[len(ik.q) // 2])

@@ -14,7 +14,7 @@ def render_cell(scene, *, width: int = 800, height: int = 600, target=None,
 
     Parameters
     ----------
-    scene : twin.sim.scene.Scene
+    scene : sewtwin.sim.scene.Scene
     width, height : int, pixels
     target : (3,) array_like, optional
         Point the camera looks at (world, m); the midpoint of the arm base and the
