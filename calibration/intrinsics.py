@@ -23,7 +23,8 @@ from sewtwin.errors import CalibrationError, ConfigError
 from sewtwin.fileio import atomic_write
 
 __all__ = ["CameraIntrinsics", "calibrate_intrinsics", "save_intrinsics", "load_intrinsics",
-           "read_image", "default_intrinsics_board"]
+           "read_image", "default_intrinsics_board", "intrinsics_covariance",
+           "intrinsics_param_names"]
 
 
 def default_intrinsics_board() -> BoardSpec:
@@ -53,6 +54,80 @@ class CameraIntrinsics:
     size: tuple[int, int]
     rms_px: float = float("nan")
     per_view: list = field(default_factory=list)
+    cov: np.ndarray | None = None
+    n_points: int = 0
+
+    @property
+    def param_names(self) -> list[str]:
+        """Names of the covariance's rows: fx, fy, cx, cy, then the distortion terms."""
+        return intrinsics_param_names(len(self.dist))
+
+    @property
+    def sigma(self) -> np.ndarray | None:
+        """1-sigma of each parameter (px for fx, fy, cx, cy; unitless for distortion)."""
+        return None if self.cov is None else np.sqrt(np.diag(self.cov))
+
+
+_DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4",
+               "tx", "ty")
+
+
+def intrinsics_param_names(n_dist: int) -> list[str]:
+    """Parameter order of an intrinsics covariance: fx fy cx cy k1 k2 p1 p2 k3 ... (n_dist)."""
+    return ["fx", "fy", "cx", "cy", *_DIST_NAMES[:n_dist]]
+
+
+def intrinsics_covariance(obj_points, img_points, K, dist, rvecs, tvecs):
+    """Covariance of the intrinsics of a :func:`cv2.calibrateCamera` solution.
+
+    The full Jacobian of the reprojection residual with respect to the intrinsics and every
+    view's pose comes from :func:`cv2.projectPoints`; the views' poses are eliminated (Schur
+    complement of the normal matrix), so the result is the intrinsics' marginal covariance
+    ``s^2 (J^T J)^-1`` with ``s^2`` the residual variance per coordinate. Its diagonal is
+    what ``cv2.calibrateCameraExtended`` reports as ``stdDeviationsIntrinsics`` (squared).
+
+    Parameters
+    ----------
+    obj_points, img_points : sequences of (n_k, 3) m and (n_k, 2) px arrays, one per view
+    K : (3, 3) array_like, px
+    dist : (d,) array_like
+    rvecs, tvecs : sequences of (3,) arrays
+        Each view's pose from the calibration.
+
+    Returns
+    -------
+    cov : (4 + d, 4 + d) ndarray
+        Order :func:`intrinsics_param_names`.
+    s2 : float
+        Residual variance per coordinate, px^2.
+    """
+    import cv2
+
+    K = np.asarray(K, float)
+    dist = np.asarray(dist, float).ravel()
+    p = 4 + len(dist)
+    N_tt = np.zeros((p, p))
+    schur = np.zeros((p, p))
+    sse, m = 0.0, 0
+    for o, uv, rv, tv in zip(obj_points, img_points, rvecs, tvecs):
+        o = np.asarray(o, float).reshape(-1, 3)
+        proj, J = cv2.projectPoints(o.reshape(-1, 1, 3), np.asarray(rv, float),
+                                    np.asarray(tv, float), K, dist)
+        r = proj.reshape(-1) - np.asarray(uv, float).reshape(-1)
+        sse += float(r @ r)
+        m += len(r)
+        Jp, Jt = J[:, :6], J[:, 6:6 + p]
+        N_tt += Jt.T @ Jt
+        N_tp = Jt.T @ Jp
+        schur += N_tp @ np.linalg.solve(Jp.T @ Jp, N_tp.T)
+    dof = m - p - 6 * len(obj_points)
+    if dof <= 0:
+        raise CalibrationError(f"too few board corners for the intrinsics' uncertainty: "
+                               f"{m // 2} corners for {p + 6 * len(obj_points)} parameters")
+    s2 = sse / dof
+    info = N_tt - schur
+    cov = s2 * np.linalg.inv(info)
+    return 0.5 * (cov + cov.T), s2
 
 
 def read_image(path) -> np.ndarray:
@@ -166,8 +241,13 @@ def calibrate_intrinsics(images, board: BoardSpec | None = None, *, min_corners:
     for i in keep:
         per_view[names[i]]["used"] = True
         per_view[names[i]]["reason"] = ""
-    return CameraIntrinsics(K=np.asarray(K, float), dist=np.asarray(dist, float).ravel(),
-                            size=size, rms_px=float(rms), per_view=per_view)
+    K, dist = np.asarray(K, float), np.asarray(dist, float).ravel()
+    cov = None
+    if flags == 0:
+        cov, _ = intrinsics_covariance([obj[i] for i in keep], [img_pts[i] for i in keep], K,
+                                       dist, rvecs, tvecs)
+    return CameraIntrinsics(K=K, dist=dist, size=size, rms_px=float(rms), per_view=per_view,
+                            cov=cov, n_points=int(sum(len(obj[i]) for i in keep)))
 
 
 def save_intrinsics(path, intr: CameraIntrinsics) -> None:

@@ -51,11 +51,37 @@ __all__ = ["View", "CameraModel", "CalibrationResult", "estimate_T_world_temp",
 
 @dataclass(frozen=True)
 class CameraModel:
-    """Intrinsics used by the solver: camera matrix (3, 3) px and OpenCV distortion (k,)."""
+    """Intrinsics used by the solver.
+
+    Attributes
+    ----------
+    K : (3, 3) ndarray, px
+    dist : (d,) ndarray
+        OpenCV distortion coefficients (k1 k2 p1 p2 k3 ...).
+    size : (int, int) or None
+        Image width, height, px.
+    cov : (4 + d, 4 + d) ndarray or None
+        Covariance of ``[fx, fy, cx, cy, *dist]`` (px^2 for the first four), as written by
+        ``sewtwin calibrate intrinsics``; ``None``: the intrinsics are taken as exact.
+    """
 
     K: np.ndarray
     dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
     size: tuple[int, int] | None = None
+    cov: np.ndarray | None = None
+
+    @property
+    def params(self) -> np.ndarray:
+        """``[fx, fy, cx, cy, *dist]`` (4 + d,)."""
+        K = np.asarray(self.K, float)
+        return np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], np.ravel(self.dist)]
+
+    def with_params(self, q) -> "CameraModel":
+        """The same camera with ``[fx, fy, cx, cy, *dist]`` replaced by ``q``."""
+        q = np.asarray(q, float)
+        K = np.array(self.K, float)
+        K[0, 0], K[1, 1], K[0, 2], K[1, 2] = q[:4]
+        return CameraModel(K, q[4:].copy(), self.size, self.cov)
 
 
 @dataclass(frozen=True)
@@ -91,8 +117,10 @@ class CalibrationResult:
     T_world_temp : (4, 4) ndarray
     cov : (6, 6) ndarray
         Total covariance of ``[omega (rad), v (m)]`` (world axes).
-    cov_measurement, cov_extrinsic, cov_theta : (6, 6) ndarray
-        Its parts: image measurements, camera extrinsics (or arm poses), joint angles.
+    cov_measurement, cov_intrinsics, cov_extrinsic, cov_theta : (6, 6) ndarray
+        Its parts: image measurements, camera intrinsics (the propagated covariance, or with
+        ``refine`` what the posterior adds over exact intrinsics), camera extrinsics (or arm
+        poses), joint angles.
     sigma_position_mm : (3,) ndarray
         1-sigma along world x, y, z, mm.
     sigma_rotation_deg : (3,) ndarray
@@ -106,6 +134,12 @@ class CalibrationResult:
     T_flange_cam : (4, 4) ndarray or None
         Eye-in-hand: the estimated camera pose on the flange.
     mode : {"fixed", "eye_in_hand"}
+    intrinsics_mode : {"refine", "propagate", "fixed"}
+        How the intrinsics entered (``fixed`` when the camera had no covariance).
+    camera : CameraModel
+        The intrinsics used; refined by the session's views with ``refine``.
+    intrinsics_sigma : (4 + d,) ndarray or None
+        ``refine``: posterior 1-sigma of ``[fx, fy, cx, cy, *dist]``.
     """
 
     T_world_temp: np.ndarray
@@ -120,6 +154,10 @@ class CalibrationResult:
     n_points: int
     T_flange_cam: np.ndarray | None = None
     mode: str = "fixed"
+    cov_intrinsics: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
+    intrinsics_mode: str = "fixed"
+    camera: "CameraModel | None" = None
+    intrinsics_sigma: np.ndarray | None = None
 
     @property
     def n_views_used(self) -> int:
@@ -167,10 +205,16 @@ def _project(cam: CameraModel, T_cam_obj, p_obj) -> np.ndarray:
 
 
 class _Problem:
-    """Stacked residuals of all views for a parameter vector (and perturbations)."""
+    """Stacked residuals of all views for a parameter vector (and perturbations).
+
+    Parameters ``x``: ``[omega, v]`` of T_world_temp (6), eye-in-hand also ``[omega, v]`` of
+    T_flange_cam (6), then, when the intrinsics are refined, ``dq`` (4 + d): the change of
+    ``[fx, fy, cx, cy, *dist]`` from the camera file's values.
+    """
 
     def __init__(self, layout, cam, views, dh, T_last_pbase, mode):
         self.cam = cam
+        self.q0 = cam.params
         self.mode = mode
         self.dh = dh
         self.T_last_pbase = T_last_pbase
@@ -185,6 +229,18 @@ class _Problem:
             self.T_ext = np.array([v.T_world_flange for v in views], float)
         self.masks = [np.ones(len(p), bool) for p in self.P]
         self.active = list(range(len(views)))
+        self.n_pose = 6 if mode == "fixed" else 12
+        self.refine = False          # intrinsics among the parameters
+        self.prior_rows = None       # (4 + d, 4 + d): prior residual = prior_rows @ dq
+
+    @property
+    def n_par(self) -> int:
+        return self.n_pose + (len(self.q0) if self.refine else 0)
+
+    def camera(self, x) -> CameraModel:
+        if not self.refine:
+            return self.cam
+        return self.cam.with_params(self.q0 + x[self.n_pose:])
 
     def T_cam_pbase(self, k, x, T0, C0, dext=None, dtheta=None):
         T_wt = _apply6(T0, x[:6])
@@ -200,10 +256,30 @@ class _Problem:
     def residual_view(self, k, x, T0, C0, dext=None, dtheta=None, all_points=False):
         T = self.T_cam_pbase(k, x, T0, C0, dext, dtheta)
         m = slice(None) if all_points else self.masks[k]
-        return (_project(self.cam, T, self.P[k][m]) - self.uv[k][m]).ravel()
+        return (_project(self.camera(x), T, self.P[k][m]) - self.uv[k][m]).ravel()
+
+    def intrinsics_jacobian(self, x, T0, C0) -> np.ndarray:
+        """d(image residuals)/d[fx, fy, cx, cy, *dist] of the active views, (r, 4 + d)."""
+        import cv2
+
+        cam = self.camera(x)
+        out = []
+        for k in self.active:
+            T = self.T_cam_pbase(k, x, T0, C0)
+            _, J = cv2.projectPoints(self.P[k][self.masks[k]].reshape(-1, 1, 3),
+                                     cv2.Rodrigues(np.ascontiguousarray(T[:3, :3]))[0],
+                                     T[:3, 3], cam.K, cam.dist)
+            out.append(J[:, 6:6 + len(self.q0)])
+        return np.concatenate(out)
+
+    def image_residuals(self, x, T0, C0):
+        return np.concatenate([self.residual_view(k, x, T0, C0) for k in self.active])
 
     def residuals(self, x, T0, C0):
-        return np.concatenate([self.residual_view(k, x, T0, C0) for k in self.active])
+        r = self.image_residuals(x, T0, C0)
+        if self.refine:
+            r = np.concatenate([r, self.prior_rows @ x[self.n_pose:]])
+        return r
 
 
 def _num_jac(fun, x0, step):
@@ -280,12 +356,16 @@ def _consensus(cands, tol_mm=10.0, tol_deg=3.0):
 
 
 # ----------------------------------------------------------------- main entry
+INTRINSICS_MODES = ("refine", "propagate", "fixed")
+
+
 def estimate_T_world_temp(layout: MarkerLayout, camera: CameraModel, views, dh_rows,
                           T_last_pbase=None, *, sigma_extrinsic_m: float = 0.0,
                           sigma_extrinsic_rad: float = 0.0, sigma_theta_rad: float = 0.0,
                           min_views: int = 3, min_points: int = 6,
                           loss: str = "soft_l1", f_scale_px: float = 1.0,
                           point_outlier_px: float = 0.5, view_outlier_fraction: float = 0.3,
+                          view_rms_factor: float = 5.0, intrinsics: str = "refine",
                           T_flange_cam0=None) -> CalibrationResult:
     """Estimate T_world_temp jointly from all views, with outlier rejection and 1-sigma.
 
@@ -293,6 +373,8 @@ def estimate_T_world_temp(layout: MarkerLayout, camera: CameraModel, views, dh_r
     ----------
     layout : MarkerLayout
     camera : CameraModel
+        With ``cov`` (from ``calibrate intrinsics``) the intrinsics' uncertainty enters the
+        estimate as ``intrinsics`` says; without, they are taken as exact.
     views : sequence of View
         All with ``T_world_cam`` (fixed camera) or all with ``T_world_flange`` (eye-in-hand).
     dh_rows : positioner DH table (see :func:`sewtwin.positioner.forward_kinematics`)
@@ -312,6 +394,17 @@ def estimate_T_world_temp(layout: MarkerLayout, camera: CameraModel, views, dh_r
     view_outlier_fraction : float
         A view with more than this fraction of outlier points is rejected as a whole
         (wrong ids, a wrong pose, a wrong joint reading).
+    view_rms_factor : float
+        A view whose inlier RMS exceeds this many times the median of the views' RMS is
+        rejected (a joint angle or camera pose slightly wrong shifts all its points).
+    intrinsics : {"refine", "propagate", "fixed"}
+        ``refine``: ``[fx, fy, cx, cy, *dist]`` are estimated together with the pose, the
+        camera file's values and covariance acting as a Gaussian prior, so the session's
+        own views add what they know about the intrinsics and the reported covariance is the
+        joint posterior's. ``propagate``: the camera file's values are used as they are and
+        their covariance is carried into the pose's through
+        ``dx/dq = -(J^T J)^-1 J^T J_q``. ``fixed``: the intrinsics are taken as exact.
+        Without ``camera.cov`` all three are ``fixed``.
     T_flange_cam0 : (4, 4) array_like, optional
         Eye-in-hand: a starting guess instead of :func:`cv2.calibrateHandEye`.
 
@@ -323,10 +416,64 @@ def estimate_T_world_temp(layout: MarkerLayout, camera: CameraModel, views, dh_r
     ------
     sewtwin.errors.CalibrationError
         Too few usable views, no consistent initial pose, or inconsistent view data.
+    ValueError
+        Unknown ``intrinsics`` mode.
     """
-    import cv2
-
+    if intrinsics not in INTRINSICS_MODES:
+        raise ValueError(f"Expected intrinsics in {INTRINSICS_MODES}, got {intrinsics!r}")
+    if camera.cov is None:
+        intrinsics = "fixed"
     views = list(views)
+    mode, per_view, usable = _check_views(camera, views, min_points, min_views)
+    T_last_pbase = np.eye(4) if T_last_pbase is None else np.asarray(T_last_pbase, float)
+    uviews = [views[k] for k in usable]
+    T0, C0, choice = _initial_pose(layout, camera, uviews, dh_rows, T_last_pbase, mode,
+                                   min_views, T_flange_cam0)
+    prob = _Problem(layout, camera, uviews, dh_rows, T_last_pbase, mode)
+    prob.active = [k for k, c in enumerate(choice) if c >= 0]
+    for k, c in enumerate(choice):
+        if c < 0:
+            per_view[usable[k]]["reason"] = "initial pose agrees with no other view"
+    x, reasons = _robust_fit(prob, T0, C0, loss=loss, f_scale_px=f_scale_px,
+                             point_outlier_px=point_outlier_px,
+                             view_outlier_fraction=view_outlier_fraction,
+                             view_rms_factor=view_rms_factor, min_points=min_points,
+                             min_views=min_views, refine=intrinsics == "refine")
+    # Re-centre on the solution so the covariance is about the estimate.
+    T_hat = _apply6(T0, x[:6])
+    C_hat = None if C0 is None else _apply6(C0, x[6:12])
+    xc = np.r_[np.zeros(prob.n_pose), x[prob.n_pose:]]
+    cov = _covariance(prob, xc, T_hat, C_hat, sigma_extrinsic_m, sigma_extrinsic_rad,
+                      sigma_theta_rad, propagate=intrinsics == "propagate")
+    for j, k in enumerate(usable):
+        pv = per_view[k]
+        used = j in prob.active
+        rk = prob.residual_view(j, xc, T_hat, C_hat, all_points=not used).reshape(-1, 2)
+        pv["rms_px"] = float(np.sqrt(np.mean(np.sum(rk ** 2, axis=1))))
+        if used:
+            pv.update(used=True, n_inliers=int(prob.masks[j].sum()), reason="")
+        else:
+            pv["reason"] = reasons.get(j, pv["reason"] or "rejected")
+    rr = prob.image_residuals(xc, T_hat, C_hat).reshape(-1, 2)
+    cov6 = cov["total"][:6, :6]
+    cam_hat = prob.camera(xc)
+    q_sigma = None
+    if prob.refine:
+        q_sigma = np.sqrt(np.diag(cov["total"][prob.n_pose:, prob.n_pose:]))
+    return CalibrationResult(
+        T_world_temp=T_hat, cov=cov6, cov_measurement=cov["measurement"][:6, :6],
+        cov_extrinsic=cov["extrinsic"][:6, :6], cov_theta=cov["theta"][:6, :6],
+        sigma_position_mm=1000.0 * np.sqrt(np.diag(cov6)[3:]),
+        sigma_rotation_deg=np.degrees(np.sqrt(np.diag(cov6)[:3])),
+        rms_px=float(np.sqrt(np.mean(np.sum(rr ** 2, axis=1)))), per_view=per_view,
+        n_points=len(rr), T_flange_cam=C_hat, mode=mode,
+        cov_intrinsics=cov["intrinsics"][:6, :6], intrinsics_mode=intrinsics,
+        camera=CameraModel(cam_hat.K, cam_hat.dist, camera.size, camera.cov),
+        intrinsics_sigma=q_sigma)
+
+
+def _check_views(camera, views, min_points, min_views):
+    """Mode, per-view report entries and the indices of views with enough points."""
     if not views:
         raise CalibrationError("no views given")
     fixed = all(v.T_world_cam is not None for v in views)
@@ -335,7 +482,6 @@ def estimate_T_world_temp(layout: MarkerLayout, camera: CameraModel, views, dh_r
         raise CalibrationError("expected every view to give T_world_cam (fixed camera) or "
                                "every view to give T_world_flange (eye-in-hand), not a mix")
     mode = "fixed" if fixed else "eye_in_hand"
-    T_last_pbase = np.eye(4) if T_last_pbase is None else np.asarray(T_last_pbase, float)
     per_view = [{"name": v.name, "n_points": len(v.detection), "n_inliers": 0,
                  "rms_px": float("nan"), "used": False, "reason": ""} for v in views]
     sizes = {v.detection.image_size for v in views}
@@ -345,7 +491,6 @@ def estimate_T_world_temp(layout: MarkerLayout, camera: CameraModel, views, dh_r
     if camera.size is not None and sizes and next(iter(sizes)) != tuple(camera.size):
         raise CalibrationError(f"images are {next(iter(sizes))} px but the intrinsics are for "
                                f"{tuple(camera.size)} px")
-
     usable = []
     for k, v in enumerate(views):
         if len(v.detection) < min_points:
@@ -356,10 +501,14 @@ def estimate_T_world_temp(layout: MarkerLayout, camera: CameraModel, views, dh_r
     if len(usable) < min_views:
         raise CalibrationError(f"too few usable views: {len(usable)} with >= {min_points} "
                                f"marker points, need {min_views}")
-    uviews = [views[k] for k in usable]
+    return mode, per_view, usable
+
+
+def _initial_pose(layout, camera, uviews, dh_rows, T_last_pbase, mode, min_views,
+                  T_flange_cam0):
+    """Consensus start: T_world_temp (4, 4), T_flange_cam (4, 4) or None, branch per view."""
     FK = forward_kinematics(dh_rows, np.array([v.theta for v in uviews], float), T_last_pbase)
     pnp = [candidate_poses(layout, camera, v.detection) for v in uviews]
-
     C0 = None
     if mode == "fixed":
         cands = [[(v.T_world_cam @ T @ invert_transform(F), e) for T, e in cs]
@@ -387,28 +536,30 @@ def estimate_T_world_temp(layout: MarkerLayout, camera: CameraModel, views, dh_r
         choice, T0 = _consensus(cands)
         if T0 is None:
             raise CalibrationError("no consistent initial pose after hand-eye calibration")
+    return T0, C0, choice
 
-    prob = _Problem(layout, camera, uviews, dh_rows, T_last_pbase, mode)
-    npar = 6 if mode == "fixed" else 12
-    x = np.zeros(npar)
-    prob.active = [k for k, c in enumerate(choice) if c >= 0]
-    for k, c in enumerate(choice):
-        if c < 0:
-            per_view[usable[k]]["reason"] = "initial pose agrees with no other view"
 
+def _robust_fit(prob, T0, C0, *, loss, f_scale_px, point_outlier_px, view_outlier_fraction,
+                view_rms_factor, min_points, min_views, refine):
+    """Robust start, then rounds of point and view rejection and plain least squares.
+
+    Returns the parameters and ``{view index: reason}`` of the rejected views.
+    """
+    x = np.zeros(prob.n_par)
     sol = least_squares(prob.residuals, x, args=(T0, C0), loss=loss, f_scale=f_scale_px,
-                        x_scale=np.r_[[1e-3] * 3, [1e-3] * 3, [1e-3] * (npar - 6)], method="trf")
+                        x_scale=np.full(prob.n_par, 1e-3), method="trf")
     x = sol.x
-    reasons = {}
-    for _ in range(3):
+    reasons: dict[int, str] = {}
+    n_views = len(prob.views)
+    for _ in range(8):
         # Robust scale from every point of the currently active views.
         r_all = {k: prob.residual_view(k, x, T0, C0, all_points=True).reshape(-1, 2)
-                 for k in range(len(uviews))}
+                 for k in range(n_views)}
         norms = np.concatenate([np.linalg.norm(r_all[k], axis=1) for k in prob.active])
         sig = 1.4826 * np.median(norms) / np.sqrt(np.log(4.0))  # Rayleigh median -> sigma
         thr = max(point_outlier_px, 6.0 * sig)
-        active, reasons = [], {}
-        for k in range(len(uviews)):
+        active, reasons, rms = [], {}, {}
+        for k in range(n_views):
             nk = np.linalg.norm(r_all[k], axis=1)
             good = nk <= thr
             frac_bad = 1.0 - good.mean()
@@ -421,92 +572,144 @@ def estimate_T_world_temp(layout: MarkerLayout, camera: CameraModel, views, dh_r
                 reasons[k] = f"only {good.sum()} inlier points"
                 continue
             prob.masks[k] = good
+            rms[k] = float(np.sqrt(np.mean(nk[good] ** 2)))
             active.append(k)
+        if active:
+            med = float(np.median([rms[k] for k in active]))
+            lim = view_rms_factor * med
+            for k in list(active):
+                if rms[k] > lim:
+                    reasons[k] = (f"reprojection RMS {rms[k]:.3f} px is more than "
+                                  f"{view_rms_factor:g} x the session's median view RMS "
+                                  f"{med:.3f} px: a wrong joint angle or camera pose?")
+                    active.remove(k)
         if len(active) < min_views:
-            raise CalibrationError(f"too few consistent views: {len(active)} of {len(uviews)} "
+            raise CalibrationError(f"too few consistent views: {len(active)} of {n_views} "
                                    f"left after outlier rejection, need {min_views}")
         changed = active != prob.active
         prob.active = active
+        if refine and not prob.refine:
+            # The session's own points now inform the intrinsics, weighed against the
+            # camera file's covariance at the session's pixel noise.
+            prob.refine = True
+            L = np.linalg.cholesky(prob.cam.cov)
+            prob.prior_rows = max(sig, 1e-3) * np.linalg.inv(L)
+            x = np.r_[x, np.zeros(len(prob.q0))]
+            changed = True
         sol = least_squares(prob.residuals, x, args=(T0, C0), loss="linear",
-                            x_scale=np.r_[[1e-3] * npar], method="trf")
+                            x_scale=_x_scale(prob), method="trf")
         x = sol.x
         if not changed:
             break
+    return x, reasons
 
-    # Re-centre on the solution so the covariance is about the estimate.
-    T_hat = _apply6(T0, x[:6])
-    C_hat = None if C0 is None else _apply6(C0, x[6:12])
-    x0 = np.zeros(npar)
-    fun = lambda z: prob.residuals(z, T_hat, C_hat)  # noqa: E731
-    step = np.full(npar, 1e-6)
-    J = _num_jac(fun, x0, step)
-    r = fun(x0)
-    m, p = len(r), npar
-    JtJ_inv = np.linalg.inv(J.T @ J)
-    s2 = float(r @ r) / max(m - p, 1)
-    cov_classic = s2 * JtJ_inv
-    # View-clustered sandwich: errors shared within one image are not independent.
+
+def _x_scale(prob) -> np.ndarray:
+    sc = np.full(prob.n_pose, 1e-3)
+    if prob.refine:
+        sc = np.r_[sc, np.sqrt(np.diag(prob.cam.cov))]
+    return sc
+
+
+def _jac_steps(prob) -> np.ndarray:
+    h = np.full(prob.n_pose, 1e-6)
+    if prob.refine:
+        h = np.r_[h, [1e-4] * 4, [1e-7] * (len(prob.q0) - 4)]
+    return h
+
+
+def _covariance(prob, xc, T_hat, C_hat, sigma_extrinsic_m, sigma_extrinsic_rad,
+                sigma_theta_rad, propagate):
+    """Covariance of all parameters and its parts (measurement, intrinsics, extrinsic, theta).
+
+    Image rows carry the residual variance ``s^2``; the intrinsics prior (refine) enters as
+    its information ``cov_q^-1``. The measurement part is floored by a view-clustered
+    sandwich (errors shared by the points of one image are not independent).
+    """
+    fun = lambda z: prob.image_residuals(z, T_hat, C_hat)  # noqa: E731
+    J = _num_jac(fun, xc, _jac_steps(prob))
+    r = fun(xc)
+    m, p = J.shape
+    s2 = max(float(r @ r) / max(m - prob.n_pose, 1), 1e-12)
+    prior = np.zeros((p, p))
+    if prob.refine:
+        n = prob.n_pose
+        prior[n:, n:] = np.linalg.inv(prob.cam.cov)
+    info = J.T @ J / s2 + prior
+    bread = np.linalg.inv(info)
+    cov_classic = bread
     meat = np.zeros((p, p))
     row = 0
     for k in prob.active:
         nk = 2 * int(prob.masks[k].sum())
-        g = J[row:row + nk].T @ r[row:row + nk]
+        g = J[row:row + nk].T @ r[row:row + nk] / s2
         meat += np.outer(g, g)
         row += nk
     G = len(prob.active)
-    cov_cluster = JtJ_inv @ meat @ JtJ_inv * (G / max(G - 1, 1)) * ((m - 1) / max(m - p, 1))
+    meat *= (G / max(G - 1, 1)) * ((m - 1) / max(m - p, 1))
+    cov_cluster = bread @ (meat + prior) @ bread
     cov_meas = _psd_max(cov_classic, cov_cluster)
+    S = -bread @ J.T / s2   # d x / d r: x moves by S @ dr when the image residuals move by dr
+    cov_q = np.zeros((p, p))
+    if propagate:
+        A = S @ prob.intrinsics_jacobian(xc, T_hat, C_hat)
+        cov_q = A @ prob.cam.cov @ A.T
+    elif prob.refine:
+        # The intrinsics' share: what the posterior adds over the intrinsics held exact.
+        n = prob.n_pose
+        held = np.linalg.inv(J[:, :n].T @ J[:, :n] / s2)
+        cov_q[:n, :n] = _psd_part(cov_meas[:n, :n] - _psd_max(held, cov_cluster[:n, :n]))
+    cov_ext = _propagate_extrinsic(prob, S, xc, T_hat, C_hat, sigma_extrinsic_m,
+                                   sigma_extrinsic_rad)
+    cov_th = _propagate_theta(prob, S, xc, T_hat, C_hat, sigma_theta_rad)
+    total = cov_meas + cov_ext + cov_th + (cov_q if propagate else 0.0)
+    return dict(total=total, measurement=cov_meas if propagate else cov_meas - cov_q,
+                intrinsics=cov_q, extrinsic=cov_ext, theta=cov_th)
 
-    # Propagate extrinsic (camera or arm pose) and joint-angle uncertainty.
-    S = -JtJ_inv @ J.T   # d x / d r  (x moves by S @ dr when residuals change by dr)
-    cov_ext = np.zeros((p, p))
-    if sigma_extrinsic_m > 0 or sigma_extrinsic_rad > 0:
-        sig_c = np.r_[[sigma_extrinsic_rad] * 3, [sigma_extrinsic_m] * 3]
-        groups = _extrinsic_groups(prob) if mode == "fixed" else [[k] for k in prob.active]
-        for g in groups:
-            Jc = np.zeros((m, 6))
-            for i in range(6):
-                if sig_c[i] == 0:
-                    continue
-                h = 1e-6
-                d = np.zeros(6)
-                d[i] = h
-                Jc[:, i] = (_stack(prob, g, x0, T_hat, C_hat, d)
-                            - _stack(prob, g, x0, T_hat, C_hat, -d)) / (2 * h)
-            A = S @ Jc
-            cov_ext += A @ np.diag(sig_c ** 2) @ A.T
-    cov_th = np.zeros((p, p))
-    if sigma_theta_rad > 0:
-        mj = prob.theta.shape[1]
-        for k in prob.active:
-            Jt = np.zeros((m, mj))
-            for i in range(mj):
-                d = np.zeros(mj)
-                d[i] = 1e-6
-                Jt[:, i] = (_stack(prob, [k], x0, T_hat, C_hat, None, d)
-                            - _stack(prob, [k], x0, T_hat, C_hat, None, -d)) / 2e-6
-            A = S @ Jt
-            cov_th += sigma_theta_rad ** 2 * A @ A.T
 
-    cov6 = (cov_meas + cov_ext + cov_th)[:6, :6]
-    for j, k in enumerate(usable):
-        pv = per_view[k]
-        if j in prob.active:
-            rk = prob.residual_view(j, x0, T_hat, C_hat).reshape(-1, 2)
-            pv.update(used=True, n_inliers=int(prob.masks[j].sum()),
-                      rms_px=float(np.sqrt(np.mean(np.sum(rk ** 2, axis=1)))), reason="")
-        else:
-            rk = prob.residual_view(j, x0, T_hat, C_hat, all_points=True).reshape(-1, 2)
-            pv.update(rms_px=float(np.sqrt(np.mean(np.sum(rk ** 2, axis=1)))),
-                      reason=reasons.get(j, pv["reason"] or "rejected"))
-    rr = r.reshape(-1, 2)
-    return CalibrationResult(
-        T_world_temp=T_hat, cov=cov6, cov_measurement=cov_meas[:6, :6],
-        cov_extrinsic=cov_ext[:6, :6], cov_theta=cov_th[:6, :6],
-        sigma_position_mm=1000.0 * np.sqrt(np.diag(cov6)[3:]),
-        sigma_rotation_deg=np.degrees(np.sqrt(np.diag(cov6)[:3])),
-        rms_px=float(np.sqrt(np.mean(np.sum(rr ** 2, axis=1)))), per_view=per_view,
-        n_points=len(rr), T_flange_cam=C_hat, mode=mode)
+def _psd_part(A) -> np.ndarray:
+    w, V = np.linalg.eigh(0.5 * (A + A.T))
+    return V @ np.diag(np.maximum(w, 0.0)) @ V.T
+
+
+def _propagate_extrinsic(prob, S, x0, T_hat, C_hat, sigma_m, sigma_rad) -> np.ndarray:
+    p = S.shape[0]
+    cov = np.zeros((p, p))
+    if sigma_m <= 0 and sigma_rad <= 0:
+        return cov
+    m = S.shape[1]
+    sig_c = np.r_[[sigma_rad] * 3, [sigma_m] * 3]
+    groups = _extrinsic_groups(prob) if prob.mode == "fixed" else [[k] for k in prob.active]
+    for g in groups:
+        Jc = np.zeros((m, 6))
+        for i in range(6):
+            if sig_c[i] == 0:
+                continue
+            d = np.zeros(6)
+            d[i] = 1e-6
+            Jc[:, i] = (_stack(prob, g, x0, T_hat, C_hat, d)
+                        - _stack(prob, g, x0, T_hat, C_hat, -d)) / 2e-6
+        A = S @ Jc
+        cov += A @ np.diag(sig_c ** 2) @ A.T
+    return cov
+
+
+def _propagate_theta(prob, S, x0, T_hat, C_hat, sigma_theta_rad) -> np.ndarray:
+    p, m = S.shape
+    cov = np.zeros((p, p))
+    if sigma_theta_rad <= 0:
+        return cov
+    mj = prob.theta.shape[1]
+    for k in prob.active:
+        Jt = np.zeros((m, mj))
+        for i in range(mj):
+            d = np.zeros(mj)
+            d[i] = 1e-6
+            Jt[:, i] = (_stack(prob, [k], x0, T_hat, C_hat, None, d)
+                        - _stack(prob, [k], x0, T_hat, C_hat, None, -d)) / 2e-6
+        A = S @ Jt
+        cov += sigma_theta_rad ** 2 * A @ A.T
+    return cov
 
 
 def _psd_max(A, B):
