@@ -13,11 +13,11 @@ import operator
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from sewtwin.cell import (ArmSpec, Cell, DHRow, KeyPose, PositionerSpec, ProcessSpec, Schedule,
                        SewSegment, TemplateSpec, TransitionSegment)
 from sewtwin.errors import ConfigError
+from sewtwin.yamlio import YamlDoc, load_yaml
 
 FIT_MODES = ("control", "interpolate", "approximate")
 PARAMETRIZATIONS = ("chord", "centripetal")
@@ -25,27 +25,6 @@ FEED_METHODS = ("exact", "taylor1", "taylor2")
 ORIENTATIONS = ("slerp", "spline")
 # Consecutive seam points closer than this are duplicates (a zero chord breaks the fit).
 MIN_POINT_SPACING_M = 1e-6
-
-
-def _line_map(node, path: str = "", out: dict | None = None) -> dict:
-    """Field path -> 1-based line of its value, from a composed YAML node tree."""
-    out = {} if out is None else out
-    if node is None:
-        return out
-    out.setdefault(path, node.start_mark.line + 1)
-    if isinstance(node, yaml.MappingNode):
-        for k, v in node.value:
-            key = str(k.value)
-            sub = f"{path}.{key}" if path else key
-            out[sub] = v.start_mark.line + 1
-            out.setdefault(sub + ":key", k.start_mark.line + 1)
-            _line_map(v, sub, out)
-    elif isinstance(node, yaml.SequenceNode):
-        for i, v in enumerate(node.value):
-            sub = f"{path}[{i}]"
-            out[sub] = v.start_mark.line + 1
-            _line_map(v, sub, out)
-    return out
 
 
 _OPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
@@ -72,17 +51,13 @@ def _eval_angle(text: str) -> float:
 
 
 class _Ctx:
-    def __init__(self, file: Path, lines: dict):
-        self.file = file
-        self.lines = lines
+    def __init__(self, doc: YamlDoc):
+        self.doc = doc
+        self.file = doc.file
+        self.lines = doc.lines
 
-    def err(self, path: str, msg: str) -> ConfigError:
-        line = self.lines.get(path)
-        p = path
-        while line is None and p:  # fall back to the nearest parent that has a line
-            p = p.rsplit(".", 1)[0] if "." in p else (p.rsplit("[", 1)[0] if "[" in p else "")
-            line = self.lines.get(p)
-        return ConfigError(msg, file=self.file, line=line, field=path or None)
+    def err(self, path: str, msg: str, *, key: bool = False) -> ConfigError:
+        return self.doc.error(path, msg, key=key)
 
     # ------------------------------------------------------------- structure
     def mapping(self, v, path: str, allowed: tuple[str, ...], required: tuple[str, ...] = ()):
@@ -95,9 +70,7 @@ class _Ctx:
                 close = difflib.get_close_matches(str(k), allowed, n=1)
                 hint = f"; did you mean '{close[0]}'?" if close else \
                     f"; expected one of {', '.join(allowed)}"
-                e = self.err(sub, f"unknown key '{k}'{hint}")
-                e.line = self.lines.get(sub + ":key", e.line)
-                raise ConfigError(e.message, file=e.file, line=e.line, field=e.field)
+                raise self.err(sub, f"unknown key '{k}'{hint}", key=True)
         for k in required:
             if k not in v:
                 raise self.err(path, f"missing required key '{k}'")
@@ -180,31 +153,16 @@ class _Ctx:
 
 
 def load(path: Path) -> Cell:
-    """Read, parse and validate the cell file at ``path``."""
+    """Read, parse and validate the cell file at ``path`` (one YAML parse, sewtwin.yamlio)."""
     path = Path(path)
-    try:
-        data_bytes = path.read_bytes()
-    except OSError as e:
-        raise ConfigError(f"cannot read cell file: {e.strerror or e}", file=path) from e
-    try:
-        text = data_bytes.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise ConfigError("not a text file; expected a YAML cell file (UTF-8)", file=path) from e
-    try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
-        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
-        raise ConfigError(f"YAML syntax error: {problem}", file=path,
-                          line=None if mark is None else mark.line + 1) from e
+    doc = load_yaml(path, what="cell")
+    data = doc.data
     if not isinstance(data, dict):
         raise ConfigError(f"expected a YAML mapping (a cell with name, positioner, process, "
                           f"segments, ...) at the top level, got "
                           f"{'an empty file' if data is None else type(data).__name__}",
                           file=path, line=1)
-    ctx = _Ctx(path, _line_map(node))
-    return _build(ctx, data, path)
+    return _build(_Ctx(doc), data, path)
 
 
 def _build(ctx: _Ctx, d: dict, path: Path) -> Cell:

@@ -1,7 +1,7 @@
 """The cell: everything sewtwin knows about one sewing cell, loaded from a YAML file.
 
-:func:`load_cell` reads a cell file with ``yaml.safe_load`` and validates it into the frozen
-dataclasses below. Every number in the file carries its unit in the key name
+:func:`load_cell` reads a cell file with :func:`sewtwin.yamlio.load_yaml` and validates it into
+the frozen dataclasses below. Every number in the file carries its unit in the key name
 (``sampling_time_s``, ``position_m``, ``alpha_rad``); inside the program everything is SI.
 Frames: ``world`` (arm base), ``temp`` (positioner base), ``pbase`` (template reference frame
 after the positioner joints), ``flange`` (arm flange), ``needle`` (TCP, the paper's tool axes:
