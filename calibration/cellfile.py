@@ -4,14 +4,17 @@ The edit is textual: only the top-level ``T_world_temp:`` block (and a
 ``T_world_temp_sigma:`` block if present) is replaced, so comments and formatting elsewhere
 survive. The new text is checked by loading it with :func:`sewtwin.cell.load_cell` before the
 original is replaced (atomically, :func:`sewtwin.fileio.atomic_write`), and the original is
-kept as ``CELL.yaml.bak``.
+kept as ``CELL.yaml.bak`` (``CELL.yaml.bak.1``, ``.2`` ... on later writes, so the first
+backup survives). Symlinks are followed, the permission bits kept, read-only cells refused.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -88,9 +91,25 @@ def replace_T_world_temp_text(text: str, T_world_temp, sigma_position_mm, sigma_
     return "".join(lines[:blk[0]] + new + lines[blk[1]:])
 
 
+def _backup_name(path: Path) -> Path:
+    """``CELL.yaml.bak`` if free, else the first free ``CELL.yaml.bak.N`` (N = 1, 2, ...):
+    the first backup (the file before any calibration) is never overwritten."""
+    bak = path.with_name(path.name + ".bak")
+    n = 0
+    while bak.exists() or bak.is_symlink():
+        n += 1
+        bak = path.with_name(f"{path.name}.bak.{n}")
+    return bak
+
+
 def write_T_world_temp(cell_path, T_world_temp, sigma_position_mm, sigma_rotation_deg,
                        note: str = "") -> Path:
-    """Replace T_world_temp in a cell file (backup ``.bak``, verified, atomic).
+    """Replace T_world_temp in a cell file (numbered backup, verified, atomic).
+
+    A symbolic link is followed: the file it names is edited (and backed up beside it), the
+    link stays. The file keeps its permission bits. A read-only file (no write bit) is
+    refused. The backup is ``CELL.yaml.bak``, or ``CELL.yaml.bak.N`` when earlier backups
+    exist, so the original is never lost.
 
     Returns
     -------
@@ -100,36 +119,70 @@ def write_T_world_temp(cell_path, T_world_temp, sigma_position_mm, sigma_rotatio
     Raises
     ------
     sewtwin.errors.ConfigError
-        The file cannot be read, has no T_world_temp block, or the edited file does not
-        load back with the new pose (then nothing is written).
+        The file cannot be read, is read-only, has no T_world_temp block, the edited file does
+        not load back with the new pose, or the disk refuses the write (no space, no
+        permission): then nothing is written and no backup is left.
     """
     from sewtwin.cell import load_cell
 
-    path = Path(cell_path)
+    link = Path(cell_path)
+    path = Path(os.path.realpath(link))
     try:
         text = path.read_text()
+        st = path.stat()
     except OSError as e:
-        raise ConfigError(f"cannot read cell file: {e.strerror}", file=path) from None
+        raise ConfigError(f"cannot read cell file: {e.strerror}", file=link) from None
+    mode = stat.S_IMODE(st.st_mode)
+    if not mode & 0o222 or not os.access(path, os.W_OK):
+        raise ConfigError("cell file is read-only; not written (make it writable, or write "
+                          "the result with --out)", file=link)
     try:
         new = replace_T_world_temp_text(text, T_world_temp, sigma_position_mm,
                                         sigma_rotation_deg, note)
     except ConfigError as e:
-        raise ConfigError(e.message, file=path, field=e.field) from None
-    check = path.with_name(f".{path.stem}.calibcheck{path.suffix}")
-    try:
-        check.write_text(new)
-        cell = load_cell(check)
-    except ConfigError as e:
-        raise ConfigError(f"the edited cell file would not load ({e.one_line()}); nothing "
-                          f"was written", file=path) from None
-    finally:
-        if check.exists():
-            os.unlink(check)
+        raise ConfigError(e.message, file=link, field=e.field) from None
+    cell = _load_edited(path, new, link, load_cell)
     if not np.allclose(cell.T_world_temp, T_world_temp, atol=1e-6):
         raise CalibrationError("the edited cell file loads with a different T_world_temp; "
-                               "nothing was written", file=path)
-    bak = path.with_name(path.name + ".bak")
-    shutil.copy2(path, bak)
-    with atomic_write(path, newline="") as f:
-        f.write(new)
+                               "nothing was written", file=link)
+    bak = _backup_name(path)
+    try:
+        shutil.copy2(path, bak)
+        with atomic_write(path, newline="") as f:
+            f.write(new)
+        os.chmod(path, mode)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            if bak.exists() and path.read_text() == text:
+                os.unlink(bak)   # the cell is unchanged: the backup is not needed
+        raise ConfigError(f"cannot write cell file: {e.strerror or e}; nothing was written",
+                          file=link) from None
     return bak
+
+
+def _load_edited(path: Path, new: str, link: Path, load_cell):
+    """Load the edited text from a temporary file beside the cell (relative paths resolve
+    as for the cell itself); the temporary file is always removed."""
+    import tempfile
+
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.calibcheck.", suffix=path.suffix,
+                                   dir=path.parent)
+    except OSError as e:
+        raise ConfigError(f"cannot write beside the cell file: {e.strerror or e}; nothing was "
+                          f"written", file=link) from None
+    try:
+        try:
+            with os.fdopen(fd, "w", newline="") as f:
+                f.write(new)
+        except OSError as e:
+            raise ConfigError(f"cannot write beside the cell file: {e.strerror or e}; nothing "
+                              f"was written", file=link) from None
+        try:
+            return load_cell(tmp)
+        except ConfigError as e:
+            raise ConfigError(f"the edited cell file would not load ({e.message}); nothing "
+                              f"was written", file=link) from None
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)

@@ -7,20 +7,26 @@ rejects views with a reason (unreadable, wrong size, too few or collinear corner
 reprojection RMS far above the others), re-calibrating without them.
 
 The camera file (YAML) stores ``image_size_px``, ``camera_matrix_px`` (3 x 3 rows),
-``dist_coeffs`` (OpenCV order k1 k2 p1 p2 k3 ...), ``rms_px`` and per-view errors.
+``dist_coeffs`` (OpenCV order k1 k2 p1 p2 k3 ..., or ``none``), the intrinsics' covariance
+(``covariance: {params, matrix}``), ``rms_px`` and per-view errors (docs/calibration.md).
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from sewtwin.calibration import _fields as F
 from sewtwin.calibration.layout import BoardSpec
-from sewtwin.errors import CalibrationError, ConfigError
+from sewtwin.errors import CalibrationError
 from sewtwin.fileio import atomic_write
+from sewtwin.yamlio import load_yaml
 
 __all__ = ["CameraIntrinsics", "calibrate_intrinsics", "save_intrinsics", "load_intrinsics",
            "read_image", "default_intrinsics_board", "intrinsics_covariance",
@@ -51,7 +57,7 @@ class CameraIntrinsics:
 
     K: np.ndarray
     dist: np.ndarray
-    size: tuple[int, int]
+    size: tuple[int, int] | None
     rms_px: float = float("nan")
     per_view: list = field(default_factory=list)
     cov: np.ndarray | None = None
@@ -130,28 +136,79 @@ def intrinsics_covariance(obj_points, img_points, K, dist, rvecs, tvecs):
     return 0.5 * (cov + cov.T), s2
 
 
+_MAGIC = ((b"\x89PNG\r\n\x1a\n", "PNG"), (b"\xff\xd8\xff", "JPEG"), (b"BM", "BMP"),
+          (b"II*\x00", "TIFF"), (b"MM\x00*", "TIFF"))
+MAX_IMAGE_BYTES = 256 * 1024 * 1024
+
+
+@contextlib.contextmanager
+def _stderr_captured():
+    """Send file descriptor 2 to a temporary file for the body; yields a function returning
+    what was written there. OpenCV's codecs (libpng, libjpeg) print their own errors on fd 2,
+    which must not reach the user beside sewtwin's one line."""
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield lambda: (tmp.seek(0), tmp.read().decode("utf-8", "replace"))[1]
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
 def read_image(path) -> np.ndarray:
     """Read an image file as grey uint8 (h, w).
+
+    The bytes are read here, checked for a PNG, JPEG, BMP or TIFF signature, and decoded by
+    :func:`cv2.imdecode` with file descriptor 2 captured, so a codec's own messages (libpng's
+    "Read Error") become part of sewtwin's one-line error instead of extra output.
 
     Raises
     ------
     sewtwin.errors.CalibrationError
-        Missing or unreadable file.
+        Missing, unreadable, empty, too large (over 256 MiB), not an image format OpenCV
+        decodes, or truncated/corrupt.
     """
     import cv2
 
     path = Path(path)
     if not path.is_file():
         raise CalibrationError("image file not found", file=path)
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise CalibrationError("unreadable image (not a format OpenCV can decode)", file=path)
+    try:
+        if path.stat().st_size > MAX_IMAGE_BYTES:
+            raise CalibrationError(f"image file larger than {MAX_IMAGE_BYTES >> 20} MiB",
+                                   file=path)
+        data = path.read_bytes()
+    except OSError as e:
+        raise CalibrationError(f"cannot read image: {e.strerror or e}", file=path) from None
+    kind = next((k for m, k in _MAGIC if data.startswith(m)), None)
+    if kind is None:
+        raise CalibrationError("unreadable image (not a PNG, JPEG, BMP or TIFF file)",
+                               file=path)
+    with _stderr_captured() as said:
+        try:
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+        except cv2.error:
+            img = None
+        msg = said()
+    if img is None or img.size == 0:
+        detail = " ".join(msg.split())[:160]
+        raise CalibrationError(f"unreadable image (truncated or corrupt {kind}"
+                               + (f": {detail}" if detail else "") + ")", file=path)
+    if msg.strip() and kind == "PNG":
+        # libpng warns but still decodes some damaged files (e.g. a bad CRC).
+        raise CalibrationError(f"unreadable image (corrupt PNG: {' '.join(msg.split())[:160]})",
+                               file=path)
     return img
 
 
 def calibrate_intrinsics(images, board: BoardSpec | None = None, *, min_corners: int = 10,
                          max_view_rms_factor: float = 3.0, max_view_rms_px: float = 1.0,
-                         min_views: int = 4, flags: int = 0) -> CameraIntrinsics:
+                         min_views: int = 4, flags: int = 0,
+                         progress: bool = False) -> CameraIntrinsics:
     """Calibrate a camera from ChArUco board images.
 
     Parameters
@@ -165,7 +222,10 @@ def calibrate_intrinsics(images, board: BoardSpec | None = None, *, min_corners:
         A view is rejected when its RMS exceeds both ``factor * median`` and the px limit.
     min_views : int
     flags : int
-        :func:`cv2.calibrateCamera` flags.
+        :func:`cv2.calibrateCamera` flags; the covariance is computed for ``flags == 0``
+        only (all of fx, fy, cx, cy and the five distortion terms free).
+    progress : bool
+        Show a progress bar while the images are read and searched.
 
     Returns
     -------
@@ -182,7 +242,12 @@ def calibrate_intrinsics(images, board: BoardSpec | None = None, *, min_corners:
     cvb = board.cv_board()
     det = cv2.aruco.CharucoDetector(cvb)
     per_view, obj, img_pts, names, size = [], [], [], [], None
-    for name, im in images:
+    images = list(images)
+    it = images
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(images, desc="board images", unit="image", leave=False, disable=None)
+    for name, im in it:
         entry = {"name": str(name), "n_corners": 0, "rms_px": float("nan"), "used": False,
                  "reason": ""}
         per_view.append(entry)
@@ -251,58 +316,117 @@ def calibrate_intrinsics(images, board: BoardSpec | None = None, *, min_corners:
 
 
 def save_intrinsics(path, intr: CameraIntrinsics) -> None:
-    """Write a camera YAML file atomically (see module doc for the fields)."""
-    doc = {
-        "image_size_px": [int(intr.size[0]), int(intr.size[1])],
+    """Write a camera YAML file atomically (format: docs/calibration.md, "Camera file").
+
+    Parameters
+    ----------
+    path : path-like
+    intr : CameraIntrinsics
+        ``dist`` of length 0 is written as ``dist_coeffs: none``; ``cov`` (if any) as the
+        ``covariance`` block with its parameter order.
+    """
+    dist = np.ravel(intr.dist)
+    doc = {}
+    if intr.size is not None:
+        doc["image_size_px"] = [int(intr.size[0]), int(intr.size[1])]
+    doc.update({
         "camera_matrix_px": [[float(v) for v in row] for row in np.asarray(intr.K)],
-        "dist_coeffs": [float(v) for v in np.ravel(intr.dist)],
-        "rms_px": float(intr.rms_px),
-        "views": [{k: (float(v) if isinstance(v, (float, np.floating)) else v)
-                   for k, v in e.items()} for e in intr.per_view],
-    }
-    text = ("# sewtwin camera intrinsics (OpenCV pinhole + distortion k1 k2 p1 p2 k3 ...)\n"
-            + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
+        "dist_coeffs": [float(v) for v in dist] if len(dist) else "none",
+    })
+    if intr.cov is not None:
+        doc["covariance"] = {"params": intr.param_names,
+                             "matrix": [[float(v) for v in row] for row in intr.cov]}
+        doc["sigma"] = {n: float(v) for n, v in zip(intr.param_names, intr.sigma)}
+    doc["rms_px"] = float(intr.rms_px)
+    if intr.n_points:
+        doc["n_points"] = int(intr.n_points)
+    if intr.per_view:
+        doc["views"] = [{k: (float(v) if isinstance(v, (float, np.floating)) else v)
+                         for k, v in e.items()} for e in intr.per_view]
+    text = ("# sewtwin camera intrinsics: OpenCV pinhole + distortion k1 k2 p1 p2 k3 ...\n"
+            "# covariance: of [fx, fy, cx, cy, k1, ...] (px^2 for fx..cy); sigma = sqrt(diag)\n"
+            + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100))
     with atomic_write(path) as f:
         f.write(text)
 
 
+CAMERA_KEYS = ("image_size_px", "camera_matrix_px", "dist_coeffs", "covariance", "sigma",
+               "rms_px", "n_points", "views")
+
+
 def load_intrinsics(path) -> CameraIntrinsics:
-    """Read a camera YAML file.
+    """Read a camera YAML file (format: docs/calibration.md, "Camera file").
+
+    Required: ``camera_matrix_px`` (3 x 3, positive focal lengths, last row 0 0 1) and
+    ``dist_coeffs`` (4, 5, 8, 12 or 14 numbers, or ``none`` for an undistorted camera).
+    Optional: ``image_size_px`` (then images must match), ``covariance`` (``params`` in the
+    order fx fy cx cy k1 ...; ``matrix`` symmetric positive definite), and the informational
+    ``sigma``, ``rms_px``, ``n_points``, ``views``.
 
     Raises
     ------
     sewtwin.errors.ConfigError
-        Missing file or malformed fields (names the field).
+        Missing file, YAML errors, unknown keys, missing or malformed fields, NaN anywhere
+        (one line naming file, line and field).
     """
-    path = Path(path)
+    doc = load_yaml(path, "camera intrinsics")
+    d = F.mapping(doc, "", doc.data, "a mapping with camera_matrix_px and dist_coeffs")
+    F.known_keys(doc, "", d, CAMERA_KEYS, need=("camera_matrix_px",))
+    K = F.numbers(doc, "camera_matrix_px", d["camera_matrix_px"], (3, 3),
+                  "a 3 x 3 list of numbers [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[2] != [0, 0, 1]) or K[1, 0] != 0:
+        raise doc.error("camera_matrix_px", "expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] "
+                                            "with fx, fy > 0")
+    if "dist_coeffs" not in d:
+        raise doc.error("", "missing dist_coeffs: give the distortion coefficients k1 k2 p1 "
+                            "p2 k3 ..., or write `dist_coeffs: none` for a camera without "
+                            "distortion", key=True)
+    dv = d["dist_coeffs"]
+    if isinstance(dv, str) and dv.strip().lower() == "none":
+        dist = np.zeros(0)
+    else:
+        if not isinstance(dv, list):
+            raise doc.error("dist_coeffs", f"expected a list of 4, 5, 8, 12 or 14 numbers or "
+                                           f"none, got {dv!r}"[:200])
+        dist = F.numbers(doc, "dist_coeffs", dv, (None,))
+        if len(dist) not in (4, 5, 8, 12, 14):
+            raise doc.error("dist_coeffs", f"expected 4, 5, 8, 12 or 14 coefficients (OpenCV "
+                                           f"order k1 k2 p1 p2 k3 ...), got {len(dist)}")
+    size = None
+    if d.get("image_size_px") is not None:
+        sz = F.numbers(doc, "image_size_px", d["image_size_px"], (2,), "[width, height] px")
+        if np.any(sz <= 0) or np.any(sz != np.round(sz)) or np.any(sz > 1e6):
+            raise doc.error("image_size_px", f"expected [width, height]: whole numbers > 0, "
+                                             f"got {d['image_size_px']}")
+        size = (int(sz[0]), int(sz[1]))
+    cov = _load_covariance(doc, d.get("covariance"), len(dist))
+    rms = F.number(doc, "rms_px", d["rms_px"], lo=0.0) if d.get("rms_px") is not None \
+        else float("nan")
+    views = d.get("views") or []
+    if not isinstance(views, list):
+        raise doc.error("views", "expected a list (informational per-view errors)")
+    return CameraIntrinsics(K=K, dist=dist, size=size, rms_px=rms, per_view=list(views),
+                            cov=cov)
+
+
+def _load_covariance(doc, node, n_dist):
+    if node is None:
+        return None
+    node = F.mapping(doc, "covariance", node, "a mapping {params: [...], matrix: [[...]]}")
+    F.known_keys(doc, "covariance", node, ("params", "matrix"), required=True)
+    names = intrinsics_param_names(n_dist)
+    if node["params"] != names:
+        raise doc.error("covariance.params", f"expected {names} (fx fy cx cy and the "
+                                             f"{n_dist} distortion terms of dist_coeffs), "
+                                             f"got {node['params']!r}"[:300])
+    n = len(names)
+    C = F.numbers(doc, "covariance.matrix", node["matrix"], (n, n),
+                  f"a {n} x {n} list of numbers")
+    if not np.allclose(C, C.T, rtol=1e-6, atol=1e-300):
+        raise doc.error("covariance.matrix", "expected a symmetric matrix")
     try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise ConfigError(f"cannot read camera intrinsics: {e.strerror}", file=path) from None
-    except yaml.YAMLError as e:
-        raise ConfigError(f"not valid YAML: {e}", file=path) from None
-    if not isinstance(doc, dict):
-        raise ConfigError("expected a mapping with image_size_px, camera_matrix_px, "
-                          "dist_coeffs", file=path)
-    try:
-        K = np.asarray(doc["camera_matrix_px"], float)
-    except (KeyError, TypeError, ValueError):
-        raise ConfigError("expected a 3 x 3 list of numbers", file=path,
-                          field="camera_matrix_px") from None
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ConfigError("expected a 3 x 3 camera matrix with positive focal lengths",
-                          file=path, field="camera_matrix_px")
-    try:
-        dist = np.asarray(doc.get("dist_coeffs", [0, 0, 0, 0, 0]), float).ravel()
-        size = tuple(int(v) for v in doc["image_size_px"])
-    except (KeyError, TypeError, ValueError):
-        raise ConfigError("expected image_size_px: [width, height] and dist_coeffs: a list of "
-                          "numbers", file=path, field="image_size_px") from None
-    if len(size) != 2 or min(size) <= 0:
-        raise ConfigError("expected [width, height] > 0", file=path, field="image_size_px")
-    if len(dist) not in (4, 5, 8, 12, 14):
-        raise ConfigError(f"expected 4, 5, 8, 12 or 14 coefficients, got {len(dist)}",
-                          file=path, field="dist_coeffs")
-    return CameraIntrinsics(K=K, dist=dist, size=size,
-                            rms_px=float(doc.get("rms_px", float("nan"))),
-                            per_view=list(doc.get("views") or []))
+        np.linalg.cholesky(C)
+    except np.linalg.LinAlgError:
+        raise doc.error("covariance.matrix", "expected a positive definite matrix "
+                                             "(every variance > 0)") from None
+    return 0.5 * (C + C.T)

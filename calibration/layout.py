@@ -23,8 +23,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from sewtwin.calibration import _fields as F
 from sewtwin.errors import ConfigError
-from sewtwin.transforms import apply_transform, transform_from_pose
+from sewtwin.transforms import apply_transform
+from sewtwin.yamlio import load_yaml
 
 __all__ = [
     "BoardSpec", "MarkerSpec", "MarkerLayout", "load_layout", "layout_to_yaml",
@@ -177,29 +179,6 @@ class MarkerLayout:
         return bool(np.linalg.svd(p, compute_uv=False)[-1] / np.sqrt(len(p)) < tol_m)
 
 
-def _pose(node, file, field_path) -> np.ndarray:
-    if not isinstance(node, dict) or "position_m" not in node or "quaternion_xyzw" not in node:
-        raise ConfigError("expected {position_m: [x, y, z], quaternion_xyzw: [x, y, z, w]}",
-                          file=file, field=field_path)
-    p = np.asarray(node["position_m"], dtype=float)
-    q = np.asarray(node["quaternion_xyzw"], dtype=float)
-    if p.shape != (3,) or q.shape != (4,) or not np.all(np.isfinite(p)) \
-            or not np.all(np.isfinite(q)) or abs(np.linalg.norm(q) - 1) > 1e-6:
-        raise ConfigError("expected position_m of 3 finite numbers and a unit quaternion_xyzw "
-                          "of 4", file=file, field=field_path)
-    return transform_from_pose(p, q / np.linalg.norm(q))
-
-
-def _positive(node, key, file, field_path) -> float:
-    try:
-        v = float(node[key])
-    except (KeyError, TypeError, ValueError):
-        raise ConfigError(f"expected a number {key}", file=file, field=field_path) from None
-    if not np.isfinite(v) or v <= 0:
-        raise ConfigError(f"expected {key} > 0, got {v}", file=file, field=f"{field_path}.{key}")
-    return v
-
-
 def build_layout(name: str, boards, markers, path=None) -> MarkerLayout:
     """Assemble a :class:`MarkerLayout` and its point table; checks ids are unique.
 
@@ -219,6 +198,11 @@ def build_layout(name: str, boards, markers, path=None) -> MarkerLayout:
                               file=path, field=where)
         if min(b.squares) < 2:
             raise ConfigError(f"expected at least 2x2 squares, got {list(b.squares)}",
+                              file=path, field=f"{where}.squares")
+        if b.squares[1] % 2 == 0:
+            raise ConfigError(f"expected an odd number of rows, got {b.squares[1]}: OpenCV "
+                              f"changed the pattern of even-row ChArUco boards in 4.6, so a "
+                              f"board printed by one version gives no corners in another",
                               file=path, field=f"{where}.squares")
         dict_size = len(aruco_dictionary(b.dictionary, file=path,
                                          field=f"{where}.dictionary").bytesList)
@@ -277,47 +261,67 @@ def load_layout(path=None) -> MarkerLayout:
         Unreadable file, malformed fields, duplicate ids (message names file and field).
     """
     path = DEFAULT_LAYOUT if path is None else Path(path)
+    doc = load_yaml(path, "marker layout")
+    d = F.mapping(doc, "", doc.data, "a mapping with boards and/or markers")
+    F.known_keys(doc, "", d, ("name", "boards", "markers"))
+    boards = [_board(doc, f"boards[{i}]", node) for i, node in enumerate(
+        _list(doc, "boards", d.get("boards")))]
+    markers = [_marker(doc, f"markers[{i}]", node) for i, node in enumerate(
+        _list(doc, "markers", d.get("markers")))]
     try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise ConfigError(f"cannot read marker layout: {e.strerror}", file=path) from None
-    except yaml.YAMLError as e:
-        line = getattr(getattr(e, "problem_mark", None), "line", None)
-        raise ConfigError(f"not valid YAML: {e}", file=path,
-                          line=None if line is None else line + 1) from None
-    if not isinstance(doc, dict):
-        raise ConfigError("expected a mapping with boards and/or markers", file=path)
-    boards, markers = [], []
-    for i, node in enumerate(doc.get("boards") or []):
-        where = f"boards[{i}]"
-        if not isinstance(node, dict):
-            raise ConfigError("expected a mapping", file=path, field=where)
-        sq = node.get("squares")
-        if not (isinstance(sq, list) and len(sq) == 2 and all(isinstance(v, int) for v in sq)):
-            raise ConfigError("expected squares: [columns, rows] (integers)", file=path,
-                              field=f"{where}.squares")
-        fid = node.get("first_id", 0)
-        if not isinstance(fid, int) or fid < 0:
-            raise ConfigError("expected first_id: a non-negative integer", file=path,
-                              field=f"{where}.first_id")
-        boards.append(BoardSpec(
-            name=str(node.get("name", f"board{i}")),
-            dictionary=str(node.get("dictionary", "DICT_4X4_100")),
-            squares=(sq[0], sq[1]),
-            square_m=_positive(node, "square_m", path, where),
-            marker_m=_positive(node, "marker_m", path, where),
-            first_id=fid,
-            T_pbase_board=_pose(node.get("pose"), path, f"{where}.pose"),
-            margin_m=float(node.get("margin_m", 0.005))))
-    for i, node in enumerate(doc.get("markers") or []):
-        where = f"markers[{i}]"
-        if not isinstance(node, dict) or not isinstance(node.get("id"), int):
-            raise ConfigError("expected a mapping with an integer id", file=path, field=where)
-        markers.append(MarkerSpec(
-            id=node["id"], dictionary=str(node.get("dictionary", "DICT_4X4_100")),
-            size_m=_positive(node, "size_m", path, where),
-            T_pbase_marker=_pose(node.get("pose"), path, f"{where}.pose")))
-    return build_layout(str(doc.get("name", path.stem)), boards, markers, path=path)
+        return build_layout(str(d.get("name", path.stem)), boards, markers, path=path)
+    except ConfigError as e:
+        if e.line is None and e.field:
+            raise doc.error(e.field, e.message) from None
+        raise
+
+
+BOARD_KEYS = ("name", "dictionary", "squares", "square_m", "marker_m", "first_id", "margin_m",
+              "pose")
+MARKER_KEYS = ("id", "dictionary", "size_m", "pose")
+
+
+def _list(doc, path, v) -> list:
+    if v is None:
+        return []
+    if not isinstance(v, list):
+        raise doc.error(path, f"expected a list, got {v!r}"[:200])
+    return v
+
+
+def _int(doc, path, v, lo: int) -> int:
+    if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+        raise doc.error(path, f"expected a whole number >= {lo}, got {v!r}")
+    return v
+
+
+def _board(doc, where, node) -> BoardSpec:
+    node = F.mapping(doc, where, node, "a board mapping (squares, square_m, marker_m, pose)")
+    F.known_keys(doc, where, node, BOARD_KEYS, need=("squares", "square_m", "marker_m",
+                                                     "pose"))
+    sq = node["squares"]
+    if not (isinstance(sq, list) and len(sq) == 2):
+        raise doc.error(f"{where}.squares", "expected squares: [columns, rows] (integers)")
+    cols, rows = (_int(doc, f"{where}.squares[{j}]", v, 2) for j, v in enumerate(sq))
+    return BoardSpec(
+        name=str(node.get("name", where)),
+        dictionary=str(node.get("dictionary", "DICT_4X4_100")),
+        squares=(cols, rows),
+        square_m=F.number(doc, f"{where}.square_m", node["square_m"], positive=True),
+        marker_m=F.number(doc, f"{where}.marker_m", node["marker_m"], positive=True),
+        first_id=_int(doc, f"{where}.first_id", node.get("first_id", 0), 0),
+        T_pbase_board=F.pose(doc, f"{where}.pose", node["pose"]),
+        margin_m=F.number(doc, f"{where}.margin_m", node.get("margin_m", 0.005), lo=0.0))
+
+
+def _marker(doc, where, node) -> MarkerSpec:
+    node = F.mapping(doc, where, node, "a marker mapping (id, size_m, pose)")
+    F.known_keys(doc, where, node, MARKER_KEYS, need=("id", "size_m", "pose"))
+    return MarkerSpec(
+        id=_int(doc, f"{where}.id", node["id"], 0),
+        dictionary=str(node.get("dictionary", "DICT_4X4_100")),
+        size_m=F.number(doc, f"{where}.size_m", node["size_m"], positive=True),
+        T_pbase_marker=F.pose(doc, f"{where}.pose", node["pose"]))
 
 
 def _pose_node(T) -> dict:

@@ -23,51 +23,22 @@ strings.
 from __future__ import annotations
 
 import math
-import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import yaml
 
+from sewtwin.calibration import _fields as F
 from sewtwin.calibration.detect import Detector
 from sewtwin.calibration.intrinsics import read_image
-from sewtwin.calibration.layout import MarkerLayout, _pose
+from sewtwin.calibration.layout import MarkerLayout
 from sewtwin.calibration.solve import View
 from sewtwin.errors import CalibrationError, ConfigError
 from sewtwin.transforms import pose_from_transform
+from sewtwin.yamlio import load_yaml
 
 __all__ = ["Session", "load_session", "write_views_yaml"]
-
-_PI = re.compile(r"^\s*(-?)\s*(\d*\.?\d*)\s*\*?\s*pi\s*(?:/\s*(\d+\.?\d*))?\s*$")
-
-
-def _angle(v, file, field) -> float:
-    if isinstance(v, (int, float)) and not isinstance(v, bool):
-        return float(v)
-    if isinstance(v, str):
-        m = _PI.match(v)
-        if m:
-            sign = -1.0 if m.group(1) else 1.0
-            k = float(m.group(2)) if m.group(2) else 1.0
-            d = float(m.group(3)) if m.group(3) else 1.0
-            return sign * k * math.pi / d
-    raise ConfigError(f"expected an angle in rad (a number or like pi/2), got {v!r}",
-                      file=file, field=field)
-
-
-def _num(doc, key, default, file, field) -> float:
-    v = doc.get(key, default)
-    try:
-        v = float(v)
-    except (TypeError, ValueError):
-        raise ConfigError(f"expected a number, got {v!r}", file=file,
-                          field=f"{field}.{key}" if field else key) from None
-    if not np.isfinite(v) or v < 0:
-        raise ConfigError(f"expected a number >= 0, got {v}", file=file,
-                          field=f"{field}.{key}" if field else key)
-    return v
-
 
 @dataclass
 class Session:
@@ -81,6 +52,8 @@ class Session:
     sigma_extrinsic_m, sigma_extrinsic_rad, sigma_theta_rad : float
         1-sigma inputs for :func:`sewtwin.calibration.solve.estimate_T_world_temp`.
     mode : {"fixed", "eye_in_hand"}
+    unlisted : list of str
+        Image files in the folder that views.yaml does not list (not used).
     """
 
     views: list
@@ -89,11 +62,15 @@ class Session:
     sigma_extrinsic_rad: float
     sigma_theta_rad: float
     mode: str
+    unlisted: list = field(default_factory=list)
 
 
 def load_session(folder, layout: MarkerLayout, *, n_joints: int = 2, camera_matrix=None,
-                 dist=None, image_size=None) -> Session:
-    """Read ``views.yaml`` and every image in ``folder``, and detect the markers.
+                 dist=None, image_size=None, joint_lower=None, joint_upper=None,
+                 progress: bool = False) -> Session:
+    """Read ``views.yaml`` and every image it lists in ``folder``, and detect the markers.
+
+    views.yaml is checked whole before any image is read.
 
     Parameters
     ----------
@@ -105,6 +82,10 @@ def load_session(folder, layout: MarkerLayout, *, n_joints: int = 2, camera_matr
         Intrinsics for the ChArUco interpolation.
     image_size : (int, int), optional
         Expected (width, height) px (from the intrinsics file).
+    joint_lower, joint_upper : (n_joints,) array_like, rad, optional
+        The cell's positioner limits: an angle outside them is a ConfigError of its own.
+    progress : bool
+        Show a progress bar while the images are read.
 
     Returns
     -------
@@ -113,7 +94,7 @@ def load_session(folder, layout: MarkerLayout, *, n_joints: int = 2, camera_matr
     Raises
     ------
     sewtwin.errors.ConfigError
-        Missing or malformed views.yaml.
+        Missing or malformed views.yaml (one line: file, line, field, what was expected).
     sewtwin.errors.CalibrationError
         Unreadable or missing images, images of different sizes or not matching the
         intrinsics, or no markers found in any image.
@@ -122,49 +103,19 @@ def load_session(folder, layout: MarkerLayout, *, n_joints: int = 2, camera_matr
     vf = folder / "views.yaml"
     if not folder.is_dir():
         raise CalibrationError("image folder not found", file=folder)
-    try:
-        doc = yaml.safe_load(vf.read_text())
-    except OSError:
+    if not vf.is_file():
         raise ConfigError("missing views.yaml: it lists each image with its positioner angles "
-                          "theta_rad and the camera pose (see docs/calibration.md)",
-                          file=vf) from None
-    except yaml.YAMLError as e:
-        raise ConfigError(f"not valid YAML: {e}", file=vf) from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("views"), list) or not doc["views"]:
-        raise ConfigError("expected a mapping with a non-empty list 'views'", file=vf,
-                          field="views")
-    cam = doc.get("camera") or {}
-    arm = doc.get("arm") or {}
-    if not isinstance(cam, dict) or not isinstance(arm, dict):
-        raise ConfigError("expected mappings", file=vf, field="camera")
-    T_cam_default = _pose(cam["T_world_cam"], vf, "camera.T_world_cam") \
-        if "T_world_cam" in cam else None
-    sig_src = cam if T_cam_default is not None or "T_world_cam" in cam else arm
+                          "theta_rad and the camera pose (see docs/calibration.md)", file=vf)
+    doc = load_yaml(vf, "views")
+    specs, sig = _parse_views(doc, n_joints, joint_lower, joint_upper)
     detector = Detector(layout, camera_matrix, dist)
     views, images, size = [], [], None
-    modes = set()
-    for i, node in enumerate(doc["views"]):
-        where = f"views[{i}]"
-        if not isinstance(node, dict) or not isinstance(node.get("file"), str):
-            raise ConfigError("expected {file: NAME, theta_rad: [...]}", file=vf, field=where)
-        th = node.get("theta_rad")
-        if not isinstance(th, list) or len(th) != n_joints:
-            raise ConfigError(f"expected theta_rad: a list of {n_joints} angles", file=vf,
-                              field=f"{where}.theta_rad")
-        theta = np.array([_angle(v, vf, f"{where}.theta_rad[{j}]") for j, v in enumerate(th)])
-        T_wc = _pose(node["T_world_cam"], vf, f"{where}.T_world_cam") \
-            if "T_world_cam" in node else T_cam_default
-        T_wf = _pose(node["T_world_flange"], vf, f"{where}.T_world_flange") \
-            if "T_world_flange" in node else None
-        if T_wf is not None:
-            T_wc = None
-            modes.add("eye_in_hand")
-        elif T_wc is not None:
-            modes.add("fixed")
-        else:
-            raise ConfigError("expected a camera pose: camera.T_world_cam for the folder, or "
-                              "T_world_cam / T_world_flange for this view", file=vf, field=where)
-        path = folder / node["file"]
+    it = specs
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(specs, desc="reading images", unit="image", leave=False, disable=None)
+    for name, theta, T_wc, T_wf in it:
+        path = folder / name
         img = read_image(path)
         sz = (int(img.shape[1]), int(img.shape[0]))
         if size is None:
@@ -175,24 +126,86 @@ def load_session(folder, layout: MarkerLayout, *, n_joints: int = 2, camera_matr
         if image_size is not None and sz != tuple(image_size):
             raise CalibrationError(f"image is {sz[0]}x{sz[1]} px but the intrinsics are for "
                                    f"{image_size[0]}x{image_size[1]} px", file=path)
-        views.append(View(node["file"], detector(img), theta, T_world_cam=T_wc,
-                          T_world_flange=T_wf))
+        views.append(View(name, detector(img), theta, T_world_cam=T_wc, T_world_flange=T_wf))
         images.append(path)
-    if len(modes) > 1:
-        raise ConfigError("mixes fixed-camera views (T_world_cam) with eye-in-hand views "
-                          "(T_world_flange)", file=vf, field="views")
     if all(len(v.detection) == 0 for v in views):
         raise CalibrationError(f"no markers of the layout '{layout.name}' found in any of the "
                                f"{len(views)} images (wrong layout file, dictionary, or "
                                f"images?)", file=folder)
+    listed = {p.resolve() for p in images}
+    unlisted = sorted(f.name for f in folder.iterdir()
+                      if f.suffix.lower() in IMAGE_SUFFIXES and f.resolve() not in listed)
+    return Session(views=views, images=images, unlisted=unlisted, **sig)
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+_TOP_KEYS = ("camera", "arm", "theta_sigma_rad", "views")
+_VIEW_KEYS = ("file", "theta_rad", "T_world_cam", "T_world_flange")
+_SIGMA_KEYS = ("sigma_position_mm", "sigma_rotation_deg")
+
+
+def _parse_views(doc, n_joints, lower, upper):
+    """Check views.yaml whole: ([(file, theta, T_world_cam, T_world_flange)], sigma kwargs)."""
+    d = F.mapping(doc, "", doc.data, "a mapping with a list 'views' (docs/calibration.md)")
+    F.known_keys(doc, "", d, _TOP_KEYS, need=("views",))
+    if not isinstance(d["views"], list) or not d["views"]:
+        raise doc.error("views", "expected a non-empty list of {file: NAME, theta_rad: [...]}")
+    cam = F.mapping(doc, "camera", d.get("camera") or {}, "a mapping")
+    arm = F.mapping(doc, "arm", d.get("arm") or {}, "a mapping")
+    F.known_keys(doc, "camera", cam, ("T_world_cam",) + _SIGMA_KEYS)
+    F.known_keys(doc, "arm", arm, _SIGMA_KEYS)
+    T_cam_default = F.pose(doc, "camera.T_world_cam", cam["T_world_cam"]) \
+        if "T_world_cam" in cam else None
+    lower = None if lower is None else np.asarray(lower, float)
+    upper = None if upper is None else np.asarray(upper, float)
+    specs, modes, seen = [], set(), {}
+    for i, node in enumerate(d["views"]):
+        where = f"views[{i}]"
+        node = F.mapping(doc, where, node, "{file: NAME, theta_rad: [...]}")
+        F.known_keys(doc, where, node, _VIEW_KEYS, need=("file", "theta_rad"))
+        name = node["file"]
+        if not isinstance(name, str) or not name.strip():
+            raise doc.error(f"{where}.file", f"expected an image file name, got {name!r}")
+        if name in seen:
+            raise doc.error(f"{where}.file", f"{name} is listed twice (also views[{seen[name]}])")
+        seen[name] = i
+        th = node["theta_rad"]
+        if not isinstance(th, list) or len(th) != n_joints:
+            raise doc.error(f"{where}.theta_rad", f"expected a list of {n_joints} joint angles "
+                                                   f"(rad), got {th!r}"[:200])
+        theta = np.array([F.angle(doc, f"{where}.theta_rad[{j}]", v) for j, v in enumerate(th)])
+        for j, a in enumerate(theta):
+            if lower is not None and upper is not None and not lower[j] <= a <= upper[j]:
+                raise doc.error(f"{where}.theta_rad[{j}]",
+                                f"joint {j + 1} angle {a:g} rad is outside the cell's "
+                                f"positioner limits [{lower[j]:g}, {upper[j]:g}] rad")
+        T_wc = F.pose(doc, f"{where}.T_world_cam", node["T_world_cam"]) \
+            if "T_world_cam" in node else T_cam_default
+        T_wf = F.pose(doc, f"{where}.T_world_flange", node["T_world_flange"]) \
+            if "T_world_flange" in node else None
+        if T_wf is not None and "T_world_cam" in node:
+            raise doc.error(where, "expected T_world_cam (fixed camera) or T_world_flange "
+                                   "(camera on the flange), not both")
+        if T_wf is not None:
+            T_wc = None
+            modes.add("eye_in_hand")
+        elif T_wc is not None:
+            modes.add("fixed")
+        else:
+            raise doc.error(where, "expected a camera pose: camera.T_world_cam for the folder, "
+                                   "or T_world_cam / T_world_flange for this view")
+        if len(modes) > 1:
+            raise doc.error(where, "mixes fixed-camera views (T_world_cam) with eye-in-hand "
+                                   "views (T_world_flange)")
+        specs.append((name, theta, T_wc, T_wf))
     mode = modes.pop()
-    src = cam if mode == "fixed" else arm
-    field = "camera" if mode == "fixed" else "arm"
-    return Session(views=views, images=images,
-                   sigma_extrinsic_m=_num(src, "sigma_position_mm", 0.0, vf, field) / 1000.0,
-                   sigma_extrinsic_rad=math.radians(_num(src, "sigma_rotation_deg", 0.0, vf,
-                                                         field)),
-                   sigma_theta_rad=_num(doc, "theta_sigma_rad", 0.0, vf, ""), mode=mode)
+    src, key = (cam, "camera") if mode == "fixed" else (arm, "arm")
+    sig = {k: F.number(doc, f"{key}.{k}", src.get(k, 0.0), lo=0.0) for k in _SIGMA_KEYS}
+    return specs, dict(
+        sigma_extrinsic_m=sig["sigma_position_mm"] / 1000.0,
+        sigma_extrinsic_rad=math.radians(sig["sigma_rotation_deg"]),
+        sigma_theta_rad=F.number(doc, "theta_sigma_rad", d.get("theta_sigma_rad", 0.0), lo=0.0),
+        mode=mode)
 
 
 def _pose_node(T) -> dict:

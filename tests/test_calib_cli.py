@@ -132,18 +132,27 @@ def test_bad_input_clear_error_nothing_written(folder, tmp_path, capsys):
 def test_write_back_keeps_backup_and_comments(folder, tmp_path, capsys):
     d, s = folder
     cell, before = _cell(tmp_path)
-    assert main(["calibrate", "--images", str(d), "--intrinsics", str(d / "camera.yaml"),
-                 "--cell", str(cell), "--write"]) == 0
+    # The folder's camera pose is known to 0.2 mm: the 1-sigma is above the default
+    # --max-sigma-mm 0.1, so --write is refused (exit 1, nothing written) unless forced.
+    args = ["calibrate", "--images", str(d), "--intrinsics", str(d / "camera.yaml"),
+            "--cell", str(cell), "--write"]
+    assert main(args) == 1
+    assert "NOT written" in capsys.readouterr().out
+    assert cell.read_text() == before and not cell.with_name("cell.yaml.bak").exists()
+    assert main(args + ["--max-sigma-mm", "0.5", "--max-sigma-deg", "0.05"]) == 0
     assert cell.with_name("cell.yaml.bak").read_text() == before
     new = cell.read_text()
     assert [ln for ln in before.splitlines() if ln.lstrip().startswith("#")] == \
         [ln for ln in new.splitlines() if ln.lstrip().startswith("#")]
     dp, da = pose_error(load_cell(cell).T_world_temp, s.T_world_temp)
     assert dp < 0.1 and da < 0.02
-    # A second write replaces the sigma block rather than adding another.
-    assert main(["calibrate", "--images", str(d), "--intrinsics", str(d / "camera.yaml"),
-                 "--cell", str(cell), "--write"]) == 0
+    # A second write replaces the sigma block rather than adding another, and keeps the
+    # first backup (the original) as it was: the second backup is numbered.
+    first = cell.read_text()
+    assert main(args + ["--force"]) == 0
     assert cell.read_text().count("T_world_temp_sigma:") == 1
+    assert cell.with_name("cell.yaml.bak").read_text() == before
+    assert cell.with_name("cell.yaml.bak.1").read_text() == first
 
 
 def test_intrinsics_from_rendered_charuco_views(tmp_path, capsys):
