@@ -395,8 +395,9 @@ def estimate_T_world_temp(layout: MarkerLayout, camera: CameraModel, views, dh_r
         A view with more than this fraction of outlier points is rejected as a whole
         (wrong ids, a wrong pose, a wrong joint reading).
     view_rms_factor : float
-        A view whose inlier RMS exceeds this many times the median of the views' RMS is
-        rejected (a joint angle or camera pose slightly wrong shifts all its points).
+        A view whose robust RMS (``median point residual / sqrt(ln 2)``, the RMS for
+        Gaussian noise) exceeds this many times the median over the views is rejected: a
+        joint angle or camera pose slightly wrong shifts all its points.
     intrinsics : {"refine", "propagate", "fixed"}
         ``refine``: ``[fx, fy, cx, cy, *dist]`` are estimated together with the pose, the
         camera file's values and covariance acting as a Gaussian prior, so the session's
@@ -572,16 +573,18 @@ def _robust_fit(prob, T0, C0, *, loss, f_scale_px, point_outlier_px, view_outlie
                 reasons[k] = f"only {good.sum()} inlier points"
                 continue
             prob.masks[k] = good
-            rms[k] = float(np.sqrt(np.mean(nk[good] ** 2)))
+            # Robust RMS (median point residual scaled to an RMS for Gaussian noise): a view
+            # shifted as a whole (wrong joint angle) stands out, a few gross points do not.
+            rms[k] = float(np.median(nk) / np.sqrt(np.log(2.0)))
             active.append(k)
         if active:
             med = float(np.median([rms[k] for k in active]))
             lim = view_rms_factor * med
             for k in list(active):
                 if rms[k] > lim:
-                    reasons[k] = (f"reprojection RMS {rms[k]:.3f} px is more than "
-                                  f"{view_rms_factor:g} x the session's median view RMS "
-                                  f"{med:.3f} px: a wrong joint angle or camera pose?")
+                    reasons[k] = (f"robust reprojection RMS {rms[k]:.3f} px is more than "
+                                  f"{view_rms_factor:g} x the session's median {med:.3f} px: "
+                                  f"a wrong joint angle or camera pose?")
                     active.remove(k)
         if len(active) < min_views:
             raise CalibrationError(f"too few consistent views: {len(active)} of {n_views} "
