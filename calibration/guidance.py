@@ -29,6 +29,7 @@ from sewtwin.transforms import invert_transform
 __all__ = ["implied_pose_sigma", "images_needed", "nominal_session", "board_view_kinds",
            "pose_sensitivity"]
 
+MARGIN = 0.8
 VIEW_DIRECTION = np.array([0.08, -0.33, 0.45]) / np.linalg.norm([0.08, -0.33, 0.45])
 
 
@@ -182,19 +183,29 @@ def board_view_kinds(cam: CameraModel, board: BoardSpec) -> dict:
     return kinds
 
 
-def _view_information(cam: CameraModel, board: BoardSpec, T_cam_board, s2: float):
-    """Information (4 + d, 4 + d) one board view adds to the intrinsics (its pose eliminated)."""
+def _view_information(cam: CameraModel, board: BoardSpec, T_cam_board):
+    """Unscaled information (J^T J, poses eliminated) one board view adds to the intrinsics,
+    its number of residuals, and its tilt (deg) from face-on."""
     nq = 4 + len(cam.dist)
-    _, J = _project_jac(cam, T_cam_board, board.corners_board())
+    uv, J = _project_jac(cam, T_cam_board, board.corners_board())
+    w, h = cam.size if cam.size is not None else (2 * cam.K[0, 2], 2 * cam.K[1, 2])
+    inside = np.repeat((uv[:, 0] > 10) & (uv[:, 0] < w - 10) & (uv[:, 1] > 10)
+                       & (uv[:, 1] < h - 10), 2)
+    J = J[inside]
     Jp, Jt = J[:, :6], J[:, 6:6 + nq]
     N = Jt.T @ Jp
-    return (Jt.T @ Jt - N @ np.linalg.solve(Jp.T @ Jp, N.T)) / s2
+    c = T_cam_board[:3, 3] + T_cam_board[:3, :3] @ np.r_[board.size_m[0] / 2,
+                                                          board.size_m[1] / 2, 0]
+    cos_tilt = abs(T_cam_board[:3, 2] @ c) / np.linalg.norm(c)
+    return Jt.T @ Jt - N @ np.linalg.solve(Jp.T @ Jp, N.T), J.shape[0], cos_tilt
 
 
 def images_needed(cam: CameraModel, board: BoardSpec, layout: MarkerLayout, dh, T_last_pbase,
-                  distance_m: float, s2: float, target_mm: float, target_deg: float,
-                  max_images: int = 200) -> dict:
+                  distance_m: float, s2: float, n_residuals: int, n_images: int,
+                  target_mm: float, target_deg: float, max_images: int = 200) -> dict:
     """How many more board images of each kind bring the implied sigma under the targets.
+
+    The count aims at :data:`MARGIN` (80 %) of each target.
 
     Parameters
     ----------
@@ -204,7 +215,12 @@ def images_needed(cam: CameraModel, board: BoardSpec, layout: MarkerLayout, dh, 
         The intrinsics board.
     layout, dh, T_last_pbase, distance_m : as :func:`implied_pose_sigma`
     s2 : float
-        Corner noise variance per coordinate of the real views, px^2.
+        Residual variance per coordinate of the calibration, px^2.
+    n_residuals : int
+        Its number of residuals (2 per corner, all views).
+    n_images : int
+        Its number of views (for ``like_yours``: more images like these, the information
+        growing in proportion).
     target_mm, target_deg : float
         1-sigma targets on every world axis.
     max_images : int
@@ -213,37 +229,59 @@ def images_needed(cam: CameraModel, board: BoardSpec, layout: MarkerLayout, dh, 
     Returns
     -------
     dict
-        kind -> (n or None when even ``max_images`` do not suffice, (sigma_mm (3,),
-        sigma_deg (3,)) with that many, or with ``max_images`` when None).
+        kind (``like_yours`` and those of :func:`board_view_kinds`) -> (n or None when even
+        ``max_images`` do not suffice, (sigma_mm (3,), sigma_deg (3,)) with that many, or with
+        ``max_images`` when None).
     """
     A = pose_sensitivity(cam, layout, dh, T_last_pbase, distance_m)
-    info0 = np.linalg.inv(cam.cov)
+    # The calibration reports s^2 (J^T J)^-1 with one pooled residual variance s^2, so its
+    # unscaled information is s^2 cov^-1, and adding views changes s^2 too: corners of a
+    # board seen obliquely are found less precisely (variance taken as s^2 / cos^4(tilt):
+    # 4x at 45 deg, about what 45 deg views rendered by warpsim give), which raises the
+    # pooled s^2 for every term.
+    info0 = s2 * np.linalg.inv(cam.cov)
+    m0 = max(n_residuals, 1)
 
-    def sigma(info):
-        cov = A @ np.linalg.inv(info) @ A.T
+    def sigma(info_u, sse, m):
+        s2_pooled = sse / max(m - len(info_u), 1)
+        cov = A @ (s2_pooled * np.linalg.inv(info_u)) @ A.T
         sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
         return 1000.0 * sd[3:], np.degrees(sd[:3])
 
     def ok(sg):
-        return np.all(sg[0] <= target_mm) and np.all(sg[1] <= target_deg)
+        # Aim at 80 % of the target: images actually taken are never the nominal ones
+        # (rendered checks: the nominal prediction was 12-35 % optimistic).
+        return np.all(sg[0] <= MARGIN * target_mm) and np.all(sg[1] <= MARGIN * target_deg)
 
-    out = {}
+    # More images like the ones given: the information grows with their number.
+    n0 = max(int(n_images), 1)
+    mm0, deg0 = sigma(info0, s2 * m0, m0)
+    ratio = max(max(mm0) / (MARGIN * target_mm), max(deg0) / (MARGIN * target_deg))
+    n_like = max(0, int(np.ceil(n0 * ratio ** 2 - n0)))
+    out = {"like_yours": (n_like, (mm0 / np.sqrt((n0 + n_like) / n0),
+                                   deg0 / np.sqrt((n0 + n_like) / n0)))}
     for kind, poses in board_view_kinds(cam, board).items():
-        infos = [_view_information(cam, board, T, s2) for T in poses]
+        views = [_view_information(cam, board, T) for T in poses]
 
-        def info_n(n):
-            return info0 + sum(infos[i % len(infos)] for i in range(n))
+        def at(n):
+            info, sse, m = info0.copy(), s2 * m0, m0
+            for i in range(n):
+                inf_i, m_i, c_i = views[i % len(views)]
+                info += inf_i
+                sse += m_i * s2 / c_i ** 4
+                m += m_i
+            return sigma(info, sse, m)
 
-        if not ok(sigma(info_n(max_images))):
-            out[kind] = (None, sigma(info_n(max_images)))
+        if not ok(at(max_images)):
+            out[kind] = (None, at(max_images))
             continue
         lo, hi = 0, max_images
         while hi - lo > 1:
             mid = (lo + hi) // 2
-            if ok(sigma(info_n(mid))):
+            if ok(at(mid)):
                 hi = mid
             else:
                 lo = mid
-        n = 0 if ok(sigma(info0)) else hi
-        out[kind] = (n, sigma(info_n(n)))
+        n = 0 if ok(at(0)) else hi
+        out[kind] = (n, at(n))
     return out

@@ -53,6 +53,12 @@ class CameraIntrinsics:
         RMS reprojection error of calibrateCamera over the kept views, px.
     per_view : list of dict
         ``{name, n_corners, rms_px, used, reason}``.
+    cov : (4 + d, 4 + d) ndarray or None
+        Covariance of ``[fx, fy, cx, cy, *dist]`` (order :attr:`param_names`).
+    n_points : int
+        Board corners in the kept views.
+    s2_px2 : float
+        Residual variance per coordinate behind ``cov``, px^2 (not stored in the file).
     """
 
     K: np.ndarray
@@ -62,6 +68,7 @@ class CameraIntrinsics:
     per_view: list = field(default_factory=list)
     cov: np.ndarray | None = None
     n_points: int = 0
+    s2_px2: float = float("nan")
 
     @property
     def param_names(self) -> list[str]:
@@ -307,12 +314,12 @@ def calibrate_intrinsics(images, board: BoardSpec | None = None, *, min_corners:
         per_view[names[i]]["used"] = True
         per_view[names[i]]["reason"] = ""
     K, dist = np.asarray(K, float), np.asarray(dist, float).ravel()
-    cov = None
+    cov, s2 = None, float("nan")
     if flags == 0:
-        cov, _ = intrinsics_covariance([obj[i] for i in keep], [img_pts[i] for i in keep], K,
-                                       dist, rvecs, tvecs)
+        cov, s2 = intrinsics_covariance([obj[i] for i in keep], [img_pts[i] for i in keep], K,
+                                        dist, rvecs, tvecs)
     return CameraIntrinsics(K=K, dist=dist, size=size, rms_px=float(rms), per_view=per_view,
-                            cov=cov, n_points=int(sum(len(obj[i]) for i in keep)))
+                            cov=cov, n_points=int(sum(len(obj[i]) for i in keep)), s2_px2=s2)
 
 
 def save_intrinsics(path, intr: CameraIntrinsics) -> None:

@@ -402,7 +402,7 @@ def _intrinsics_text(intr) -> str:
 
 def _print_advice(args, intr, board, layout, cell, cam) -> None:
     """The pose uncertainty these intrinsics imply, and which images would lower it."""
-    from sewtwin.calibration.guidance import images_needed, implied_pose_sigma
+    from sewtwin.calibration.guidance import MARGIN, images_needed, implied_pose_sigma
 
     pos = cell.positioner
     try:
@@ -418,14 +418,18 @@ def _print_advice(args, intr, board, layout, cell, cam) -> None:
           f"target {args.target_sigma_mm:g} mm, {args.target_sigma_deg:g} deg")
     if ok:
         return
-    s2 = _corner_variance(intr)
-    need = images_needed(cam, board, layout, pos.dh, pos.T_last_pbase, args.distance_m, s2,
-                         args.target_sigma_mm, args.target_sigma_deg)
-    what = {"tilted": "the board about half the image wide at the centre, tilted 45 deg "
+    need = images_needed(cam, board, layout, pos.dh, pos.T_last_pbase, args.distance_m,
+                         intr.s2_px2, 2 * intr.n_points,
+                         sum(1 for v in intr.per_view if v["used"]), args.target_sigma_mm,
+                         args.target_sigma_deg)
+    what = {"like_yours": "more images like these (other positions and tilts across the "
+                          "frame)",
+            "tilted": "the board about half the image wide at the centre, tilted 45 deg "
                       "towards left, right, top, bottom in turn",
             "corners": "the board about half the image wide, tilted 20 deg, centred a "
                        "quarter of the image in from each corner in turn",
             "frontal": "the board face on, two thirds of the image wide"}
+    print(f"  to bring it to {100 * MARGIN:.0f} % of the target (nominal views):")
     for kind, (n, (m2, d2)) in need.items():
         if n is None:
             print(f"  {kind}: even 200 more images ({what[kind]}) leave "
@@ -435,14 +439,6 @@ def _print_advice(args, intr, board, layout, cell, cam) -> None:
     print("  or put the camera on the flange and view the template from several directions "
           "(docs/calibration.md, capture recipe): there the intrinsics' error is absorbed by "
           "T_flange_cam and cancels between directions")
-
-
-def _corner_variance(intr) -> float:
-    """Residual variance per coordinate of the board corners, px^2 (from the RMS)."""
-    n = max(intr.n_points, 1)
-    used = sum(1 for v in intr.per_view if v["used"])
-    dof = max(2 * n - len(intr.param_names) - 6 * used, 1)
-    return float(intr.rms_px ** 2 * 2 * n / dof / 2)
 
 
 def _run_markers(args) -> int:
