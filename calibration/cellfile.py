@@ -151,12 +151,14 @@ def write_T_world_temp(cell_path, T_world_temp, sigma_position_mm, sigma_rotatio
         with atomic_write(path, newline="") as f:
             f.write(new)
         os.chmod(path, mode)
-    except OSError as e:
+    except BaseException as e:
         with contextlib.suppress(OSError):
             if bak.exists() and path.read_text() == text:
                 os.unlink(bak)   # the cell is unchanged: the backup is not needed
-        raise ConfigError(f"cannot write cell file: {e.strerror or e}; nothing was written",
-                          file=link) from None
+        if isinstance(e, OSError):
+            raise ConfigError(f"cannot write cell file: {e.strerror or e}; nothing was "
+                              f"written", file=link) from None
+        raise
     return bak
 
 

@@ -1,7 +1,9 @@
 """sewtwin calibrate: solve from a folder, bad input (clear error, nothing written),
 intrinsics from ChArUco images, printable sheets."""
 
+import os
 import shutil
+import stat
 import struct
 import zlib
 
@@ -224,3 +226,200 @@ def test_markers_sheets_at_true_scale(tmp_path, capsys):
 def test_rehearse_passes(capsys):
     assert main(["calibrate", "rehearse", "--views", "10", "--seed", "3"]) == 0
     assert "PASS" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------- issue 11 / 12 defects
+def _one_line_error(capsys, args, *needles):
+    rc = main(args)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert len(err.splitlines()) == 1, err
+    assert "Traceback" not in err
+    for n in needles:
+        assert n in err, (n, err)
+    return err
+
+
+def _args(d, cam=None):
+    return ["calibrate", "--images", str(d), "--intrinsics", str(cam or d / "camera.yaml")]
+
+
+def test_missing_dist_coeffs_is_an_error_unless_none(folder, tmp_path, capsys):
+    d, _ = folder
+    doc = yaml.safe_load((d / "camera.yaml").read_text())
+    del doc["dist_coeffs"]
+    cam = tmp_path / "cam.yaml"
+    cam.write_text(yaml.safe_dump(doc))
+    _one_line_error(capsys, _args(d, cam), f"{cam}:", "missing dist_coeffs",
+                    "dist_coeffs: none")
+    # Explicitly undistorted: accepted (the rendered folder has no distortion).
+    doc["dist_coeffs"] = "none"
+    cam.write_text(yaml.safe_dump(doc))
+    assert len(load_intrinsics(cam).dist) == 0
+    assert main(_args(d, cam)) == 0
+
+
+@pytest.mark.parametrize("where, field", [
+    ("dist_coeffs", "dist_coeffs[1]"), ("camera_matrix_px", "camera_matrix_px[0][2]"),
+    ("image_size_px", "image_size_px[0]"), ("rms_px", "rms_px")])
+def test_nan_in_camera_file_names_the_field(folder, tmp_path, capsys, where, field):
+    d, _ = folder
+    doc = yaml.safe_load((d / "camera.yaml").read_text())
+    if where == "dist_coeffs":
+        doc[where][1] = float("nan")
+    elif where == "camera_matrix_px":
+        doc[where][0][2] = float("nan")
+    elif where == "image_size_px":
+        doc[where][0] = float("nan")
+    else:
+        doc[where] = float("nan")
+    cam = tmp_path / "cam.yaml"
+    cam.write_text(yaml.safe_dump(doc, default_flow_style=False))
+    err = _one_line_error(capsys, _args(d, cam), field, "nan")
+    line = int(err.split(f"{cam}:")[1].split(":")[0])
+    assert where in cam.read_text().splitlines()[line - 1] or \
+        ".nan" in cam.read_text().splitlines()[line - 1]
+
+
+@pytest.mark.parametrize("mutate, field", [
+    (lambda doc: doc["views"][2]["theta_rad"].__setitem__(0, float("nan")),
+     "views[2].theta_rad[0]"),
+    (lambda doc: doc["camera"]["T_world_cam"]["position_m"].__setitem__(1, float("nan")),
+     "camera.T_world_cam.position_m[1]"),
+    (lambda doc: doc["camera"].__setitem__("sigma_position_mm", float("nan")),
+     "camera.sigma_position_mm"),
+    (lambda doc: doc.__setitem__("theta_sigma_rad", float("nan")), "theta_sigma_rad"),
+    (lambda doc: doc["views"][1]["theta_rad"].__setitem__(1, 10.0), "views[1].theta_rad[1]"),
+    (lambda doc: doc["views"][1].__setitem__("thetas_rad", [0, 0]), "views[1].thetas_rad"),
+])
+def test_bad_views_yaml_is_one_line_naming_the_field(folder, tmp_path, capsys, mutate, field):
+    d, _ = folder
+    e = _copy(d, tmp_path)
+    doc = yaml.safe_load((e / "views.yaml").read_text())
+    mutate(doc)
+    (e / "views.yaml").write_text(yaml.safe_dump(doc, default_flow_style=False))
+    err = _one_line_error(capsys, _args(e, d / "camera.yaml"), f"{e / 'views.yaml'}:", field)
+    if field.endswith("theta_rad[1]"):
+        assert "outside the cell's positioner limits [-1.75, 1.75]" in err
+
+
+def test_yaml_syntax_errors_are_one_line_with_file_and_line(folder, tmp_path, capsys):
+    d, _ = folder
+    e = _copy(d, tmp_path)
+    (e / "views.yaml").write_text("views:\n  - {file: view00.png, theta_rad: [0, 0]\n"
+                                  "  - {file: view01.png}\n")
+    _one_line_error(capsys, _args(e, d / "camera.yaml"), f"{e / 'views.yaml'}:3:")
+    lay = tmp_path / "lay.yaml"
+    lay.write_text("boards:\n  - name: a\n    squares: [9, 3\n    square_m: 0.02\n")
+    _one_line_error(capsys, _args(d) + ["--layout", str(lay)], f"{lay}:", "YAML")
+    lay.write_text(load_layout().path.read_text().replace("squares: [9, 3]",
+                                                          "squares: [9, 4]", 1))
+    _one_line_error(capsys, _args(d) + ["--layout", str(lay)], f"{lay}:",
+                    "boards[0].squares", "odd number of rows")
+
+
+def test_truncated_png_prints_only_sewtwins_line(folder, tmp_path, capfd):
+    d, _ = folder
+    e = _copy(d, tmp_path)
+    f = e / "view03.png"
+    f.write_bytes(f.read_bytes()[:5000])
+    rc = main(_args(e, d / "camera.yaml"))
+    out, err = capfd.readouterr()
+    assert rc == 2
+    assert err.strip().splitlines() == [err.strip()], err
+    assert "libpng" not in err.split("error:", 1)[0] and "view03.png" in err
+    assert "truncated or corrupt PNG" in err
+
+
+def test_unlisted_images_get_a_note_and_bad_angles_are_rejected(folder, tmp_path, capsys):
+    d, s = folder
+    e = _copy(d, tmp_path)
+    shutil.copy(e / "view00.png", e / "extra.png")
+    doc = yaml.safe_load((e / "views.yaml").read_text())
+    doc["views"][4]["theta_rad"][1] += 0.01     # a joint reading 0.01 rad wrong
+    (e / "views.yaml").write_text(yaml.safe_dump(doc))
+    out = tmp_path / "r.yaml"
+    assert main(_args(e, d / "camera.yaml") + ["--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "not listed in views.yaml" in text and "extra.png" in text
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("view04.png"))
+    assert "REJECTED" in line and "wrong joint angle" in line
+    res = yaml.safe_load(out.read_text())
+    v4 = next(v for v in res["views"] if v["name"] == "view04.png")
+    assert v4["used"] is False and "median" in v4["reason"]
+
+
+def _forced(d, cell):
+    return _args(d) + ["--cell", str(cell), "--write", "--force"]
+
+
+def test_write_follows_symlink_and_keeps_mode(folder, tmp_path, capsys):
+    d, _ = folder
+    real, before = _cell(tmp_path)
+    os.chmod(real, 0o644)
+    link = tmp_path / "link.yaml"
+    link.symlink_to(real.name)
+    assert main(_forced(d, link)) == 0
+    assert link.is_symlink() and os.readlink(link) == real.name
+    assert real.read_text() != before
+    assert stat.S_IMODE(real.stat().st_mode) == 0o644
+    assert (tmp_path / "cell.yaml.bak").read_text() == before
+
+
+def test_write_refuses_a_read_only_cell(folder, tmp_path, capsys):
+    d, _ = folder
+    cell, before = _cell(tmp_path)
+    os.chmod(cell, 0o444)
+    _one_line_error(capsys, _forced(d, cell), "read-only")
+    assert cell.read_text() == before and not (tmp_path / "cell.yaml.bak").exists()
+
+
+def test_write_out_of_disk_is_one_line_and_nothing_written(folder, tmp_path, capsys,
+                                                          monkeypatch):
+    import errno
+
+    import sewtwin.calibration.cellfile as cf
+
+    d, _ = folder
+    cell, before = _cell(tmp_path)
+
+    class Full:
+        def __init__(self, *a, **k):
+            pass
+
+        def __enter__(self):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __exit__(self, *a):
+            return False
+
+    monkeypatch.setattr(cf, "atomic_write", Full)
+    _one_line_error(capsys, _forced(d, cell), "No space left on device", "nothing was written")
+    assert cell.read_text() == before
+    assert not list(tmp_path.glob("cell.yaml.bak*"))
+    assert not list(tmp_path.glob(".cell*"))
+
+
+def test_out_never_replaces_an_input(folder, tmp_path, capsys):
+    d, _ = folder
+    e = _copy(d, tmp_path)
+    before = (e / "views.yaml").read_text()
+    _one_line_error(capsys, _args(e, d / "camera.yaml") + ["--out", str(e / "views.yaml")],
+                    "replace an input")
+    assert (e / "views.yaml").read_text() == before
+
+
+def test_help_gives_every_option_a_text_and_default(capsys):
+    for sub, opts in ((["calibrate"], ["--min-views", "--max-sigma-mm", "--max-sigma-deg",
+                                       "--intrinsics-mode"]),
+                      (["calibrate", "intrinsics"], ["--squares", "--square-m", "--marker-m",
+                                                     "--dictionary", "--min-corners",
+                                                     "--min-views", "--distance-m"]),
+                      (["calibrate", "markers"], ["--dpi"]),
+                      (["calibrate", "rehearse"], ["--views", "--seed", "--corrupt"])):
+        with pytest.raises(SystemExit):
+            main(sub + ["--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        for o in opts:
+            i = text.rindex(o + " ")
+            assert "(default:" in text[i:i + 400], (sub, o)

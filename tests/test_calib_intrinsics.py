@@ -31,6 +31,7 @@ from sewtwin.cli import main
 from sewtwin.transforms import transform_from_pose
 
 SEEDS = (1234, 1235)
+SS = 2   # supersampling of the test images (the bench uses the issue's 3)
 
 
 def _cli(args):
@@ -55,17 +56,25 @@ def seeds(world, tmp_path_factory):
     for seed in SEEDS:
         rng = np.random.default_rng(seed)
         d = tmp_path_factory.mktemp(f"s{seed}")
-        W.write_board_folder(d / "boards", cam, board, W.board_poses(cam, board, rng, 15), rng)
+        W.write_board_folder(d / "boards", cam, board, W.board_poses(cam, board, rng, 15), rng,
+                             supersample=SS)
         rc, text = _cli(["calibrate", "intrinsics", "--images", str(d / "boards"), "--out",
                          str(d / "cam.yaml"), "--distance-m", "0.56"])
         assert rc == 0, text
-        fixed = W.fixed_session(cam, layout, pos.dh, pos.T_last_pbase, cell.T_world_temp, rng)
+        fixed = W.fixed_session(cam, layout, pos.dh, pos.T_last_pbase, cell.T_world_temp, rng,
+                                supersample=SS)
         flange = W.flange_session(cam, layout, pos.dh, pos.T_last_pbase, cell.T_world_temp,
-                                  rng)
+                                  rng, supersample=SS)
         W.write_session(d / "fixed", fixed)
         W.write_session(d / "flange", flange)
         save_intrinsics(d / "exact.yaml", CameraIntrinsics(cam.K, cam.dist, cam.size))
-        out.append(dict(dir=d, fixed=fixed, flange=flange, advice=text))
+        intr = load_intrinsics(d / "cam.yaml")
+        views = {(name, c): load_session(d / name, layout, camera_matrix=K, dist=dist).views
+                 for name in ("fixed", "flange")
+                 for c, K, dist in (("cam", intr.K, intr.dist), ("exact", cam.K, cam.dist))}
+        out.append(dict(dir=d, fixed=fixed, flange=flange, advice=text, views=views,
+                        cam=CameraModel(intr.K, intr.dist, intr.size, intr.cov),
+                        exact=CameraModel(cam.K, cam.dist, cam.size)))
     return out
 
 
@@ -106,37 +115,30 @@ def test_camera_file_covariance_is_opencvs(world, seeds, tmp_path):
         assert 0.1 < intr.sigma[0] < 1.0     # fx is known to some tenths of a px
 
 
-def test_fixed_camera_sigma_includes_the_intrinsics(seeds, tmp_path):
+def test_fixed_camera_sigma_includes_the_intrinsics(world, seeds, tmp_path):
     """Honest: with the intrinsics' uncertainty included, the truth is within 3 sigma on every
-    axis (refine, the default, and propagate); taken as exact, it is far outside."""
-    worst = {"refine": 0.0, "propagate": 0.0, "fixed": 0.0}
-    for s in seeds:
-        for mode in worst:
-            T, C, doc, _ = _solve(s["dir"], "fixed", "cam.yaml", tmp_path,
-                                  "--intrinsics-mode", mode)
-            assert doc["covariance_order"][0] == "rot_x_rad"
-            z = np.abs(_err6(T, s["fixed"]["T_world_temp"]) / np.sqrt(np.diag(C)))
-            worst[mode] = max(worst[mode], z.max())
-    assert worst["refine"] < 3.0 and worst["propagate"] < 3.0, worst
-    assert worst["fixed"] > 10.0, worst      # the defect of the issue: 12-60 sigma
-
-
-def test_refine_beats_taking_the_intrinsics_as_exact(world, seeds):
+    axis (refine, the default, through the CLI; propagate); taken as exact, it is far
+    outside. Refining also makes the pose more accurate."""
     cell, layout, _, _ = world
     pos = cell.positioner
-    err = {"refine": [], "fixed": []}
+    worst = {"refine": 0.0, "propagate": 0.0, "fixed": 0.0}
+    err = {"refine": np.zeros(2), "fixed": np.zeros(2)}
     for s in seeds:
-        intr = load_intrinsics(s["dir"] / "cam.yaml")
-        cm = CameraModel(intr.K, intr.dist, intr.size, intr.cov)
-        views = load_session(s["dir"] / "fixed", layout, camera_matrix=intr.K,
-                             dist=intr.dist).views
-        for mode in err:
-            r = estimate_T_world_temp(layout, cm, views, pos.dh, pos.T_last_pbase,
-                                      intrinsics=mode)
-            err[mode].append(pose_error(r.T_world_temp, s["fixed"]["T_world_temp"]))
-    e_ref, e_fix = np.sum(err["refine"], axis=0), np.sum(err["fixed"], axis=0)
-    # 40 seeds: 0.093 vs 0.241 mm, 0.0075 vs 0.0182 deg mean (2.6x, 2.4x).
-    assert e_ref[0] < 0.8 * e_fix[0] and e_ref[1] < 0.8 * e_fix[1], (e_ref, e_fix)
+        truth = s["fixed"]["T_world_temp"]
+        T, C, doc, _ = _solve(s["dir"], "fixed", "cam.yaml", tmp_path)
+        assert doc["covariance_order"][0] == "rot_x_rad" and doc["intrinsics_mode"] == "refine"
+        worst["refine"] = max(worst["refine"], np.abs(_err6(T, truth) / np.sqrt(np.diag(C))).max())
+        err["refine"] += pose_error(T, truth)
+        for mode in ("propagate", "fixed"):
+            r = estimate_T_world_temp(layout, s["cam"], s["views"]["fixed", "cam"], pos.dh,
+                                      pos.T_last_pbase, intrinsics=mode)
+            z = np.abs(_err6(r.T_world_temp, truth) / np.sqrt(np.diag(r.cov)))
+            worst[mode] = max(worst[mode], z.max())
+            if mode == "fixed":
+                err["fixed"] += pose_error(r.T_world_temp, truth)
+    assert worst["refine"] < 3.0 and worst["propagate"] < 3.0, worst
+    assert worst["fixed"] > 10.0, worst      # the defect of the issue: 12-60 sigma
+    assert np.all(err["refine"] < 0.8 * err["fixed"]), err
 
 
 def test_flange_recipe_meets_the_accuracy_with_15_board_images(seeds, tmp_path):
@@ -161,11 +163,9 @@ def test_exact_intrinsics_not_worse_than_before(world, seeds):
     pos = cell.positioner
     for s in seeds:
         for name in ("fixed", "flange"):
-            views = load_session(s["dir"] / name, layout, camera_matrix=cam.K,
-                                 dist=cam.dist).views
-            cm = CameraModel(cam.K, cam.dist, cam.size)
-            now = estimate_T_world_temp(layout, cm, views, pos.dh, pos.T_last_pbase)
-            before = estimate_T_world_temp(layout, cm, views, pos.dh, pos.T_last_pbase,
+            views = s["views"][name, "exact"]
+            now = estimate_T_world_temp(layout, s["exact"], views, pos.dh, pos.T_last_pbase)
+            before = estimate_T_world_temp(layout, s["exact"], views, pos.dh, pos.T_last_pbase,
                                            intrinsics="fixed", view_rms_factor=math.inf)
             truth = s[name]["T_world_temp"]
             e_now, e_before = pose_error(now.T_world_temp, truth), \
@@ -192,7 +192,7 @@ def test_intrinsics_advice_and_sensitivity(world, seeds):
     # Model vs measurement: move fx and cx by 0.5 px and re-solve the fixed session.
     ex = CameraModel(cam.K, cam.dist, cam.size)
     A = pose_sensitivity(ex, layout, pos.dh, pos.T_last_pbase, 0.56)
-    views = load_session(s["dir"] / "fixed", layout, camera_matrix=cam.K, dist=cam.dist).views
+    views = s["views"]["fixed", "exact"]
     r0 = estimate_T_world_temp(layout, ex, views, pos.dh, pos.T_last_pbase)
     for i, (a, b) in ((0, (0, 0)), (2, (0, 2))):
         K = cam.K.copy()
@@ -223,7 +223,8 @@ def test_more_images_like_these_meet_the_advice(world, seeds, tmp_path):
     shutil.copytree(s["dir"] / "boards", d)
     rng = np.random.default_rng(99)
     for k, T in enumerate(W.board_poses(cam, board, rng, n)):
-        cv2.imwrite(str(d / f"more{k:03d}.png"), W.render_boards(cam, [(board, T)], rng))
+        cv2.imwrite(str(d / f"more{k:03d}.png"),
+                    W.render_boards(cam, [(board, T)], rng, supersample=SS))
     rc, _ = _cli(["calibrate", "intrinsics", "--images", str(d), "--out",
                   str(tmp_path / "cam2.yaml")])
     assert rc == 0
