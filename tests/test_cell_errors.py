@@ -123,7 +123,7 @@ CASES = {
         "normal", [0, 0, 0])), "segments[0].key_poses[0].normal", "non-zero"),
     "key pose both normal and quaternion": (
         _mut(lambda d: d["segments"][0]["key_poses"][0].__setitem__(
-            "quaternion_xyzw", [0, 0, 0, 1])), "segments[0].key_poses[0]", "exactly one of"),
+            "quaternion_xyzw", [0, 0, 0, 1])), "segments[0].key_poses[0]", "at most one of"),
     "transition first": (_mut(lambda d: d["segments"].insert(0, copy.deepcopy(d["segments"][1]))
                               or d["segments"][0].__setitem__("name", "t0")), "segments[0]",
                          "between two sewing segments"),

@@ -286,7 +286,7 @@ def test_cli_plan_default_cell(tmp_path):
     assert "max feed err" in r.stdout
     header = out.read_text().splitlines()[0].split(",")
     assert header == ["t", "u", "segment", "sewing", "px", "py", "pz", "x", "y", "z", "qx", "qy",
-                      "qz", "qw", "theta1", "theta2", "feed", "needle_rate"]
+                      "qz", "qw", "theta1", "theta2", "feed", "needle_rate", "pqx", "pqy", "pqz", "pqw"]
     out_j = tmp_path / "plan.json"
     r = subprocess.run([sys.executable, "-m", "sewtwin.cli", "plan", "--out", str(out_j),
                         "--feed-method", "taylor2", "--orientation", "slerp"],

@@ -215,7 +215,7 @@ def _build(ctx: _Ctx, d: dict, path: Path) -> Cell:
     arm = _arm(ctx, d.get("arm", {}), path)
     positioner = _positioner(ctx, d["positioner"])
     T_world_temp = ctx.pose(d["T_world_temp"], "T_world_temp")
-    template = _template(ctx, d.get("template", {}))
+    template = _template(ctx, d.get("template", {}), path)
     process = _process(ctx, d["process"])
     segments = _segments(ctx, d["segments"], positioner, process)
     return Cell(name=name, path=path, arm=arm, positioner=positioner,
@@ -277,24 +277,40 @@ def _positioner(ctx: _Ctx, v) -> PositionerSpec:
                           max_velocity=vmax)
 
 
-def _template(ctx: _Ctx, v) -> TemplateSpec:
+def _template(ctx: _Ctx, v, cell_path: Path) -> TemplateSpec:
+    from sewtwin.surface import MESH_UNITS, load_mesh_surface
+
     v = ctx.mapping(v, "template", ("kind", "semi_axes_m", "height_m", "brim_z_m",
-                                    "band_height_m", "mesh"))
+                                    "band_height_m", "mesh", "unit"))
     kind = ctx.string(v.get("kind", "ellipsoid_crown"), "template.kind",
                       ("ellipsoid_crown", "mesh"))
+    if kind == "mesh":
+        for k in ("semi_axes_m", "height_m", "brim_z_m", "band_height_m"):
+            if k in v:
+                raise ctx.err(f"template.{k}", "only for kind: ellipsoid_crown; a mesh "
+                                               "template takes mesh and unit")
+        if "mesh" not in v:
+            raise ctx.err("template", "missing required key 'mesh' for kind: mesh (an OBJ, "
+                                      "STL or PLY file, relative to the cell file)")
+        mesh = Path(ctx.string(v["mesh"], "template.mesh"))
+        mesh = mesh if mesh.is_absolute() else (cell_path.parent / mesh).resolve()
+        unit = ctx.string(v.get("unit", "m"), "template.unit", tuple(MESH_UNITS))
+        # Read and check the mesh now: a bad mesh is bad input, reported like any other.
+        surface = load_mesh_surface(mesh, unit, cell_file=ctx.file, field="template.mesh",
+                                    line=ctx.lines.get("template.mesh"))
+        return TemplateSpec(kind=kind, mesh=str(mesh), unit=unit, surface=surface)
+    for k in ("mesh", "unit"):
+        if k in v:
+            raise ctx.err(f"template.{k}", "only for kind: mesh")
     axes = ctx.vector(v.get("semi_axes_m", [0.100, 0.084]), "template.semi_axes_m", 2)
     if np.any(axes <= 0):
         raise ctx.err("template.semi_axes_m", f"expected two lengths > 0, got {axes.tolist()}")
-    mesh = ctx.string(v["mesh"], "template.mesh") if "mesh" in v else None
-    if kind == "mesh" and mesh is None:
-        raise ctx.err("template", "missing required key 'mesh' for kind: mesh")
     return TemplateSpec(kind=kind, semi_axes=axes,
                         height=ctx.number(v.get("height_m", 0.12), "template.height_m",
                                           positive=True),
                         brim_z=ctx.number(v.get("brim_z_m", 0.03), "template.brim_z_m"),
                         band_height=ctx.number(v.get("band_height_m", 0.025),
-                                               "template.band_height_m", nonneg=True),
-                        mesh=mesh)
+                                               "template.band_height_m", nonneg=True))
 
 
 def _process(ctx: _Ctx, v) -> ProcessSpec:
@@ -337,24 +353,40 @@ def _process(ctx: _Ctx, v) -> ProcessSpec:
     )
 
 
+PREVIOUS = "previous"
+
+
+def _start_angles(ctx: _Ctx, v, path: str, m: int):
+    """Start angles of a schedule: a vector, or None for ``previous`` (filled in by the plan)."""
+    if isinstance(v, str) and v.strip() == PREVIOUS:
+        return None
+    if isinstance(v, str):
+        raise ctx.err(path, f"expected {m} angles or 'previous' (where the previous segment "
+                            f"ends), got {v!r}")
+    return ctx.vector(v, path, m, angle=True)
+
+
 def _schedule(ctx: _Ctx, v, path: str, m: int) -> Schedule:
     v = ctx.mapping(v, path, ("hold_rad", "linear_rad", "blend_rad", "velocity"))
     if len(v) != 1:
         raise ctx.err(path, "expected exactly one of hold_rad, linear_rad, blend_rad, velocity; "
                             f"got {len(v)}: {', '.join(v) or 'none'}")
     if "hold_rad" in v:
-        return Schedule("hold", ctx.vector(v["hold_rad"], f"{path}.hold_rad", m, angle=True))
+        a = _start_angles(ctx, v["hold_rad"], f"{path}.hold_rad", m)
+        return Schedule("hold", a, from_previous=a is None)
     for key, kind in (("linear_rad", "linear"), ("blend_rad", "blend")):
         if key in v:
             lv = ctx.mapping(v[key], f"{path}.{key}", ("from", "to"), ("from", "to"))
-            return Schedule(kind, ctx.vector(lv["from"], f"{path}.{key}.from", m, angle=True),
-                            theta_b=ctx.vector(lv["to"], f"{path}.{key}.to", m, angle=True))
+            a = _start_angles(ctx, lv["from"], f"{path}.{key}.from", m)
+            return Schedule(kind, a,
+                            theta_b=ctx.vector(lv["to"], f"{path}.{key}.to", m, angle=True),
+                            from_previous=a is None)
     vv = ctx.mapping(v["velocity"], f"{path}.velocity", ("start_rad", "rate_rad_per_s"),
                      ("start_rad", "rate_rad_per_s"))
-    return Schedule("velocity", ctx.vector(vv["start_rad"], f"{path}.velocity.start_rad", m,
-                                           angle=True),
+    a = _start_angles(ctx, vv["start_rad"], f"{path}.velocity.start_rad", m)
+    return Schedule("velocity", a,
                     rate=ctx.vector(vv["rate_rad_per_s"], f"{path}.velocity.rate_rad_per_s", m,
-                                    angle=True))
+                                    angle=True), from_previous=a is None)
 
 
 def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) -> tuple:
@@ -370,7 +402,8 @@ def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) ->
             raise ctx.err(p, f"expected a mapping (a segment), got {type(s).__name__}")
         kind = ctx.string(s.get("kind", "sew"), f"{p}.kind", ("sew", "transition"))
         if kind == "sew":
-            ctx.mapping(s, p, ("name", "kind", "positioner", "points_m", "key_poses"),
+            ctx.mapping(s, p, ("name", "kind", "positioner", "points_m", "key_poses",
+                               "on_surface", "max_projection_m"),
                         ("name", "positioner", "points_m", "key_poses"))
         else:
             ctx.mapping(s, p, ("name", "kind", "positioner", "duration_s", "lift_m", "via_m"),
@@ -380,6 +413,9 @@ def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) ->
             raise ctx.err(f"{p}.name", f"duplicate segment name {name!r}; names must be unique")
         names.add(name)
         sched = _schedule(ctx, s["positioner"], f"{p}.positioner", m)
+        if sched.from_previous and i == 0:
+            raise ctx.err(f"{p}.positioner", "'previous' in the first segment: there is no "
+                                             "previous segment to start from; give the angles")
         if kind == "transition":
             if i == 0 or i == len(v) - 1:
                 raise ctx.err(p, "a transition must stand between two sewing segments")
@@ -405,47 +441,69 @@ def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) ->
             j = int(dup[0]) + 1
             raise ctx.err(f"{p}.points_m[{j}]", f"duplicate consecutive seam point (closer than "
                                                 f"{MIN_POINT_SPACING_M} m to point {j - 1})")
-        kps = ctx.seq(s["key_poses"], f"{p}.key_poses", "key poses")
-        if not kps:
-            raise ctx.err(f"{p}.key_poses", "expected at least one key pose")
-        keys, labels = [], []
-        for k, kp in enumerate(kps):
-            kpath = f"{p}.key_poses[{k}]"
-            kp = ctx.mapping(kp, kpath, ("point", "label", "normal", "quaternion_xyzw"),
-                             ("point",))
-            idx = ctx.integer(kp["point"], f"{kpath}.point", lo=0, hi=len(pts) - 1)
-            if keys and idx <= keys[-1].point:
-                raise ctx.err(f"{kpath}.point", f"expected key poses in increasing point order; "
-                                                f"point {idx} after {keys[-1].point}")
-            has_n, has_q = "normal" in kp, "quaternion_xyzw" in kp
-            if has_n == has_q:
-                raise ctx.err(kpath, "expected exactly one of 'normal' (outward fabric normal) "
-                                     "and 'quaternion_xyzw' (needle orientation in pbase)")
-            if has_n:
-                nv = ctx.vector(kp["normal"], f"{kpath}.normal", 3)
-                nn = float(np.linalg.norm(nv))
-                if nn < 1e-9:
-                    raise ctx.err(f"{kpath}.normal", "expected a non-zero normal vector")
-                keys.append(KeyPose(point=idx, normal=nv / nn))
-            else:
-                keys.append(KeyPose(point=idx, q_pbase=ctx.quaternion(
-                    kp["quaternion_xyzw"], f"{kpath}.quaternion_xyzw")))
-            labels.append(str(kp.get("label", f"{name}:{idx}")))
+        on_surface = s.get("on_surface", False)
+        if not isinstance(on_surface, bool):
+            raise ctx.err(f"{p}.on_surface", f"expected true or false, got {on_surface!r}")
+        max_proj = ctx.number(s.get("max_projection_m", 0.005), f"{p}.max_projection_m",
+                              positive=True)
+        keys, labels, every = _key_poses(ctx, s["key_poses"], f"{p}.key_poses", name, len(pts))
         out.append(SewSegment(name=name, points=pts, key_poses=tuple(keys), schedule=sched,
-                              key_labels=tuple(labels)))
+                              key_labels=tuple(labels), on_surface=on_surface,
+                              max_projection=max_proj, key_every=every))
     _check_schedule_continuity(ctx, out)
     return tuple(out)
 
 
+def _key_poses(ctx: _Ctx, v, path: str, name: str, n_points: int):
+    """Key poses of a seam: a list of ``{point, label, normal | quaternion_xyzw}`` (neither:
+    the template surface's normal) or ``{every_m: D}``. Returns (keys, labels, every)."""
+    if isinstance(v, dict):
+        v = ctx.mapping(v, path, ("every_m",), ("every_m",))
+        return [], [], ctx.number(v["every_m"], f"{path}.every_m", positive=True)
+    kps = ctx.seq(v, path, "key poses (or a mapping {every_m: D})")
+    if not kps:
+        raise ctx.err(path, "expected at least one key pose")
+    keys, labels = [], []
+    for k, kp in enumerate(kps):
+        kpath = f"{path}[{k}]"
+        kp = ctx.mapping(kp, kpath, ("point", "label", "normal", "quaternion_xyzw"), ("point",))
+        idx = ctx.integer(kp["point"], f"{kpath}.point", lo=0, hi=n_points - 1)
+        if keys and idx <= keys[-1].point:
+            raise ctx.err(f"{kpath}.point", f"expected key poses in increasing point order; "
+                                            f"point {idx} after {keys[-1].point}")
+        has_n, has_q = "normal" in kp, "quaternion_xyzw" in kp
+        if has_n and has_q:
+            raise ctx.err(kpath, "expected at most one of 'normal' (outward fabric normal) and "
+                                 "'quaternion_xyzw' (needle orientation in pbase); with "
+                                 "neither the template surface's normal is used")
+        if has_n:
+            nv = ctx.vector(kp["normal"], f"{kpath}.normal", 3)
+            nn = float(np.linalg.norm(nv))
+            if nn < 1e-9:
+                raise ctx.err(f"{kpath}.normal", "expected a non-zero normal vector")
+            keys.append(KeyPose(point=idx, normal=nv / nn))
+        elif has_q:
+            keys.append(KeyPose(point=idx, q_pbase=ctx.quaternion(
+                kp["quaternion_xyzw"], f"{kpath}.quaternion_xyzw")))
+        else:
+            keys.append(KeyPose(point=idx))
+        labels.append(str(kp.get("label", f"{name}:{idx}")))
+    return keys, labels, None
+
+
 def _check_schedule_continuity(ctx: _Ctx, segs: list) -> None:
     # The positioner cannot jump: a segment must start where the previous one ended. The
-    # end of a sewing segment depends on its duration, which is known only after feed
-    # sampling; the planner checks those. Here: hold/linear starts against hold/linear ends.
+    # end of a velocity schedule depends on its segment's duration, known only after feed
+    # sampling, and 'previous' is resolved then; the planner checks those. Here: given
+    # starts against hold/linear/blend ends that are known from the file.
+    from sewtwin.cell import JUMP_TOL_RAD, jump_message
+
     for i in range(1, len(segs)):
         prev, cur = segs[i - 1].schedule, segs[i].schedule
+        if cur.from_previous or prev.from_previous:
+            continue
         end = prev.theta_a if prev.kind == "hold" else prev.theta_b \
             if prev.kind in ("linear", "blend") else None
-        if end is not None and np.abs(cur.theta_a - end).max() > 1e-9:
+        if end is not None and np.abs(cur.theta_a - end).max() > JUMP_TOL_RAD:
             raise ctx.err(f"segments[{i}].positioner",
-                          f"positioner jump: this segment starts at {np.round(cur.theta_a, 6).tolist()}"
-                          f" rad but the previous one ends at {np.round(end, 6).tolist()} rad")
+                          jump_message(cur.theta_a, end, segs[i - 1].name))

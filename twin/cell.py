@@ -4,8 +4,9 @@
 dataclasses below. Every number in the file carries its unit in the key name
 (``sampling_time_s``, ``position_m``, ``alpha_rad``); inside the program everything is SI.
 Frames: ``world`` (arm base), ``temp`` (positioner base), ``pbase`` (template reference frame
-after the positioner joints), ``flange`` (arm flange), ``needle`` (TCP, the paper's tool axes:
-Z along the head axis parallel to the fabric, Y along the needle, X opposite to the motion).
+after the positioner joints), ``flange`` (arm flange), ``needle`` (TCP). The needle frame is
+defined once, in docs/orientation.md ("The needle frame"): Z = -fabric normal (into the
+fabric), X opposite to the motion along the seam, Y = Z x X.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 __all__ = [
     "ArmSpec", "DHRow", "PositionerSpec", "TemplateSpec", "Schedule", "KeyPose",
     "SewSegment", "TransitionSegment", "ProcessSpec", "Cell", "load_cell", "BUILTIN_HAT",
+    "JUMP_TOL_RAD", "format_angles", "jump_message",
 ]
 
 BUILTIN_HAT = Path(__file__).with_name("examples") / "hat.yaml"
@@ -93,17 +95,19 @@ class PositionerSpec:
 
 @dataclass(frozen=True)
 class TemplateSpec:
-    """Geometry of the 3D template in pbase (used by the twin for collision and rendering).
+    """Geometry of the 3D template in pbase (seams on the surface, the twin's collision
+    checks and rendering, the calibration renderer's occlusion).
 
     The built-in hat template is a half ellipsoid (the crown) on an elliptic band (the brim
     band): the brim seam is the ellipse ``x = a cos phi, y = b sin phi, z = brim_z`` and the
     crown surface ``(x/a)^2 + (y/b)^2 + ((z-brim_z)/h)^2 = 1, z >= brim_z``. Below the brim seam
     an elliptic band of height ``band_height`` reaches down to the mounting plate.
+    A ``mesh`` template is a closed triangle mesh (OBJ, STL or PLY) in pbase coordinates.
 
     Attributes
     ----------
     kind : str
-        ``"ellipsoid_crown"`` (the only built-in shape) or ``"mesh"``.
+        ``"ellipsoid_crown"`` or ``"mesh"``.
     semi_axes : (2,) ndarray, m
         a (front-back, pbase x) and b (side, pbase y) of the brim seam ellipse.
     height : float, m
@@ -113,7 +117,11 @@ class TemplateSpec:
     band_height : float, m
         Height of the band below the brim seam.
     mesh : str or None
-        Mesh file for ``kind == "mesh"``.
+        Mesh file (absolute path) for ``kind == "mesh"``.
+    unit : {"m", "mm"}
+        Unit of the mesh file's coordinates.
+    surface : sewtwin.surface.Surface or None
+        The loaded surface (set by the cell loader; see :func:`sewtwin.surface.template_surface`).
     """
 
     kind: str = "ellipsoid_crown"
@@ -122,6 +130,28 @@ class TemplateSpec:
     brim_z: float = 0.03
     band_height: float = 0.025
     mesh: str | None = None
+    unit: str = "m"
+    surface: object = field(default=None, repr=False, compare=False)
+
+
+#: Largest positioner jump (rad) accepted where one segment's schedule meets the next.
+JUMP_TOL_RAD = 1e-9
+
+
+def format_angles(theta, tol: float = JUMP_TOL_RAD) -> str:
+    """Angles (m,) rad as text with as many decimals as a check at ``tol`` rad resolves."""
+    digits = max(1, int(np.ceil(-np.log10(tol))) + 1)
+    return "[" + ", ".join(f"{float(x):.{digits}f}" for x in np.atleast_1d(theta)) + "]"
+
+
+def jump_message(start, previous_end, previous_name: str) -> str:
+    """The one-line positioner-jump message (angles to the precision of the check)."""
+    d = np.abs(np.asarray(start, float) - np.asarray(previous_end, float))
+    j = int(np.argmax(d))
+    return (f"positioner jump: this segment starts at {format_angles(start)} rad but segment "
+            f"'{previous_name}' ends at {format_angles(previous_end)} rad (joint {j + 1} "
+            f"off by {d[j]:.3g} rad, tolerance {JUMP_TOL_RAD:g} rad); write 'previous' to "
+            f"start where it ends")
 
 
 @dataclass(frozen=True)
@@ -134,22 +164,46 @@ class Schedule:
     ends are ``v_start`` and ``v_end`` (the neighbouring segments' speeds, set by the planner)
     and whose accelerations there are zero, so the positioner's speed never steps.
 
+    ``from_previous``: the start ``theta_a`` is where the previous segment's schedule ends
+    (the cell file's ``previous``); the planner fills it in with :meth:`resolve` once the
+    previous segment's duration is known. This class is the one place that evaluates a
+    schedule (:meth:`at`, :meth:`velocity`, :meth:`end`).
+
     Attributes
     ----------
     kind : {"hold", "linear", "velocity", "blend"}
-    theta_a : (m,) ndarray, rad
+    theta_a : (m,) ndarray or None, rad
+        None only while ``from_previous`` is unresolved.
     theta_b : (m,) ndarray or None, rad
     rate : (m,) ndarray or None, rad/s
     v_start, v_end : (m,) ndarray or None, rad/s
         End speeds of a blend (None: zero).
+    from_previous : bool
     """
 
     kind: str
-    theta_a: np.ndarray
+    theta_a: np.ndarray | None
     theta_b: np.ndarray | None = None
     rate: np.ndarray | None = None
     v_start: np.ndarray | None = None
     v_end: np.ndarray | None = None
+    from_previous: bool = False
+
+    @property
+    def resolved(self) -> bool:
+        """True when the start angles are known."""
+        return self.theta_a is not None
+
+    def resolve(self, theta_previous_end) -> "Schedule":
+        """This schedule starting at ``theta_previous_end`` (m,) rad (for ``previous``)."""
+        from dataclasses import replace
+
+        return replace(self, theta_a=np.array(theta_previous_end, dtype=float))
+
+    def _start(self) -> np.ndarray:
+        if self.theta_a is None:
+            raise ValueError("schedule starts at 'previous' and is not resolved yet")
+        return self.theta_a
 
     def _blend(self, duration: float):
         from scipy.interpolate import BPoly
@@ -164,27 +218,35 @@ class Schedule:
 
     def at(self, t, duration: float) -> np.ndarray:
         """Joint angles (n, m) in rad at local times ``t`` (n,) in s; ``duration`` in s."""
+        theta_a = self._start()
         t = np.atleast_1d(np.asarray(t, dtype=float))
         if self.kind == "hold":
-            return np.broadcast_to(self.theta_a, (len(t), len(self.theta_a))).copy()
+            return np.broadcast_to(theta_a, (len(t), len(theta_a))).copy()
         if self.kind == "linear":
             s = np.clip(t / duration, 0.0, 1.0)[:, None] if duration > 0 else np.ones((len(t), 1))
-            return self.theta_a + s * (self.theta_b - self.theta_a)
+            return theta_a + s * (self.theta_b - theta_a)
         if self.kind == "velocity":
-            return self.theta_a + t[:, None] * self.rate
+            return theta_a + t[:, None] * self.rate
         if self.kind == "blend":
             tc = np.clip(t, 0.0, duration)
             return np.column_stack([p(tc) for p in self._blend(duration)])
         raise ValueError(f"unknown schedule kind {self.kind!r}")
 
+    def end(self, duration: float) -> np.ndarray:
+        """Joint angles (m,) rad where the schedule ends, after ``duration`` s."""
+        if self.kind in ("linear", "blend"):
+            return np.array(self.theta_b, dtype=float)   # exactly, not through the polynomial
+        return self.at([duration], duration)[0]
+
     def velocity(self, t, duration: float) -> np.ndarray:
         """Joint velocities (n, m) in rad/s at local times ``t`` (n,) in s."""
+        theta_a = self._start()
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        m = len(self.theta_a)
+        m = len(theta_a)
         if self.kind == "hold":
             return np.zeros((len(t), m))
         if self.kind == "linear":
-            v = (self.theta_b - self.theta_a) / duration if duration > 0 else np.zeros(m)
+            v = (self.theta_b - theta_a) / duration if duration > 0 else np.zeros(m)
             return np.broadcast_to(v, (len(t), m)).copy()
         if self.kind == "blend":
             tc = np.clip(t, 0.0, duration)
@@ -196,7 +258,8 @@ class Schedule:
 class KeyPose:
     """A key pose of the needle at a seam point (paper Fig. 5).
 
-    Exactly one of ``q_pbase`` and ``normal`` is set.
+    At most one of ``q_pbase`` and ``normal`` is set; with neither, the planner takes the
+    template surface's outward normal at the point (:mod:`sewtwin.surface`).
 
     Attributes
     ----------
@@ -206,8 +269,8 @@ class KeyPose:
         Needle orientation in pbase, scalar-last.
     normal : (3,) ndarray or None
         Outward fabric normal at the point (the direction the seam allowance stands), in
-        pbase. The planner builds the paper's tool frame from it: X = -tangent,
-        Z = -normal (orthogonalised against X), Y = Z x X.
+        pbase. The planner builds the needle frame from it (docs/orientation.md): Z = -normal,
+        X = -tangent (orthogonalised against Z), Y = Z x X.
     """
 
     point: int
@@ -225,10 +288,20 @@ class SewSegment:
     points : (k, 3) ndarray, m
         Calibrated seam points in pbase, in sewing order.
     key_poses : tuple of KeyPose
-        In increasing point order.
+        In increasing point order (empty when ``key_every`` is set).
     schedule : Schedule
     key_labels : tuple of str
         Label of each key pose (``"1"``..``"10"`` in the hat cell), for plots.
+    on_surface : bool
+        Project the points onto the template surface and keep the fitted seam on it (within
+        :data:`sewtwin.plan.SURFACE_TOLERANCE_M`); the needle's Z follows the surface normal
+        at every sample.
+    max_projection : float, m
+        A point farther than this from the surface is an error (``on_surface`` and key poses
+        without a normal).
+    key_every : float or None, m
+        Key poses every this many metres of seam (normals from the surface) instead of
+        ``key_poses``.
     """
 
     name: str
@@ -237,6 +310,9 @@ class SewSegment:
     schedule: Schedule
     key_labels: tuple[str, ...] = ()
     kind: str = "sew"
+    on_surface: bool = False
+    max_projection: float = 0.005
+    key_every: float | None = None
 
 
 @dataclass(frozen=True)

@@ -13,23 +13,26 @@ one seam's end to the next seam's start (:mod:`sewtwin.path.transition`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from sewtwin.cell import Cell, SewSegment, TransitionSegment
+from sewtwin.cell import JUMP_TOL_RAD, Cell, KeyPose, Schedule, SewSegment, \
+    TransitionSegment, jump_message
 from sewtwin.errors import PlanningError
-from sewtwin.path.feed import feed_errors, sample_feed
+from sewtwin.path.feed import feed_errors, parameters_at_arc_length, sample_feed
 from sewtwin.path.fit import fit_curve
-from sewtwin.path.orientation import KeyPoseInterpolator, frame_from_tangent_normal, \
-    make_continuous, omega_jump_at_keys
+from sewtwin.path.onsurface import NormalAlongSeam, fit_on_surface
+from sewtwin.path.orientation import FollowingNormal, KeyPoseInterpolator, \
+    frame_from_tangent_normal, make_continuous, omega_jump_at_keys
 from sewtwin.path.transition import plan_transition, transition_times
 from sewtwin.positioner import forward_kinematics
 from sewtwin.trajectory import Trajectory
 from sewtwin.transforms import transforms_from_poses
 
-__all__ = ["plan_cell", "make_plan", "Plan", "SegmentPlan"]
+__all__ = ["plan_cell", "make_plan", "resolve_schedules", "Plan", "SegmentPlan"]
 
 #: A key pose's fabric normal may lean this far (deg) out of the plane normal to the seam
 #: tangent (fit error, rounding) before it is treated as a mistake in the cell file.
@@ -55,8 +58,13 @@ class SegmentPlan:
         Needle speed relative to the fabric.
     duration : float, s
     fit, curve, samples, interp, path
-        The fit result, NURBS curve, feed samples and orientation interpolator (sewing), or
-        the transition path (transition).
+        The fit result, NURBS curve, feed samples and orientation (sewing: a
+        KeyPoseInterpolator, or FollowingNormal on a seam on the surface), or the
+        transition path (transition).
+    surface_seam : sewtwin.path.onsurface.SurfaceSeam or None
+        The seam's projected nodes and normals (seams ``on_surface``).
+    schedule : sewtwin.cell.Schedule or None
+        The resolved positioner schedule (``previous`` filled in).
     stats : dict
         JSON-ready figures: length, fit residual, feed error, ...
     """
@@ -75,6 +83,8 @@ class SegmentPlan:
     samples: object = None
     interp: object = None
     path: object = None
+    surface_seam: object = None
+    schedule: object = None
     stats: dict = field(default_factory=dict)
 
 
@@ -124,19 +134,30 @@ def plan_cell(cell: Cell, *, feed_method: str | None = None,
 
 def make_plan(cell: Cell, *, feed_method: str | None = None,
               orientation: str | None = None) -> Plan:
-    """Like :func:`plan_cell`, also returning every segment's curve, fit and figures."""
+    """Like :func:`plan_cell`, also returning every segment's curve, fit and figures.
+
+    Order of work: the seams' geometry first (fit, on the surface where asked, feed
+    sampling, orientation: none of it depends on the positioner), then the transitions
+    (they join the seams' end states), then the positioner schedules in segment order
+    (``previous`` needs the previous segment's duration; a blend needs its neighbours'
+    speeds), then eq. 18 for every sample.
+    """
     proc = cell.process
     feed_method = feed_method or proc.feed_method
     orientation = orientation or proc.orientation
-    # Sewing segments first (transitions need both neighbours' end states).
+    surface = _SurfaceOnDemand(cell)
     planned: dict[int, SegmentPlan] = {}
     for i, seg in enumerate(cell.segments):
         if isinstance(seg, SewSegment):
-            planned[i] = _plan_sew(cell, i, seg, feed_method, orientation)
+            planned[i] = _plan_sew(cell, i, seg, feed_method, orientation, surface)
     for i, seg in enumerate(cell.segments):
         if isinstance(seg, TransitionSegment):
             planned[i] = _plan_transition(cell, i, seg, planned[i - 1], planned[i + 1])
     segs = [planned[i] for i in range(len(cell.segments))]
+    schedules = resolve_schedules(cell, [sp.duration for sp in segs])
+    for sp, sched in zip(segs, schedules):
+        sp.schedule = sched
+        sp.theta = sched.at(sp.t, sp.duration)
     _check_continuity(cell, segs)
 
     # Stitch the segments end to end in time. Sewing segments keep both ends; transitions
@@ -180,20 +201,184 @@ def make_plan(cell: Cell, *, feed_method: str | None = None,
     }
     traj = Trajectory(t=t, u=u, segment=name.astype(str), sewing=sewing, p_pbase=p_pbase,
                       p_world=T_world_needle[:, :3, 3], q_world=q_world, theta=theta,
-                      feed=feed, needle_rate=needle_rate, meta=meta)
+                      feed=feed, needle_rate=needle_rate, q_pbase=q_pbase, meta=meta)
     return Plan(trajectory=traj, segments=segs, cell=cell)
 
 
-def _plan_sew(cell: Cell, i: int, seg: SewSegment, feed_method: str,
-              orientation: str) -> SegmentPlan:
+# ----------------------------------------------------------------------------- schedules
+def resolve_schedules(cell: Cell, durations) -> list[Schedule]:
+    """Every segment's positioner schedule, ready to evaluate.
+
+    ``previous`` starts take the previous segment's end (its schedule at its duration), in
+    segment order; a transition's ``blend_rad`` takes its neighbours' joint speeds at its
+    ends. This is the one place the plan turns the cell's schedules into evaluable ones.
+
+    Parameters
+    ----------
+    cell : Cell
+    durations : sequence of float, s
+        Each segment's duration (sewing: from feed sampling; transitions: planned).
+
+    Returns
+    -------
+    list of Schedule
+    """
+    out: list[Schedule] = []
+    for i, seg in enumerate(cell.segments):
+        sched = seg.schedule
+        if sched.from_previous:
+            if i == 0:
+                raise PlanningError("'previous' in the first segment: nothing to start from",
+                                    file=cell.path, field="segments[0].positioner")
+            sched = sched.resolve(out[i - 1].end(durations[i - 1]))
+        out.append(sched)
+    for i, seg in enumerate(cell.segments):
+        if isinstance(seg, TransitionSegment) and out[i].kind == "blend":
+            # the positioner leaves and joins at the neighbouring segments' joint speeds
+            out[i] = replace(out[i],
+                             v_start=out[i - 1].velocity([durations[i - 1]],
+                                                         durations[i - 1])[0],
+                             v_end=out[i + 1].velocity([0.0], durations[i + 1])[0])
+    return out
+
+
+# ----------------------------------------------------------------------------- surface
+class _SurfaceOnDemand:
+    """The cell's template surface, loaded the first time a seam needs it."""
+
+    def __init__(self, cell: Cell) -> None:
+        self.cell = cell
+        self._surface = None
+
+    def get(self):
+        if self._surface is None:
+            from sewtwin.surface import template_surface
+
+            self._surface = template_surface(self.cell.template, self.cell.path)
+        return self._surface
+
+    def project(self, points):
+        hit = self.get().closest(points)
+        return hit.point, hit.distance, hit.normal
+
+
+def _mm(x: float) -> str:
+    return f"{x * 1e3:.3f} mm"
+
+
+def _seam_fit(cell: Cell, i: int, seg: SewSegment, surface: _SurfaceOnDemand):
+    """Fit of the seam points; on the surface when the seam asks. Returns (fit, seam)."""
     proc = cell.process
     where = f"segments[{i}]"
+    points = seg.points
+    if seg.on_surface:
+        closest, dist, _ = surface.project(points)
+        far = np.flatnonzero(dist > seg.max_projection)
+        if far.size:
+            j = int(far[np.argmax(dist[far])])
+            raise PlanningError(
+                f"point {j} is {_mm(dist[j])} from the template surface; expected at most "
+                f"{_mm(seg.max_projection)} (max_projection_m) for a seam on_surface"
+                + (f" ({far.size} points too far)" if far.size > 1 else ""),
+                file=cell.path, field=f"{where}.points_m[{j}]")
+        points = closest
     try:
-        fit = fit_curve(seg.points, degree=proc.degree, mode=proc.fit,
+        fit = fit_curve(points, degree=proc.degree, mode=proc.fit,
                         parametrization=proc.parametrization, tolerance=proc.tolerance)
     except ValueError as e:
         raise PlanningError(f"cannot fit the seam: {e}", file=cell.path,
                             field=f"{where}.points_m") from e
+    if not seg.on_surface:
+        return fit, None
+    try:
+        seam = fit_on_surface(fit.curve, surface.project, degree=proc.degree,
+                              parametrization=proc.parametrization)
+    except ValueError as e:
+        raise PlanningError(str(e), file=cell.path, field=f"{where}.on_surface") from e
+    # Report the calibrated points' distance from the seam that is sewn.
+    u_pts = seam.fit.curve.closest_parameters(points)
+    resid = np.linalg.norm(seam.fit.curve.evaluate(u_pts) - points, axis=1)
+    fit = replace(seam.fit, u_points=u_pts, residual=resid,
+                  max_residual=float(resid.max()),
+                  rms_residual=float(np.sqrt(np.mean(resid ** 2))), mode=proc.fit)
+    return fit, seam
+
+
+def _key_frames(cell: Cell, i: int, seg: SewSegment, curve, u_keys, s_keys, normal_at,
+                surface: _SurfaceOnDemand, key_specs) -> np.ndarray:
+    """Key quaternions ``R_pbase_needle`` (k, 4) from the key poses' normals or quaternions."""
+    where = f"segments[{i}]"
+    C1 = curve.derivatives(u_keys, order=1)[1]
+    tangents = C1 / np.linalg.norm(C1, axis=1, keepdims=True)
+    need = [k for k, kp in enumerate(key_specs) if kp.q_pbase is None and kp.normal is None]
+    from_surface = {}
+    if need:
+        if normal_at is not None:
+            ns = normal_at(s_keys[need])
+        else:
+            closest, dist, ns = surface.project(curve.evaluate(u_keys[need]))
+            for k, d in zip(need, dist):
+                if d > seg.max_projection:
+                    field = f"{where}.key_poses[{k}]" if seg.key_every is None \
+                        else f"{where}.key_poses.every_m"
+                    raise PlanningError(
+                        f"key pose at {s_keys[k]:.6g} m of seam has no normal and the seam is "
+                        f"{_mm(d)} from the template surface there; expected at most "
+                        f"{_mm(seg.max_projection)} (max_projection_m), or give the normal",
+                        file=cell.path, field=field)
+        from_surface = dict(zip(need, ns))
+    q_keys = []
+    for k, kp in enumerate(key_specs):
+        if kp.q_pbase is not None:
+            q_keys.append(kp.q_pbase)
+            continue
+        given = kp.normal is not None
+        n = kp.normal if given else from_surface[k]
+        # The fabric normal is the measured quantity (the flap stands along it between the
+        # clamping plates); the fitted curve's tangent may lean out of the tangent plane by
+        # the fit error. So Z = -normal exactly and the tangent is projected onto the plane.
+        lean = np.degrees(np.arcsin(min(1.0, abs(float(np.dot(tangents[k], n))))))
+        if given and lean > MAX_NORMAL_LEAN_DEG:
+            raise PlanningError(
+                f"the fabric normal must be perpendicular to the seam: it leans "
+                f"{lean:.1f} deg towards the tangent (at most {MAX_NORMAL_LEAN_DEG} deg)",
+                file=cell.path, field=f"{where}.key_poses[{k}].normal")
+        t_k = tangents[k] - np.dot(tangents[k], n) * n
+        try:
+            q_keys.append(frame_from_tangent_normal(t_k[None], n[None])[0])
+        except ValueError as e:
+            raise PlanningError(f"normal is parallel to the seam tangent ({e})",
+                                file=cell.path, field=f"{where}.key_poses[{k}]") from e
+    return np.asarray(q_keys)
+
+
+def _key_poses(cell: Cell, i: int, seg: SewSegment, fit, curve):
+    """Key poses of a seam as (specs, labels, u_keys, s_keys)."""
+    if seg.key_every is not None:
+        L = curve.length
+        n = max(1, int(math.ceil(L / seg.key_every - 1e-9)))
+        s_keys = np.linspace(0.0, L, n + 1)
+        u_keys = parameters_at_arc_length(curve, s_keys)
+        u_keys[0], u_keys[-1] = 0.0, 1.0
+        s_keys = curve.cumulative_arc_length(u_keys)
+        specs = [KeyPose(point=-1) for _ in s_keys]
+        labels = [f"{seg.name}@{s:.3f}m" for s in s_keys]
+        return specs, labels, u_keys, s_keys
+    u_keys = fit.u_points[[k.point for k in seg.key_poses]]
+    s_keys = curve.cumulative_arc_length(u_keys)
+    bad = np.flatnonzero(np.diff(s_keys) <= 0)
+    if bad.size:
+        raise PlanningError("two key poses fall on the same place of the fitted seam",
+                            file=cell.path, field=f"segments[{i}].key_poses[{bad[0] + 1}]")
+    return list(seg.key_poses), list(seg.key_labels), u_keys, s_keys
+
+
+# ----------------------------------------------------------------------------- segments
+def _plan_sew(cell: Cell, i: int, seg: SewSegment, feed_method: str,
+              orientation: str, surface: _SurfaceOnDemand) -> SegmentPlan:
+    proc = cell.process
+    where = f"segments[{i}]"
+    fit, seam = _seam_fit(cell, i, seg, surface)
     curve = fit.curve
     try:
         samples = sample_feed(curve, proc.V, proc.T, method=feed_method)
@@ -202,36 +387,16 @@ def _plan_sew(cell: Cell, i: int, seg: SewSegment, feed_method: str,
                             field=f"{where}.points_m") from e
     errs = feed_errors(curve, samples, proc.V, proc.T)
 
-    # Key poses sit at the key seam points; the orientation is scheduled by arc length.
-    u_keys = fit.u_points[[k.point for k in seg.key_poses]]
-    s_keys = curve.cumulative_arc_length(u_keys)
-    C1 = curve.derivatives(u_keys, order=1)[1]
-    tangents = C1 / np.linalg.norm(C1, axis=1, keepdims=True)
-    # The fabric normal is the measured quantity (the flap stands along it between the
-    # clamping plates); the fitted curve's tangent may lean out of the tangent plane by the
-    # fit error. So Z = -normal exactly and the tangent is projected onto the tangent plane.
-    q_keys = []
-    for k, kp in enumerate(seg.key_poses):
-        if kp.q_pbase is not None:
-            q_keys.append(kp.q_pbase)
-            continue
-        try:
-            lean = np.degrees(np.arcsin(min(1.0, abs(float(np.dot(tangents[k], kp.normal))))))
-            if lean > MAX_NORMAL_LEAN_DEG:
-                raise PlanningError(
-                    f"the fabric normal must be perpendicular to the seam: it leans "
-                    f"{lean:.1f} deg towards the tangent (at most {MAX_NORMAL_LEAN_DEG} deg)",
-                    file=cell.path, field=f"{where}.key_poses[{k}].normal")
-            t_k = tangents[k] - np.dot(tangents[k], kp.normal) * kp.normal
-            q_keys.append(frame_from_tangent_normal(t_k[None], kp.normal[None])[0])
-        except ValueError as e:
-            raise PlanningError(f"normal is parallel to the seam tangent ({e})",
-                                file=cell.path,
-                                field=f"{where}.key_poses[{k}].normal") from e
-    interp = KeyPoseInterpolator(s_keys, np.asarray(q_keys), method=orientation)
-    q = interp(samples.s)
+    # Key poses sit at the key seam points (or every key_every m); the orientation is
+    # scheduled by arc length. On the surface the needle's Z follows the surface normal.
+    normal_at = NormalAlongSeam(seam.s_nodes, seam.normals) if seam is not None else None
+    specs, labels, u_keys, s_keys = _key_poses(cell, i, seg, fit, curve)
+    q_keys = _key_frames(cell, i, seg, curve, u_keys, s_keys, normal_at, surface, specs)
+    interp = KeyPoseInterpolator(s_keys, q_keys, method=orientation)
+    orient = interp if normal_at is None else \
+        FollowingNormal(interp, normal_at, (0.0, samples.length))
+    q = orient(samples.s)
     p = curve.evaluate(samples.u)
-    theta = seg.schedule.at(samples.t, samples.t[-1])
     # Feed at each sample: the exact arc length of the step that ends there over its time
     # (the first sample takes its outgoing step): honest for the Taylor methods too.
     ds, dt = np.diff(samples.s), np.diff(samples.t)
@@ -246,14 +411,18 @@ def _plan_sew(cell: Cell, i: int, seg: SewSegment, feed_method: str,
         "max_drift_m": float(errs["max_drift_m"]),
         "max_rel_chord_error": float(errs["max_rel_chord_error"]),
         "chord_error_floor": float(errs["chord_error_floor"]),
-        "key_labels": list(seg.key_labels), "key_s_m": s_keys.tolist(),
+        "key_labels": labels, "key_s_m": s_keys.tolist(),
         # angular-velocity jump at the interior key poses, relative to the mean |omega|
         "max_omega_jump": float(np.max(omega_jump_at_keys(interp, proc.V)))
         if len(s_keys) >= 3 else 0.0,
     }
+    if seam is not None:
+        stats.update(on_surface=True, surface_max_deviation_m=seam.max_deviation,
+                     surface_nodes=int(len(seam.nodes)), surface_passes=seam.passes)
     return SegmentPlan(name=seg.name, kind="sew", t=samples.t, u=samples.u, p_pbase=p,
-                       q_pbase=q, theta=theta, feed=feed, duration=float(samples.t[-1]),
-                       fit=fit, curve=curve, samples=samples, interp=interp, stats=stats)
+                       q_pbase=q, theta=None, feed=feed, duration=float(samples.t[-1]),
+                       fit=fit, curve=curve, samples=samples, interp=orient,
+                       surface_seam=seam, stats=stats)
 
 
 def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPlan,
@@ -265,9 +434,10 @@ def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPl
     V = proc.V
     t_a = _unit(prev.curve.derivatives([1.0], order=1)[1][0])
     t_b = _unit(nxt.curve.derivatives([0.0], order=1)[1][0])
-    # The needle's angular velocity where the seams stop and start (pbase, rad/s).
-    w_a = prev.interp.angular_velocity(np.array([prev.samples.length]), V)[0]
-    w_b = nxt.interp.angular_velocity(np.array([0.0]), V)[0]
+    # The needle's angular velocity where the seams stop and start (pbase, rad/s), at the
+    # very samples the seams end and start on.
+    w_a = prev.interp.angular_velocity(np.array([prev.samples.s[-1]]), V)[0]
+    w_b = nxt.interp.angular_velocity(np.array([nxt.samples.s[0]]), V)[0]
     try:
         path = plan_transition(prev.p_pbase[-1], V * t_a, prev.q_pbase[-1], nxt.p_pbase[0],
                                V * t_b, nxt.q_pbase[0], lift=seg.lift, via=seg.via,
@@ -279,34 +449,22 @@ def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPl
     p = path.position(t)
     v = path.position(t, 1)
     q = path.orientation(t)
-    sched = seg.schedule
-    if sched.kind == "blend":
-        # the positioner leaves and joins at the neighbouring segments' joint speeds
-        prev_cfg, next_cfg = cell.segments[i - 1], cell.segments[i + 1]
-        sched = replace(sched, v_start=prev_cfg.schedule.velocity([prev.duration],
-                                                                   prev.duration)[0],
-                        v_end=next_cfg.schedule.velocity([0.0], nxt.duration)[0])
-    theta = sched.at(t, path.duration)
-    length = path.length
     stats = {"name": seg.name, "kind": "transition", "samples": int(len(t)),
-             "duration_s": path.duration, "length_m": length,
+             "duration_s": path.duration, "length_m": path.length,
              "max_speed_m_per_s": path.max_speed}
     return SegmentPlan(name=seg.name, kind="transition", t=t, u=t / path.duration, p_pbase=p,
-                       q_pbase=q, theta=theta, feed=np.linalg.norm(v, axis=1),
+                       q_pbase=q, theta=None, feed=np.linalg.norm(v, axis=1),
                        duration=path.duration, path=path, stats=stats)
 
 
 def _check_continuity(cell: Cell, segs: list) -> None:
     for i in range(1, len(segs)):
         a, b = segs[i - 1], segs[i]
-        seg_b = cell.segments[i]
-        th_end = cell.segments[i - 1].schedule.at([a.duration], a.duration)[0]
-        th_start = seg_b.schedule.at([0.0], b.duration)[0]
-        if np.abs(th_end - th_start).max() > 1e-9:
-            raise PlanningError(
-                f"positioner jump: starts at {np.round(th_start, 6).tolist()} rad but segment "
-                f"'{a.name}' ends at {np.round(th_end, 6).tolist()} rad", file=cell.path,
-                field=f"segments[{i}].positioner")
+        th_end = a.schedule.end(a.duration)
+        th_start = b.schedule.at([0.0], b.duration)[0]
+        if np.abs(th_end - th_start).max() > JUMP_TOL_RAD:
+            raise PlanningError(jump_message(th_start, th_end, a.name), file=cell.path,
+                                field=f"segments[{i}].positioner")
         if a.kind == "sew" and b.kind == "sew" and \
                 np.linalg.norm(a.p_pbase[-1] - b.p_pbase[0]) > 1e-6:
             raise PlanningError(
@@ -317,4 +475,3 @@ def _check_continuity(cell: Cell, segs: list) -> None:
 
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
-

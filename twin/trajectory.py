@@ -1,19 +1,23 @@
 """The Trajectory: the one hand-off type between planner, twin, report and drivers.
 
-File format (design.md): CSV with a header row, one row per sample, SI units::
+File format (design.md; every column with its frame and unit in docs/trajectory.md): CSV
+with a header row, one row per sample, SI units::
 
-    t, u, segment, sewing, px, py, pz, x, y, z, qx, qy, qz, qw, theta1..thetaM, feed, needle_rate
-    [, q1..qN after IK]
+    t, u, segment, sewing, px, py, pz, x, y, z, qx, qy, qz, qw, theta1..thetaM, feed,
+    needle_rate, pqx, pqy, pqz, pqw [, q1..qN after IK]
 
 - ``t`` time since start (s); ``u`` curve parameter of this segment (1); ``segment`` its name;
   ``sewing`` 1 while the needle sews, 0 in transitions.
-- ``px, py, pz`` needle position in the template reference frame ``pbase`` (m).
+- ``px, py, pz`` needle position in the template reference frame ``pbase`` (m);
+  ``pqx, pqy, pqz, pqw`` needle orientation in pbase, ``R_pbase_needle`` (scalar-last).
 - ``x, y, z, qx, qy, qz, qw`` needle pose in the arm base frame ``world`` (m, scalar-last).
-- ``theta1..thetaM`` positioner joints (rad); ``feed`` needle speed relative to the fabric
-  (m/s); ``needle_rate`` strokes per minute that keep the stitch length d (n = 60 feed / d).
+- ``theta1..thetaM`` positioner joints (rad); ``feed`` needle speed relative to the template
+  (m/s; V while sewing); ``needle_rate`` strokes per minute that keep the stitch length d
+  (n = 60 feed / d; 0 in transitions).
 - ``q1..qN`` arm joints (rad), present after IK.
 
-JSON carries the same columns plus ``meta`` (cell metadata). Readers ignore unknown columns.
+JSON carries the same columns plus ``meta`` (cell metadata). Readers ignore unknown columns;
+the pbase orientation columns are optional for readers (files written before them load).
 """
 
 from __future__ import annotations
@@ -30,10 +34,13 @@ from sewtwin.errors import TrajectoryFileError
 from sewtwin.fileio import atomic_write
 from sewtwin.transforms import transforms_from_poses
 
-__all__ = ["Trajectory", "BASE_COLUMNS", "read_trajectory"]
+__all__ = ["Trajectory", "BASE_COLUMNS", "PBASE_QUATERNION_COLUMNS", "read_trajectory"]
 
 BASE_COLUMNS = ("t", "u", "segment", "sewing", "px", "py", "pz",
                 "x", "y", "z", "qx", "qy", "qz", "qw")
+#: Needle orientation in pbase (R_pbase_needle, scalar-last); written after needle_rate,
+#: optional to read.
+PBASE_QUATERNION_COLUMNS = ("pqx", "pqy", "pqz", "pqw")
 _TAIL = ("feed", "needle_rate")
 FORMAT_NAME = "sewtwin-trajectory"
 FORMAT_VERSION = 1
@@ -67,6 +74,8 @@ class Trajectory:
         ``60 * feed / d``; 0 in transitions.
     joints : (n, k) float ndarray or None, rad
         Arm joint angles after IK.
+    q_pbase : (n, 4) float ndarray or None
+        Needle orientation in pbase (``R_pbase_needle``), scalar-last, sign-continuous.
     meta : dict
         Cell metadata (JSON-serialisable): V, T, d, positioner DH, T_world_temp, ...
     """
@@ -83,6 +92,7 @@ class Trajectory:
     needle_rate: np.ndarray
     joints: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    q_pbase: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         conv = {
@@ -103,9 +113,15 @@ class Trajectory:
         object.__setattr__(self, "theta", theta)
         if self.joints is not None:
             object.__setattr__(self, "joints", np.asarray(self.joints, dtype=float))
+        if self.q_pbase is not None:
+            qp = np.asarray(self.q_pbase, dtype=float)
+            if qp.ndim != 2 or qp.shape[1] != 4:
+                raise ValueError(f"Trajectory.q_pbase: expected shape (-1, 4), got {qp.shape}")
+            object.__setattr__(self, "q_pbase", qp)
         n = len(self.t)
         for name in ("u", "segment", "sewing", "p_pbase", "p_world", "q_world", "theta",
-                     "feed", "needle_rate") + (("joints",) if self.joints is not None else ()):
+                     "feed", "needle_rate") + (("joints",) if self.joints is not None else ()) \
+                + (("q_pbase",) if self.q_pbase is not None else ()):
             if len(getattr(self, name)) != n:
                 raise ValueError(f"Trajectory.{name}: expected {n} rows, got {len(getattr(self, name))}")
 
@@ -152,6 +168,10 @@ class Trajectory:
             cols[f"theta{j + 1}"] = self.theta[:, j]
         cols["feed"] = self.feed
         cols["needle_rate"] = self.needle_rate
+        if self.q_pbase is not None:
+            # after the design card's columns, so positional readers of those still work
+            for j, c in enumerate(PBASE_QUATERNION_COLUMNS):
+                cols[c] = self.q_pbase[:, j]
         if self.joints is not None:
             for j in range(self.joints.shape[1]):
                 cols[f"q{j + 1}"] = self.joints[:, j]
@@ -302,6 +322,17 @@ def read_trajectory(path) -> Trajectory:
                                   file=path, line=lines[i] if lines else None,
                                   field=f"qx..qw[{i}]")
     nq = count("q")
+    q_pbase = None
+    if all(c in raw for c in PBASE_QUATERNION_COLUMNS):
+        q_pbase = np.column_stack([numeric(c) for c in PBASE_QUATERNION_COLUMNS])
+        pn = np.linalg.norm(q_pbase, axis=1)
+        bad = np.flatnonzero(np.abs(pn - 1) > 1e-6)
+        if bad.size:
+            i = int(bad[0])
+            raise TrajectoryFileError(f"expected a unit quaternion, got norm {pn[i]:.6g}",
+                                      file=path, line=lines[i] if lines else None,
+                                      field=f"pqx..pqw[{i}]")
+        q_pbase = q_pbase / pn[:, None]
     return Trajectory(
         t=t, u=numeric("u"), segment=np.asarray([str(s) for s in raw["segment"]]),
         sewing=sewing.astype(bool),
@@ -311,5 +342,5 @@ def read_trajectory(path) -> Trajectory:
         theta=np.column_stack([numeric(f"theta{j + 1}") for j in range(count("theta"))]),
         feed=numeric("feed"), needle_rate=numeric("needle_rate"),
         joints=np.column_stack([numeric(f"q{j + 1}") for j in range(nq)]) if nq else None,
-        meta=meta,
+        meta=meta, q_pbase=q_pbase,
     )

@@ -34,7 +34,8 @@ from scipy.interpolate import BPoly
 from sewtwin.errors import PlanningError
 from sewtwin.path.nurbs import NurbsCurve
 
-__all__ = ["FeedSamples", "sample_feed", "feed_errors", "FEED_METHODS", "MIN_LAST_STEP_S"]
+__all__ = ["FeedSamples", "sample_feed", "feed_errors", "parameters_at_arc_length", "FEED_METHODS",
+           "MIN_LAST_STEP_S"]
 
 FEED_METHODS = ("exact", "taylor1", "taylor2")
 
@@ -166,6 +167,16 @@ def _solve_u(curve: NurbsCurve, targets: NDArray[np.float64]) -> tuple[NDArray[n
         raise PlanningError(f"exact feed sampling did not converge: arc-length error "
                             f"{worst:.3g} m on a {L:.6g} m curve after {_NEWTON_MAX_ITER} steps")
     return u, s
+
+
+def parameters_at_arc_length(curve: NurbsCurve, s) -> NDArray[np.float64]:
+    """Curve parameters u (n,) at arc lengths ``s`` (n,) in metres from u = 0.
+
+    The inverse of :meth:`NurbsCurve.cumulative_arc_length` to the rounding floor (the
+    ``exact`` feed method's solver). ``s`` is clipped to [0, L].
+    """
+    targets = np.clip(np.atleast_1d(np.asarray(s, dtype=float)), 0.0, curve.length)
+    return _solve_u(curve, targets)[0]
 
 
 def _sample_exact(curve: NurbsCurve, V: float, T: float) -> tuple[NDArray[np.float64], ...]:

@@ -33,22 +33,30 @@ __all__ = [
     "KeyPoseInterpolator",
     "omega_at_keys",
     "omega_jump_at_keys",
+    "swing_onto_axis",
+    "FollowingNormal",
 ]
 
 METHODS = ("slerp", "spline")
 
 # sin of the smallest angle between tangent and normal that still defines a frame.
 _PARALLEL_SIN = 1e-9
+# Schedule values this many ulps outside the key range count as on the end key.
+_END_ULPS = 64.0
 
 
 def frame_from_tangent_normal(tangent, normal) -> np.ndarray:
-    """Quaternions of the paper's tool frame from the seam tangent and the fabric normal.
+    """Quaternions of the needle frame from the seam tangent and the fabric normal.
 
-    The needle frame's axes, expressed in the frame of the inputs (pbase)::
+    The needle frame (docs/orientation.md, "The needle frame"), its axes expressed in the
+    frame of the inputs (pbase)::
 
         X = -tangent / |tangent|                 (opposite to the motion)
-        Z = -normal, made orthogonal to X, unit  (along the head axis, parallel to the fabric)
+        Z = -normal, made orthogonal to X, unit  (into the fabric)
         Y = Z x X                                (right-handed)
+
+    Pass a tangent that lies in the fabric's tangent plane and Z is exactly -normal (the
+    planner projects it there first).
 
     Parameters
     ----------
@@ -204,6 +212,19 @@ class KeyPoseInterpolator:
     def n_keys(self) -> int:
         return int(self.s_keys.size)
 
+    def _snap(self, s: np.ndarray) -> np.ndarray:
+        """``s`` with values a few ulps outside the key range moved onto the end keys.
+
+        The seam's sampled length and its last key's arc length come from different sums
+        and can differ by an ulp; "one ulp past the last key" must not read as "after the
+        last key" (held orientation, zero rate): that turned the needle's angular velocity
+        into a step where a transition follows the seam.
+        """
+        sk = self.s_keys
+        tol = _END_ULPS * np.spacing(max(abs(sk[0]), abs(sk[-1]), 1e-300))
+        s = np.where((s > sk[-1]) & (s <= sk[-1] + tol), sk[-1], s)
+        return np.where((s < sk[0]) & (s >= sk[0] - tol), sk[0], s)
+
     def _locate(self, s: np.ndarray):
         """Segment index (n,), local t in [0, 1] (n,), and inside-the-key-range mask (n,)."""
         sk = self.s_keys
@@ -225,7 +246,7 @@ class KeyPoseInterpolator:
             Scalar-last unit quaternions (a scalar ``s`` gives (4,)).
         """
         s, scalar = _check_s(s)
-        out = self._quat(s)
+        out = self._quat(self._snap(s))
         return out[0] if scalar else out
 
     def _quat(self, s: np.ndarray) -> np.ndarray:
@@ -274,6 +295,7 @@ class KeyPoseInterpolator:
             interior key slerp returns the value of the segment that starts there.
         """
         s, scalar = _check_s(s)
+        s = self._snap(s)
         rate = np.broadcast_to(np.asarray(ds_dt, dtype=float), s.shape)
         if not np.all(np.isfinite(rate)):
             raise ValueError("Expected finite ds_dt")
@@ -312,6 +334,7 @@ class KeyPoseInterpolator:
             relative).
         """
         s, scalar = _check_s(s)
+        s = self._snap(s)
         rate = np.broadcast_to(np.asarray(ds_dt, dtype=float), s.shape)
         acc = np.broadcast_to(np.asarray(d2s_dt2, dtype=float), s.shape)
         if not (np.all(np.isfinite(rate)) and np.all(np.isfinite(acc))):
@@ -398,3 +421,96 @@ def omega_jump_at_keys(interp: KeyPoseInterpolator, V: float = 1.0, *,
     if not mean > 0:
         raise ValueError("The orientation does not turn between the keys (mean |omega| = 0)")
     return np.linalg.norm(w_plus - w_minus, axis=1) / mean
+
+
+def swing_onto_axis(q, z_target) -> np.ndarray:
+    """Turn each frame by the smallest rotation that takes its Z axis onto ``z_target``.
+
+    The frame's rotation about the new Z (its twist) stays as close as it can to the
+    original's: the swing's axis is perpendicular to both Z axes.
+
+    Parameters
+    ----------
+    q : (n, 4) array_like
+        Scalar-last quaternions ``R_F_frame``.
+    z_target : (n, 3) array_like
+        Wanted Z axes in F (any length > 0).
+
+    Returns
+    -------
+    (n, 4) ndarray
+        Quaternions of ``R_swing @ R`` with ``R_swing`` the minimal rotation ``z -> z_target``
+        (sign-continuous with ``q`` row by row).
+    """
+    q = np.asarray(q, float)
+    R = Rotation.from_quat(q)
+    z = R.apply([0.0, 0.0, 1.0])
+    zt = np.asarray(z_target, float)
+    zt = zt / np.linalg.norm(zt, axis=1, keepdims=True)
+    axis = np.cross(z, zt)
+    sin = np.linalg.norm(axis, axis=1)
+    cos = np.einsum("ij,ij->i", z, zt)
+    angle = np.arctan2(sin, cos)
+    if np.any(angle > np.pi - 1e-6):
+        j = int(np.argmax(angle))
+        raise ValueError(f"Expected a target axis not opposite to the frame's Z, row {j} is "
+                         f"{np.degrees(angle[j]):.3f} deg away")
+    unit = np.where(sin[:, None] > 0, axis / np.where(sin > 0, sin, 1.0)[:, None], 0.0)
+    out = (Rotation.from_rotvec(unit * angle[:, None]) * R).as_quat()
+    return out * np.where(np.einsum("ij,ij->i", out, q) < 0, -1.0, 1.0)[:, None]
+
+
+class FollowingNormal:
+    """Key-pose orientation whose Z axis follows a normal field along the seam.
+
+    ``R(s) = swing(R_keys(s)) `` with the swing of :func:`swing_onto_axis` onto
+    ``-normal(s)``: the key poses set the rotation about the needle's Z (X stays as close to
+    the interpolated X as the surface allows); the surface sets Z at every sample.
+
+    Parameters
+    ----------
+    interp : KeyPoseInterpolator
+        Key poses scheduled by arc length s (m).
+    normal : callable
+        ``normal(s (n,)) -> (n, 3)`` outward unit normals in the interpolator's frame; C2 in
+        s (e.g. :class:`sewtwin.path.onsurface.NormalAlongSeam`).
+    s_range : (float, float), m
+        The seam's arc-length range (the rate is measured one-sided at its ends).
+    """
+
+    def __init__(self, interp: KeyPoseInterpolator, normal, s_range) -> None:
+        self.interp = interp
+        self.normal = normal
+        self.s_range = (float(s_range[0]), float(s_range[1]))
+        self.s_keys = interp.s_keys
+        self.method = interp.method
+
+    def __call__(self, s) -> np.ndarray:
+        """Quaternions (n, 4) at arc lengths s (n,), m."""
+        s, scalar = _check_s(s)
+        out = swing_onto_axis(self.interp(s), -self.normal(s))
+        return out[0] if scalar else out
+
+    def angular_velocity(self, s, ds_dt=1.0) -> np.ndarray:
+        """Angular velocity (n, 3) rad/s in the interpolator's frame at arc lengths s (n,).
+
+        From the orientations themselves: central differences (step 1e-6 of the seam
+        length), second-order one-sided ones within a step of the seam's ends.
+        """
+        s, scalar = _check_s(s)
+        a, b = self.s_range
+        h = 1e-6 * max(b - a, 1e-9)
+        w = np.empty((s.size, 3))
+        for i, si in enumerate(s):
+            if si - h < a:
+                pts, coef = np.array([si, si + h, si + 2 * h]), (-3.0, 4.0, -1.0)
+            elif si + h > b:
+                pts, coef = np.array([si - 2 * h, si - h, si]), (1.0, -4.0, 3.0)
+            else:
+                pts, coef = np.array([si - h, si, si + h]), (-1.0, 0.0, 1.0)
+            R = Rotation.from_quat(self(pts))
+            ref = R[1]
+            r = (R * ref.inv()).as_rotvec()
+            w[i] = (coef[0] * r[0] + coef[1] * r[1] + coef[2] * r[2]) / (2 * h)
+        w *= np.broadcast_to(np.asarray(ds_dt, float), s.shape)[:, None]
+        return w[0] if scalar else w
