@@ -67,6 +67,19 @@
         <cylinder radius="0.09" length="0.02" />
       </geometry>
     </collision>
+    <visual>
+      <origin xyz="0.0 0.0 0.05" rpy="0.0 0.0 0.0" />
+      <geometry>
+        <cylinder radius="0.015" length="0.1" />
+      </geometry>
+      <material name="steel" />
+    </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.05" rpy="0.0 0.0 0.0" />
+      <geometry>
+        <cylinder radius="0.015" length="0.1" />
+      </geometry>
+    </collision>
   </link>
   <joint name="frame_1" type="fixed">
     <parent link="link_1_rot" />

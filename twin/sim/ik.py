@@ -24,14 +24,21 @@ from scipy.spatial.transform import Rotation
 
 from sewtwin.errors import ReachabilityError
 
-__all__ = ["IKResult", "pose_error", "solve_path", "solve_trajectory", "solve_node",
-           "first_node_candidates", "MAX_JOINT_STEP"]
+__all__ = ["IKResult", "NodeProblem", "pose_error", "solve_path", "solve_trajectory",
+           "solve_node", "first_node_candidates", "diagnose_node", "check_chain",
+           "singularity_measure", "problems_summary", "MAX_JOINT_STEP", "MAX_REPORTED"]
 
 # A step larger than this between two nodes (rad, at T = 0.1 s that is 5 rad/s) can only be
 # a branch change or a pass near a singularity; it is reported as unreachable.
 MAX_JOINT_STEP = 0.5
 # Null-space pull of a redundant arm toward mid-range per Newton iteration (rad * rad^2 / rad^2)
 NULL_SPACE_GAIN = 0.1
+# After a failed node the solver re-seeds (pybullet IK + damped least squares, ~0.1 s) only
+# at a segment's first node and every RESEED_EVERY nodes; in between it continues from the
+# last configuration, so a long unreachable stretch costs milliseconds per node, not seconds.
+RESEED_EVERY = 20
+# Problems listed in an error message (all are in ReachabilityError.problems).
+MAX_REPORTED = 12
 
 
 @dataclass(frozen=True)
@@ -240,9 +247,181 @@ def _pybullet_seed(scene, T_world_target, rest=None) -> np.ndarray:
     return np.array(sol)[idx]
 
 
+@dataclass(frozen=True)
+class NodeProblem:
+    """Why one node cannot be reached, and by how much.
+
+    Attributes
+    ----------
+    node : int
+        Index of the node in the trajectory.
+    segment : str
+    kind : {"reach", "joint_limit", "orientation", "branch_jump"}
+        ``reach``: the needle's position cannot be reached; ``joint_limit``: the pose is
+        reachable only with a joint past its limit; ``orientation``: the position is
+        reachable but not the orientation (a wrist limit or a singularity);
+        ``branch_jump``: a joint jumps between nodes.
+    amount : float
+        m (reach: how far the needle stays from the target), rad (joint_limit: how far past
+        the limit; branch_jump: the jump; orientation: the orientation left).
+    joint : str or None
+        The joint concerned.
+    sigma_min : float
+        Smallest singular value of the 6 x k Jacobian (m/rad rows mixed) at the closest
+        configuration found; 0 at a singularity.
+    singular_distance : float, rad
+        First-order joint distance to the nearest singularity, sigma_min / |d sigma_min / dq|.
+    message : str
+        The whole line (``node 12 (segment 'band', t 1.200 s): ...``).
+    q_closest : (k,) ndarray or None, rad
+        The closest configuration found (the next node's diagnosis starts there).
+    """
+
+    node: int
+    segment: str
+    kind: str
+    amount: float
+    joint: str | None
+    sigma_min: float
+    singular_distance: float
+    message: str
+    q_closest: np.ndarray | None = None
+
+
+def check_chain(chain) -> None:
+    """Refuse a chain that IK cannot use: fail at once with the joint, not node by node.
+
+    Raises
+    ------
+    ConfigError
+        A non-finite joint origin or axis, or a joint whose lower limit is not below its
+        upper one (a locked joint: the arm has fewer degrees of freedom than it claims).
+    """
+    from sewtwin.errors import ConfigError
+
+    for j in chain.movable:
+        if not (np.all(np.isfinite(j.T_parent_joint)) and np.all(np.isfinite(j.axis))):
+            raise ConfigError(f"joint {j.name!r} has a non-finite origin or axis in the URDF",
+                              field="arm.urdf")
+        if not (np.isnan(j.lower) or np.isnan(j.upper)) and not j.lower < j.upper:
+            raise ConfigError(f"joint {j.name!r} has lower limit {j.lower:g} rad not below its "
+                              f"upper limit {j.upper:g} rad: a locked joint; IK needs every "
+                              f"joint of the chain free (make it fixed in the URDF)",
+                              field="arm.urdf")
+        if np.isnan(j.lower) or np.isnan(j.upper):
+            raise ConfigError(f"joint {j.name!r} has a NaN limit in the URDF", field="arm.urdf")
+
+
+def singularity_measure(chain, q, T_tip_tool=None) -> tuple[float, float]:
+    """Smallest singular value of the Jacobian and the joint distance to a singularity.
+
+    Parameters
+    ----------
+    chain : sewtwin.sim.chain.Chain
+    q : (k,) array_like, rad
+    T_tip_tool : (4, 4) array_like, optional
+
+    Returns
+    -------
+    sigma_min : float
+        Of the 6 x k geometric Jacobian (rows m/rad and rad/rad).
+    distance : float, rad
+        ``sigma_min / |grad sigma_min|`` (first order; inf where the gradient vanishes).
+    """
+    q = np.asarray(q, float)
+
+    def smin(x):
+        return float(np.linalg.svd(chain.jacobian(x, T_tip_tool)[0], compute_uv=False)[-1])
+
+    s0 = smin(q)
+    h = 1e-6
+    g = np.array([(smin(q + h * e) - smin(q - h * e)) / (2 * h) for e in np.eye(len(q))])
+    gn = float(np.linalg.norm(g))
+    return s0, (s0 / gn if gn > 0 else float("inf"))
+
+
+def _position_only(chain, p_target, q0, T_tip_tool, lo, hi, iters: int = 60):
+    """Closest the needle gets to ``p_target`` from q0 within the limits (damped LS)."""
+    q = np.clip(np.asarray(q0, float), lo, hi)
+    best = (np.inf, q)
+    for _ in range(iters):
+        J, T = chain.jacobian(q, T_tip_tool)
+        e = p_target - T[:3, 3]
+        err = float(np.linalg.norm(e))
+        if err < best[0]:
+            if best[0] - err < 1e-7 * max(err, 1e-3):
+                best = (err, q.copy())
+                break   # stalled: at a boundary of the reachable set
+            best = (err, q.copy())
+        if err < 1e-9:
+            break
+        Jp = J[:3]
+        dq = Jp.T @ np.linalg.solve(Jp @ Jp.T + 1e-6 * np.eye(3), e)
+        big = np.abs(dq).max()
+        if big > 0.2:
+            dq *= 0.2 / big
+        q = np.clip(q + dq, lo, hi)
+    return best
+
+
+def diagnose_node(chain, T_base_target, q_near, T_tip_tool=None, *, node: int = 0,
+                  segment: str = "?", t: float | None = None) -> NodeProblem:
+    """Say why a pose cannot be reached from near ``q_near``, with the amount.
+
+    Three solves, each from ``q_near``: position only within the joint limits (how far out
+    of reach); the full pose with the limits lifted (which joint would pass which limit, by
+    how much); otherwise the orientation is what fails, reported with the distance to the
+    nearest singularity at the closest configuration.
+
+    Parameters
+    ----------
+    chain : sewtwin.sim.chain.Chain
+    T_base_target : (4, 4) ndarray
+        Needle target in the chain's base frame (m).
+    q_near : (k,) ndarray, rad
+        The previous node's solution (or the best start found).
+    T_tip_tool : (4, 4) ndarray, optional
+    node, segment, t
+        For the message.
+
+    Returns
+    -------
+    NodeProblem
+    """
+    lo, hi = _finite_limits(chain)
+    where = _where(node, segment, t)
+    gap, q_pos = _position_only(chain, T_base_target[:3, 3], q_near, T_tip_tool, lo, hi)
+    if gap > 1e-6:
+        s, d = singularity_measure(chain, q_pos, T_tip_tool)
+        return NodeProblem(node, segment, "reach", gap, None, s, d,
+                           f"{where}: out of reach: the needle stops {gap * 1e3:.1f} mm short "
+                           f"of it within the joint limits (smallest Jacobian singular value "
+                           f"{s:.3g}, {d:.3g} rad from a singularity)", q_pos)
+    q, ep, er, _, ok = solve_node(chain, T_base_target, q_pos, T_tip_tool, tol_pos=1e-10,
+                                  tol_rot=1e-10, max_iter=60, max_dq=0.2, damping=1e-4)
+    if ok:
+        past = np.maximum(chain.lower - q, q - chain.upper)
+        j = int(np.argmax(past))
+        if past[j] > 1e-12:
+            side, lim = ("lower", chain.lower[j]) if q[j] < chain.lower[j] else \
+                ("upper", chain.upper[j])
+            s, d = singularity_measure(chain, q, T_tip_tool)
+            return NodeProblem(node, segment, "joint_limit", float(past[j]), chain.names[j],
+                               s, d, f"{where}: joint limit: {chain.names[j]} would need "
+                               f"{q[j]:.4f} rad, {past[j]:.4f} rad past its {side} limit "
+                               f"{lim:.4f} rad", np.clip(q, lo, hi))
+    s, d = singularity_measure(chain, q, T_tip_tool)
+    return NodeProblem(node, segment, "orientation", float(er), None, s, d,
+                       f"{where}: orientation not reachable: {np.degrees(er):.2f} deg left "
+                       f"with the position reached (smallest Jacobian singular value {s:.3g},"
+                       f" {d:.3g} rad from a singularity: a wrist limit or singularity)",
+                       np.clip(q, lo, hi))
+
+
 def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
                tol_pos: float = 1e-12, tol_rot: float = 1e-12,
-               max_step: float = MAX_JOINT_STEP, raise_on_failure: bool = True) -> IKResult:
+               max_step: float = MAX_JOINT_STEP, raise_on_failure: bool = True,
+               node_ids=None, problems_out: list | None = None) -> IKResult:
     """Solve IK for every node of a needle path.
 
     Parameters
@@ -265,6 +444,10 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
     max_step : float, rad
         Largest joint change allowed between consecutive nodes.
     raise_on_failure : bool
+    node_ids : (n,) array_like of int, optional
+        Node numbers for the messages (a thinned path keeps its original numbers).
+    problems_out : list, optional
+        Receives every :class:`NodeProblem` found (also when nothing is raised).
 
     Returns
     -------
@@ -272,55 +455,61 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
 
     Raises
     ------
+    ConfigError
+        The chain has a locked joint or a non-finite origin (:func:`check_chain`).
     ReachabilityError
-        Listing every failing node: index, segment and reason (not converged / out of reach,
-        joint limit, branch jump).
+        Listing the failing nodes: node, segment, time and what fails by how much (out of
+        reach by how many mm, which joint past which limit by how much, the orientation left
+        and the distance to the nearest singularity, a branch jump).
     """
     T_all = np.asarray(T_world_needle, dtype=float)
     if T_all.ndim != 3 or T_all.shape[1:] != (4, 4):
         raise ValueError(f"Expected T_world_needle with shape (n, 4, 4), got {T_all.shape}")
     n = len(T_all)
     seg = np.asarray(segments if segments is not None else ["?"] * n, dtype=str)
+    ids = np.arange(n) if node_ids is None else np.asarray(node_ids, dtype=int)
+    tt = None if t is None else np.asarray(t, dtype=float)
     chain = scene.chain
+    check_chain(chain)
     T_base_world = np.linalg.inv(scene.T_world_base)
-    reach = _reach_estimate(chain, scene.T_flange_needle)
-    # distance from the first joint's frame: beyond the summed link offsets nothing can help
-    origin = chain.frames(np.zeros(chain.n))[0][0, :3, 3]
-    dist = np.linalg.norm((T_base_world @ T_all)[:, :3, 3] - origin, axis=1)
     scale = np.ones(n)
     ratio = np.ones(n)
-    if t is not None and n > 1:
-        dt = np.diff(np.asarray(t, dtype=float))
+    if tt is not None and n > 1:
+        dt = np.diff(tt)
         scale = np.r_[1.0, dt / np.median(dt)]
         ratio[2:] = dt[1:] / dt[:-1]
+    first_of_segment = np.r_[True, seg[1:] != seg[:-1]] if n else np.zeros(0, bool)
+
+    def at(i):
+        return dict(node=int(ids[i]), segment=str(seg[i]),
+                    t=None if tt is None else float(tt[i]))
 
     def attempt(first):
         Q = np.empty((n, chain.n))
         pe, re, its = np.empty(n), np.empty(n), np.zeros(n, dtype=int)
-        failures: list[str] = []
+        problems: list[NodeProblem] = []
         good = np.zeros(n, dtype=bool)
+        since_seed = 0
         for i in range(n):
             T_b = T_base_world @ T_all[i]
-            if dist[i] > reach:
-                Q[i] = Q[i - 1] if i else (first if first is not None else np.zeros(chain.n))
-                pe[i], re[i] = np.nan, np.nan
-                failures.append(f"node {i} ({seg[i]}): out of reach ({dist[i]:.3f} m from "
-                                f"the first joint, reach at most {reach:.3f} m)")
-                continue
-            if i == 0 or not good[i - 1]:
+            prev_ok = i > 0 and good[i - 1]
+            if i == 0 or (not prev_ok and (first_of_segment[i] or since_seed >= RESEED_EVERY)):
                 q0 = _seed_first(scene, T_all[i], first if i == 0 else Q[i - 1])
-            elif i == 1 or not good[i - 2]:
+                since_seed = -1
+            elif not prev_ok or i == 1 or not good[i - 2]:
                 q0 = Q[i - 1]
             else:
                 # linear extrapolation in time: 1-2 Newton steps finish. (For a redundant
                 # arm the start also picks the point on the self-motion manifold, so a
                 # short step must not be extrapolated as a long one.)
                 q0 = Q[i - 1] + (Q[i - 1] - Q[i - 2]) * ratio[i]
+            failing = i > 0 and not prev_ok and since_seed > 0
             q, ep, er, it, ok = solve_node(chain, T_b, q0, scene.T_flange_needle,
                                            tol_pos=tol_pos, tol_rot=tol_rot,
+                                           max_iter=30 if failing else 60,
                                            pull_scale=float(scale[i]))
-            if not ok and i > 0 and good[i - 1]:
-                q, ep, er, it2, ok = solve_node(chain, T_b, Q[i - 1], scene.T_flange_needle,
+            if not ok and not failing:
+                q, ep, er, it2, ok = solve_node(chain, T_b, q0, scene.T_flange_needle,
                                                 tol_pos=tol_pos, tol_rot=tol_rot, max_iter=200,
                                                 max_dq=0.05, damping=1e-4,
                                                 pull_scale=float(scale[i]))
@@ -329,27 +518,44 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
                                                     tol_pos=tol_pos, tol_rot=tol_rot)
                 it += it2
             Q[i], pe[i], re[i], its[i] = q, ep, er, it
+            since_seed += 1
             if not ok:
-                failures.append(f"node {i} ({seg[i]}): no IK solution near the previous node "
-                                f"(out of reach or past a singularity); left error {ep:.2e} m, "
-                                f"{er:.2e} rad")
+                pe[i], re[i] = np.nan, np.nan
+                start = problems[-1].q_closest if failing and problems and \
+                    problems[-1].q_closest is not None else q0
+                pr = diagnose_node(chain, T_b, start, scene.T_flange_needle, **at(i))
+                problems.append(pr)
+                Q[i] = q0   # carry the start on: the next node continues from it
                 continue
             good[i] = True
             bad = np.flatnonzero((q < chain.lower - 1e-12) | (q > chain.upper + 1e-12))
             for j in bad:
-                failures.append(f"node {i} ({seg[i]}): joint {chain.names[j]} at {q[j]:.4f} rad "
-                                f"outside [{chain.lower[j]:.4f}, {chain.upper[j]:.4f}]")
-            if i > 0:
+                past = max(chain.lower[j] - q[j], q[j] - chain.upper[j])
+                side, lim = ("lower", chain.lower[j]) if q[j] < chain.lower[j] else \
+                    ("upper", chain.upper[j])
+                sm, sd = singularity_measure(chain, q, scene.T_flange_needle)
+                info = at(i)
+                problems.append(NodeProblem(
+                    info["node"], info["segment"], "joint_limit", float(past), chain.names[j],
+                    sm, sd, f"{_where(**info)}: joint limit: {chain.names[j]} at {q[j]:.4f} rad,"
+                    f" {past:.4f} rad past its {side} limit {lim:.4f} rad"))
+            if i > 0 and good[i - 1]:
                 step = np.abs(q - Q[i - 1])
                 if step.max() > max_step:
                     j = int(step.argmax())
-                    failures.append(f"node {i} ({seg[i]}): joint {chain.names[j]} jumps "
-                                    f"{step[j]:.3f} rad from the previous node (> {max_step} rad: "
-                                    f"a branch change or a singularity)")
-        return Q, pe, re, its, failures
+                    sm, sd = singularity_measure(chain, q, scene.T_flange_needle)
+                    info = at(i)
+                    problems.append(NodeProblem(
+                        info["node"], info["segment"], "branch_jump", float(step[j]),
+                        chain.names[j], sm, sd,
+                        f"{_where(**info)}: joint {chain.names[j]} jumps {step[j]:.3f} rad "
+                        f"from the previous node (> {max_step} rad: a branch change or a "
+                        f"singularity; smallest Jacobian singular value {sm:.3g}, {sd:.3g} rad "
+                        f"from a singularity)"))
+        return Q, pe, re, its, problems
 
-    if home is not None or n == 0 or dist[0] > reach:
-        Q, pe, re, its, failures = attempt(home)
+    if home is not None or n == 0:
+        Q, pe, re, its, problems = attempt(home)
     else:
         # No home: try every distinct solution of the first pose as the branch and keep the
         # path with the fewest failures, then the widest joint-limit margin.
@@ -360,17 +566,30 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
             key = (len(out[4]), -margin)
             if best is None or key < best[0]:
                 best = (key, out)
-        Q, pe, re, its, failures = best[1]
-    if failures and raise_on_failure:
-        more = f" (+{len(failures) - 12} more)" if len(failures) > 12 else ""
-        raise ReachabilityError(f"{len(failures)} IK failure(s): " + "; ".join(failures[:12])
-                                + more, field="trajectory")
+            if not out[4]:
+                break   # a clean path: the others cannot have fewer failures
+        Q, pe, re, its, problems = best[1]
+    if problems_out is not None:
+        problems_out.extend(problems)
+    if problems and raise_on_failure:
+        raise ReachabilityError(problems_summary(problems), field="trajectory")
     steps = np.abs(np.diff(Q, axis=0)) if n > 1 else np.zeros((1, chain.n))
-    flat = int(steps.argmax())
+    flat = int(np.nanargmax(steps)) if np.isfinite(steps).any() else 0
     margin = np.minimum(Q - chain.lower, chain.upper - Q)
     return IKResult(q=Q, pos_err=pe, rot_err=re, iterations=its,
-                    max_step=float(steps.max()), max_step_node=flat // chain.n + 1,
-                    max_step_joint=flat % chain.n, limit_margin=float(margin.min()))
+                    max_step=float(np.nanmax(steps)), max_step_node=flat // chain.n + 1,
+                    max_step_joint=flat % chain.n, limit_margin=float(np.nanmin(margin)))
+
+
+def _where(node: int, segment: str, t: float | None) -> str:
+    return f"node {node} (segment '{segment}'" + (f", t {t:.3f} s)" if t is not None else ")")
+
+
+def problems_summary(problems, limit: int = MAX_REPORTED) -> str:
+    """One line for a list of :class:`NodeProblem`: the count, then the first ``limit``."""
+    more = f" (+{len(problems) - limit} more)" if len(problems) > limit else ""
+    return (f"{len(problems)} IK problem(s): " + "; ".join(p.message for p in problems[:limit])
+            + more)
 
 
 def _reach_estimate(chain, T_tip_tool) -> float:

@@ -5,8 +5,9 @@
 - the arm URDF named in the cell at ``T_world_base``; when that URDF has no sewing head (no
   ``needle`` link) the head is merged onto ``flange_link`` at the cell's ``T_flange_needle``;
   when it has one, its flange-to-needle transform must equal the cell's;
-- the positioner, generated from the cell's DH table with the template meshes on ``pbase``,
-  at ``T_world_temp``;
+- the positioner, generated from the cell's DH table with its links drawn, the template on
+  ``pbase`` (the hat's meshes or the cell's mesh file) and a mount post from the last link
+  to the template, at ``T_world_temp``;
 - a floor slab at world z = 0.
 
 Public attributes (stable API, used by the calibration tools too): ``client``, ``arm_id``,
@@ -31,7 +32,7 @@ from sewtwin.sim import urdfgen
 from sewtwin.sim.chain import Chain, read_chain
 from sewtwin.transforms import invert_transform, pose_from_transform
 
-__all__ = ["Scene", "resolve_urdf", "FLOOR_HALF_EXTENT"]
+__all__ = ["Scene", "resolve_urdf", "template_geometry", "FLOOR_HALF_EXTENT"]
 
 FLOOR_HALF_EXTENT = 2.0  # m
 
@@ -70,6 +71,74 @@ def resolve_urdf(spec: str, cell_file=None) -> Path:
         raise ConfigError(f"URDF file {str(path)!r} not found (from {spec!r})",
                           file=cell_file, field="arm.urdf")
     return path
+
+
+def template_geometry(cell, tmp: Path, cell_file=None):
+    """Mesh files of the cell's template on the pbase link, and its mount post.
+
+    The hat template is written by :func:`sewtwin.sim.urdfgen.template_meshes` (two convex
+    solids). A mesh template is written in metres as OBJ for drawing; for collisions a
+    convex mesh is used as it is (pybullet takes the convex hull of a mesh) and any other is
+    split into convex parts by pybullet's V-HACD first, so the clearance check does not see
+    its hollows as solid.
+
+    Parameters
+    ----------
+    cell : sewtwin.cell.Cell
+    tmp : Path
+        Directory for the generated files.
+    cell_file : path-like, optional
+
+    Returns
+    -------
+    parts : list of (visual_file, collision_file, material)
+    mount : ((3,), (3,)) ndarray
+        Mount post end points in pbase (m): the last DH frame's origin and the closest
+        template point to it.
+    """
+    from sewtwin.surface import template_surface
+
+    tpl = cell.template
+    if tpl.kind == "ellipsoid_crown":
+        files = urdfgen.template_meshes(tpl.semi_axes, tpl.height, tpl.brim_z, tpl.band_height)
+        for name, text in files.items():
+            (tmp / name).write_text(text)
+        parts = [(str(tmp / "template_shell.obj"), str(tmp / "template_shell.obj"), "fabric"),
+                 (str(tmp / "template_plate.obj"), str(tmp / "template_plate.obj"), "wood")]
+        # the plate is the template's foot: the mount holds its underside
+        a, b = tpl.semi_axes
+        foot = np.array([0.0, 0.0, 0.0])
+        p_last = invert_transform(cell.positioner.T_last_pbase)[:3, 3]
+        inside = (p_last[0] / a) ** 2 + (p_last[1] / b) ** 2 <= 1 and \
+            0 <= p_last[2] <= tpl.brim_z + tpl.height
+        return parts, (p_last, p_last if inside else foot)
+    if tpl.kind != "mesh":
+        raise ConfigError(f"template kind {tpl.kind!r} is not supported by the twin",
+                          file=cell_file, field="template.kind")
+    surf = template_surface(tpl, cell_file)
+    visual = tmp / "template_mesh.obj"
+    surf.mesh.export(str(visual))
+    collision = visual
+    if not surf.mesh.is_convex:
+        collision = _convex_parts(surf.mesh, visual, tmp)
+    p_last = invert_transform(cell.positioner.T_last_pbase)[:3, 3]
+    hit = surf.closest(p_last[None])
+    inside = bool(surf.mesh.contains(p_last[None])[0])
+    return [(str(visual), str(collision), "fabric")], \
+        (p_last, p_last if inside else hit.point[0])
+
+
+def _convex_parts(mesh, visual: Path, tmp: Path) -> Path:
+    """Convex decomposition (pybullet V-HACD) of a concave template mesh, as one OBJ."""
+    import pybullet as p
+
+    out = tmp / "template_collision.obj"
+    log = tmp / "vhacd.log"
+    p.vhacd(str(visual), str(out), str(log), resolution=200000, concavity=0.0005)
+    if not out.is_file() or out.stat().st_size == 0:
+        raise ConfigError("pybullet V-HACD could not split the template mesh into convex "
+                          "parts for the collision checks", field="template.mesh")
+    return out
 
 
 class Scene:
@@ -188,20 +257,12 @@ class Scene:
                             != p.JOINT_FIXED]
 
         # ---- positioner generated for this cell's DH table and template
-        tpl = self.cell.template
-        if tpl.kind == "ellipsoid_crown":
-            for name, text in urdfgen.template_meshes(tpl.semi_axes, tpl.height, tpl.brim_z,
-                                                      tpl.band_height).items():
-                (tmp / name).write_text(text)
-            mesh_dir = str(tmp)
-        else:
-            raise ConfigError(f"template kind {tpl.kind!r} is not supported by the twin yet",
-                              file=cell_file, field="template.kind")
+        parts, mount = template_geometry(self.cell, tmp, cell_file)
         ped = float(self.T_world_temp[2, 3])
         pos_urdf = tmp / "positioner.urdf"
         pos_urdf.write_text(urdfgen.positioner_urdf(
             self.cell.positioner.dh, self.cell.positioner.T_last_pbase,
-            pedestal_height=max(ped, 0.01), mesh_dir=mesh_dir))
+            pedestal_height=max(ped, 0.01), template_parts=parts, mount=mount))
         pos, quat = pose_from_transform(self.T_world_temp)
         self.positioner_id = p.loadURDF(str(pos_urdf), pos.tolist(), quat.tolist(),
                                         useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,

@@ -9,9 +9,10 @@ onto the flange of whichever arm URDF the cell names (:func:`merge_head`).
 
 Frames: every URDF link frame is the frame the rest of sewtwin talks about. The positioner's
 link frames are exactly the standard DH frames (``Rz(theta+offset) Tz(d) Tx(a) Rx(alpha)``),
-its last link is ``pbase``. The head's ``needle`` link is the paper's tool frame (Z along the
-head axis, parallel to the fabric, pointing into the template; Y along the needle; X opposite
-to the motion). Units: m, kg, kg m^2, rad, rad/s, N m.
+its last link is ``pbase``. The head's ``needle`` link is the needle frame of
+docs/orientation.md (Z = -fabric normal, into the template; X opposite to the motion;
+Y = Z x X): the housing stands out along -Z, the needle pin crosses the standing seam
+allowance along Y. Units: m, kg, kg m^2, rad, rad/s, N m.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from scipy.spatial.transform import Rotation
 
 __all__ = [
     "ARM_JOINTS", "HEAD_TOOL", "arm_urdf", "head_urdf", "positioner_urdf",
-    "template_meshes", "merge_head", "write_shipped", "origin_xyz_rpy",
+    "template_meshes", "template_parts_xml", "merge_head", "write_shipped", "origin_xyz_rpy",
 ]
 
 # --------------------------------------------------------------------------- numbers
@@ -323,14 +324,58 @@ def template_meshes(semi_axes, height: float, brim_z: float, band_height: float,
 
 
 # --------------------------------------------------------------------------- positioner
+_LINK_RADIUS = 0.015     # m: the drawn DH link bodies (d along z, a along x)
+_MOUNT_RADIUS = 0.02     # m: the post from the last link to the template
+_MOUNT_FLANGE = (0.045, 0.006)  # m: radius and thickness of the plate under the template
+
+
+def _segment_cylinder(p0, p1, radius: float):
+    """A cylinder from point p0 to p1 (3,), m, in the link frame; None when shorter than 1 mm."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    d = p1 - p0
+    length = float(np.linalg.norm(d))
+    if length < 1e-3:
+        return None
+    z = d / length
+    # rotation taking the cylinder's local z onto d (smallest one)
+    axis = np.cross([0.0, 0.0, 1.0], z)
+    ang = math.atan2(float(np.linalg.norm(axis)), float(z[2]))
+    rv = axis / np.linalg.norm(axis) * ang if np.linalg.norm(axis) > 1e-12 else \
+        np.array([math.pi, 0.0, 0.0]) * (z[2] < 0)
+    rpy = Rotation.from_rotvec(rv).as_euler("xyz")
+    return _Cyl(radius, length, tuple((p0 + p1) / 2), tuple(rpy))
+
+
+def template_parts_xml(parts) -> str:
+    """Visual and collision elements of the template on the pbase link.
+
+    Parameters
+    ----------
+    parts : sequence of (visual_file, collision_file or None, material)
+        Mesh files (absolute, or relative to the URDF) in pbase coordinates, metres.
+    """
+    out = ""
+    for visual, collision, mat in parts:
+        out += (f'<visual>{_origin()}<geometry><mesh filename="{visual}" scale="1 1 1"/>'
+                f'</geometry><material name="{mat}"/></visual>')
+        if collision is not None:
+            out += (f'<collision>{_origin()}<geometry><mesh filename="{collision}" '
+                    f'scale="1 1 1"/></geometry></collision>')
+    return out
+
+
 def positioner_urdf(dh_rows, T_last_pbase=None, *, pedestal_height: float = 0.25,
-                    mesh_dir: str | None = None, name: str = "sewtwin_positioner") -> str:
+                    mesh_dir: str | None = None, name: str = "sewtwin_positioner",
+                    template_parts=None, mount=None) -> str:
     """A URDF for a revolute positioner given by a standard DH table, carrying the template.
 
     Link ``link_0`` is the positioner base (frame temp), link ``link_i`` is DH frame i, and the
     last link ``pbase`` is ``T_last_pbase`` on the last DH frame; joint ``joint_i`` turns
     about the z axis of DH frame i-1, so pybullet's forward kinematics of ``pbase`` equals
-    ``sewtwin.positioner.forward_kinematics``.
+    ``sewtwin.positioner.forward_kinematics``. Every DH row's offsets are drawn as bodies
+    (``d`` along z_{i-1} on the turning link, ``a`` along x_i), so the mechanism is one piece
+    from the turntable to the last frame; the ``mount`` post joins the last frame to the
+    template. All of them are collision shapes too.
 
     Parameters
     ----------
@@ -340,9 +385,14 @@ def positioner_urdf(dh_rows, T_last_pbase=None, *, pedestal_height: float = 0.25
     pedestal_height : float, m
         Height of the temp origin above the floor (the pedestal drawn under link_0).
     mesh_dir : str, optional
-        Directory holding ``template_shell.obj`` and ``template_plate.obj`` (absolute or
-        relative to the URDF); None leaves the template out.
+        Directory holding the hat template's ``template_shell.obj`` and
+        ``template_plate.obj`` (absolute or relative to the URDF).
     name : str
+    template_parts : sequence of (visual_file, collision_file, material), optional
+        Any other template (see :func:`template_parts_xml`); overrides ``mesh_dir``.
+    mount : ((3,), (3,)) array_like, optional
+        End points of the mount post in pbase coordinates (m): the last DH frame's origin and
+        the template point it holds; a flange plate sits at the template end.
 
     Returns
     -------
@@ -375,11 +425,14 @@ def positioner_urdf(dh_rows, T_last_pbase=None, *, pedestal_height: float = 0.25
     for i, (alpha, a, d, off) in enumerate(table, start=1):
         # Rz(theta + offset) = Rz(offset) Rz(theta): the offset goes into the joint origin
         xyz, rpy = origin_xyz_rpy(rz(off))
-        # Generic link bodies: a turntable on the first joint, a small hub on the others.
+        # Generic link bodies: a turntable on the first joint, a small hub on the others,
+        # and the row's offset d along the joint axis.
         if i == 1:
             body = [_Cyl(0.09, 0.02, (0, 0, 0.01))]
         else:
             body = [_Cyl(0.012, 0.06, (0, 0, 0))]
+        post = _segment_cylinder((0, 0, 0), (0, 0, d), _LINK_RADIUS)
+        body += [post] if post is not None else []
         parts.append(
             f'<joint name="joint_{i}" type="revolute"><parent link="link_{i - 1}"/>'
             f'<child link="link_{i}_rot"/>{_origin(xyz, rpy)}<axis xyz="0 0 1"/>'
@@ -389,17 +442,26 @@ def positioner_urdf(dh_rows, T_last_pbase=None, *, pedestal_height: float = 0.25
         # DH frame i itself, a fixed child of the turning link, so that every DH frame is a
         # link pybullet reports (the next joint hangs on it with an identity origin)
         fx, fr = origin_xyz_rpy(fixed_part(alpha, a, d))
+        arm = _segment_cylinder((-a, 0, 0), (0, 0, 0), _LINK_RADIUS)
         parts.append(
             f'<joint name="frame_{i}" type="fixed"><parent link="link_{i}_rot"/>'
             f'<child link="link_{i}"/>{_origin(fx, fr)}</joint>'
-            f'<link name="link_{i}">{_inertial(0.01, (0, 0, 0), (1e-5, 1e-5, 1e-5))}</link>')
+            f'<link name="link_{i}">{_inertial(0.01, (0, 0, 0), (1e-5, 1e-5, 1e-5))}'
+            f'{_shapes([arm], "steel") if arm is not None else ""}</link>')
     xyz, rpy = origin_xyz_rpy(T_last)
-    tpl = ""
-    if mesh_dir is not None:
-        for fname, mat in (("template_shell.obj", "fabric"), ("template_plate.obj", "wood")):
-            g = f'<mesh filename="{mesh_dir}/{fname}" scale="1 1 1"/>'
-            tpl += (f'<visual>{_origin()}<geometry>{g}</geometry><material name="{mat}"/>'
-                    f'</visual><collision>{_origin()}<geometry>{g}</geometry></collision>')
+    if template_parts is None and mesh_dir is not None:
+        template_parts = [(f"{mesh_dir}/template_shell.obj", f"{mesh_dir}/template_shell.obj",
+                           "fabric"),
+                          (f"{mesh_dir}/template_plate.obj", f"{mesh_dir}/template_plate.obj",
+                           "wood")]
+    tpl = template_parts_xml(template_parts or [])
+    if mount is not None:
+        p0, p1 = (np.asarray(x, float) for x in mount)
+        post = _segment_cylinder(p0, p1, _MOUNT_RADIUS)
+        if post is not None:
+            u = (p1 - p0) / np.linalg.norm(p1 - p0)
+            fl = _segment_cylinder(p1 - u * _MOUNT_FLANGE[1], p1, _MOUNT_FLANGE[0])
+            tpl += _shapes([post, fl], "steel")
     parts.append(
         f'<joint name="pbase_joint" type="fixed"><parent link="link_{m}"/>'
         f'<child link="pbase"/>{_origin(xyz, rpy)}</joint>'
