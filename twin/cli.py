@@ -23,6 +23,7 @@ __all__ = ["main", "build_parser"]
 # Subcommand name -> module implementing it (in the order shown in --help).
 COMMANDS = {
     "plan": "sewtwin.commands.plan",
+    "check": "sewtwin.commands.check",
     "simulate": "sewtwin.commands.simulate",
     "calibrate": "sewtwin.commands.calibrate",
     "stream": "sewtwin.commands.stream",

@@ -33,6 +33,8 @@ __all__ = ["IKResult", "NodeProblem", "pose_error", "solve_path", "solve_traject
 MAX_JOINT_STEP = 0.5
 # Null-space pull of a redundant arm toward mid-range per Newton iteration (rad * rad^2 / rad^2)
 NULL_SPACE_GAIN = 0.1
+# Largest null-space pull per node (rad).
+MAX_PULL = 0.05
 # After a failed node the solver re-seeds (pybullet IK + damped least squares, ~0.1 s) only
 # at a segment's first node and every RESEED_EVERY nodes; in between it continues from the
 # last configuration, so a long unreachable stretch costs milliseconds per node, not seconds.
@@ -85,6 +87,21 @@ def pose_error(T_target, T) -> tuple[np.ndarray, np.ndarray]:
     # the product of two rotations is orthonormal to rounding: skip scipy's SVD clean-up
     e_r = Rotation.from_matrix(T_target[:3, :3] @ T[:3, :3].T, assume_valid=True).as_rotvec()
     return e_p, e_r
+
+
+def _limit_pull(q, lo, hi) -> np.ndarray:
+    """Null-space pull (rad per node) of a redundant arm away from its joint limits.
+
+    Mid-range pull that stiffens near a limit: the gradient of the joint-limit measure
+    ``sum (hi - lo)^2 / (4 (hi - q)(q - lo))`` (1 at mid-range, infinite at a limit),
+    capped at :data:`MAX_PULL` rad so it stays a small correction per node.
+    """
+    r = hi - lo
+    a, b = np.maximum(hi - q, 1e-6), np.maximum(q - lo, 1e-6)
+    grad = r ** 2 * (b - a) / (4 * a ** 2 * b ** 2)
+    pull = -NULL_SPACE_GAIN * grad * (r / 2) ** 2 / 4
+    big = np.abs(pull).max()
+    return pull * (MAX_PULL / big) if big > MAX_PULL else pull
 
 
 def _step(J: np.ndarray, e: np.ndarray, damping: float, pull=None) -> np.ndarray:
@@ -152,7 +169,7 @@ def solve_node(chain, T_base_target, q0, T_tip_tool=None, *, tol_pos: float = 1e
         if chain.n > 6 and it == 0:
             lo = np.where(np.isfinite(chain.lower), chain.lower, q - np.pi)
             hi = np.where(np.isfinite(chain.upper), chain.upper, q + np.pi)
-            pull = pull_scale * NULL_SPACE_GAIN * ((lo + hi) / 2 - q) / ((hi - lo) / 2) ** 2
+            pull = pull_scale * _limit_pull(q, lo, hi)
         try:
             dq = _step(J, np.concatenate([e_p, e_r]), damping, pull)
         except np.linalg.LinAlgError:
