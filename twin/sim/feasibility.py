@@ -23,7 +23,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline, PPoly
 
 __all__ = ["TimingResult", "joint_spline", "spline_breaks", "check_timing", "time_scale",
-           "SUBSAMPLES"]
+           "spread_binding", "limit_name", "SUBSAMPLES"]
 
 SUBSAMPLES = 10    # velocity samples per interval
 TARGET = 0.95      # time scaling aims at this fraction of a binding limit
@@ -178,6 +178,41 @@ def _interval_ratios(scene, t, q, theta, qd_lim, tau_lim, th_lim, sewing=None):
                 thd_max=np.abs(thd).max(axis=0))
 
 
+def spread_binding(k) -> tuple[np.ndarray, np.ndarray]:
+    """Spread per-interval slow-down factors to the neighbours, remembering the source.
+
+    The spline's speed in an interval depends on its neighbours too, so each interval takes
+    the largest factor of itself and its two neighbours.
+
+    Parameters
+    ----------
+    k : (n,) array_like
+        Own factor of each interval (1 where nothing binds).
+
+    Returns
+    -------
+    k_spread : (n,) ndarray
+    source : (n,) int ndarray
+        The interval whose own factor each interval took (itself on ties).
+    """
+    k = np.asarray(k, dtype=float)
+    n = len(k)
+    cand = np.stack([k, np.r_[1.0, k[:-1]], np.r_[k[1:], 1.0]])   # self first: wins ties
+    pick = np.argmax(cand, axis=0)
+    source = np.arange(n) + np.array([0, -1, 1])[pick]
+    return cand[pick, np.arange(n)], np.clip(source, 0, max(n - 1, 0))
+
+
+def limit_name(j: int, joint_names, m: int) -> tuple[str, str]:
+    """(joint, reason) of column ``j`` of the ratio table: arm speeds, positioner, torques."""
+    nk = len(joint_names)
+    if j < nk:
+        return joint_names[j], "joint speed"
+    if j < nk + m:
+        return f"positioner joint {j - nk + 1}", "positioner speed"
+    return joint_names[j - nk - m], "joint torque"
+
+
 def check_timing(scene, traj, q, *, velocity_limits=None, effort_limits=None) -> TimingResult:
     """Joint speeds and torques of a timed joint path against the limits (no scaling).
 
@@ -234,19 +269,11 @@ def time_scale(scene, traj, q, *, velocity_limits=None, effort_limits=None,
         worst = ratios.max(axis=1)
         if not scale or worst.max() <= 1.0:
             break
-        k = np.where(worst > 1.0, worst / TARGET, 1.0)
-        # spread to the neighbours: the spline's speed in an interval depends on them too
-        k = np.maximum(k, np.maximum(np.r_[1.0, k[:-1]], np.r_[k[1:], 1.0]))
+        k, src = spread_binding(np.where(worst > 1.0, worst / TARGET, 1.0))
         for i in np.flatnonzero(k > 1.0):
-            j = int(ratios[i].argmax())
-            nk = q.shape[1]
-            m = theta.shape[1]
-            if j < nk:
-                why[i] = (ch.names[j], "joint speed")
-            elif j < nk + m:
-                why[i] = (f"positioner joint {j - nk + 1}", "positioner speed")
-            else:
-                why[i] = (ch.names[j - nk - m], "joint torque")
+            # the limit that binds where the slow-down comes from, not this interval's own
+            # largest ratio (an interval slowed for its neighbour may bind on nothing)
+            why[i] = limit_name(int(ratios[src[i]].argmax()), ch.names, theta.shape[1])
         k_total *= k
         t = np.concatenate([[t[0]], t[0] + np.cumsum(np.diff(t) * k)])
     ok = bool(ratios.max() <= 1.0)
