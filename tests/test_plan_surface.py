@@ -113,7 +113,7 @@ def test_ply_obj_and_stl_read_alike(tmp_path):
         out[ext] = plan.trajectory.p_pbase
     # STL stores single-precision vertices
     assert np.abs(out["stl"] - out["obj"]).max() < 1e-6
-    assert np.abs(out["obj"] - out["ply"]).max() < 1e-9
+    assert np.abs(out["obj"] - out["ply"]).max() < 1e-6   # OBJ text keeps ~8 digits
     del rng
 
 
