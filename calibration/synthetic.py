@@ -21,7 +21,8 @@ from sewtwin.positioner import forward_kinematics
 from sewtwin.transforms import apply_transform, invert_transform
 
 __all__ = ["Session", "look_at", "make_session", "corrupt_views", "perturb_transform",
-           "hat_occluder", "eye_in_hand_session", "view_direction_spread_deg"]
+           "hat_occluder", "template_occluder", "eye_in_hand_session",
+           "view_direction_spread_deg"]
 
 
 def hat_occluder(semi_axes=(0.100, 0.084), height: float = 0.12, brim_z: float = 0.03,
@@ -67,6 +68,21 @@ def hat_occluder(semi_axes=(0.100, 0.084), height: float = 0.12, brim_z: float =
         return lam
 
     return first_hit
+
+
+def template_occluder(template):
+    """Ray caster of a cell's template (:class:`sewtwin.cell.TemplateSpec`), in pbase.
+
+    The same call as :func:`hat_occluder`'s result, ``occluder(origin (3,), dirs (k, 3)) ->
+    (k,)`` ray parameters of the first hit (``inf`` for a miss): the exact caster above for
+    ``ellipsoid_crown``, the mesh's first ray hits (trimesh) for a ``mesh`` template.
+    """
+    if template.kind == "ellipsoid_crown":
+        return hat_occluder(template.semi_axes, template.height, template.brim_z,
+                            template.band_height)
+    from sewtwin.surface import template_surface
+
+    return template_surface(template).ray_first_hit
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:

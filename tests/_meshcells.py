@@ -92,7 +92,8 @@ def mesh_cell(tmp: Path, shape: str, rng, *, ext: str = "stl", arm: str = "shipp
     cell["template"] = {"kind": "mesh", "mesh": mesh_file.name, "unit": "m"}
     phi = PICKED_DEG
     band = seam_points(shape, rng, phi, 0.08)
-    diag = seam_points(shape, rng, phi + 100, np.linspace(0.10, 0.14, 8))
+    # a helix: the height rises with the angle (0.04 m over 100 deg)
+    diag = seam_points(shape, rng, phi + 100, 0.10 + 0.04 * (phi - phi[0]) / 100.0)
     tw = cell["T_world_temp"]["position_m"]
     psi = float(np.arctan2(-tw[1], -tw[0]))   # the arm base seen from the positioner
     span = np.radians(100.0)

@@ -235,7 +235,7 @@ def _run_rehearse(args) -> int:
 
     from sewtwin.calibration.layout import load_layout
     from sewtwin.calibration.solve import estimate_T_world_temp, pose_error, single_view_average
-    from sewtwin.calibration.synthetic import corrupt_views, make_session
+    from sewtwin.calibration.synthetic import corrupt_views, make_session, template_occluder
     from sewtwin.cell import load_cell
 
     cell = load_cell(args.cell)
@@ -244,7 +244,8 @@ def _run_rehearse(args) -> int:
     dh, T_lp = cell.positioner.dh, cell.positioner.T_last_pbase
     sess = make_session(layout, dh, rng, n_views=args.views, T_world_temp=cell.T_world_temp,
                         T_last_pbase=T_lp, noise_sigma=args.noise,
-                        blur_px=(min(0.3, args.blur_max), args.blur_max))
+                        blur_px=(min(0.3, args.blur_max), args.blur_max),
+                        occluder=template_occluder(cell.template))
     views = sess.views
     kinds = [""] * len(views)
     if args.corrupt > 0:

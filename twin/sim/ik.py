@@ -33,8 +33,11 @@ __all__ = ["IKResult", "NodeProblem", "pose_error", "solve_path", "solve_traject
 MAX_JOINT_STEP = 0.5
 # Null-space pull of a redundant arm toward mid-range per Newton iteration (rad * rad^2 / rad^2)
 NULL_SPACE_GAIN = 0.1
-# Largest null-space pull per node (rad).
-MAX_PULL = 0.05
+# A solve whose best error has not dropped by STALL_GAIN for STALL_ITERATIONS iterations
+# is stuck (out of reach, at a limit or a singularity): it stops there instead of running
+# out its iterations, which made an unreachable stretch cost seconds per node.
+STALL_ITERATIONS = 10
+STALL_GAIN = 0.01
 # After a failed node the solver re-seeds (pybullet IK + damped least squares, ~0.1 s) only
 # at a segment's first node and every RESEED_EVERY nodes; in between it continues from the
 # last configuration, so a long unreachable stretch costs milliseconds per node, not seconds.
@@ -89,21 +92,6 @@ def pose_error(T_target, T) -> tuple[np.ndarray, np.ndarray]:
     return e_p, e_r
 
 
-def _limit_pull(q, lo, hi) -> np.ndarray:
-    """Null-space pull (rad per node) of a redundant arm away from its joint limits.
-
-    Mid-range pull that stiffens near a limit: the gradient of the joint-limit measure
-    ``sum (hi - lo)^2 / (4 (hi - q)(q - lo))`` (1 at mid-range, infinite at a limit),
-    capped at :data:`MAX_PULL` rad so it stays a small correction per node.
-    """
-    r = hi - lo
-    a, b = np.maximum(hi - q, 1e-6), np.maximum(q - lo, 1e-6)
-    grad = r ** 2 * (b - a) / (4 * a ** 2 * b ** 2)
-    pull = -NULL_SPACE_GAIN * grad * (r / 2) ** 2 / 4
-    big = np.abs(pull).max()
-    return pull * (MAX_PULL / big) if big > MAX_PULL else pull
-
-
 def _step(J: np.ndarray, e: np.ndarray, damping: float, pull=None) -> np.ndarray:
     k = J.shape[1]
     if k == 6 and damping == 0.0:
@@ -153,6 +141,7 @@ def solve_node(chain, T_base_target, q0, T_tip_tool=None, *, tol_pos: float = 1e
     """
     q = np.array(q0, dtype=float)
     best = (np.inf, q.copy(), np.inf, np.inf)
+    mark, mark_it = np.inf, 0
     for it in range(max_iter + 1):
         J, T = chain.jacobian(q, T_tip_tool)
         e_p, e_r = pose_error(T_base_target, T)
@@ -161,7 +150,9 @@ def solve_node(chain, T_base_target, q0, T_tip_tool=None, *, tol_pos: float = 1e
             best = (ep + er, q.copy(), ep, er)
         if ep <= tol_pos and er <= tol_rot:
             return q, ep, er, it, True
-        if it == max_iter:
+        if best[0] < (1.0 - STALL_GAIN) * mark:
+            mark, mark_it = best[0], it
+        if it == max_iter or it - mark_it >= STALL_ITERATIONS:
             break
         pull = None
         # first iteration only: the pull's second-order pose change (~|pull|^2) would stall
@@ -169,7 +160,7 @@ def solve_node(chain, T_base_target, q0, T_tip_tool=None, *, tol_pos: float = 1e
         if chain.n > 6 and it == 0:
             lo = np.where(np.isfinite(chain.lower), chain.lower, q - np.pi)
             hi = np.where(np.isfinite(chain.upper), chain.upper, q + np.pi)
-            pull = pull_scale * _limit_pull(q, lo, hi)
+            pull = pull_scale * NULL_SPACE_GAIN * ((lo + hi) / 2 - q) / ((hi - lo) / 2) ** 2
         try:
             dq = _step(J, np.concatenate([e_p, e_r]), damping, pull)
         except np.linalg.LinAlgError:
