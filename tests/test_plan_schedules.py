@@ -12,7 +12,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from _meshcells import mesh_cell
+from sewtwin.examples.mesh_cells import mesh_cell
 from sewtwin.cell import BUILTIN_HAT, format_angles, load_cell
 from sewtwin.errors import ConfigError, PlanningError
 from sewtwin.path.orientation import KeyPoseInterpolator

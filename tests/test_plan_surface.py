@@ -15,7 +15,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from _meshcells import PICKED_DEG, analytic, mesh, mesh_cell, seam_points
+from sewtwin.examples.mesh_cells import PICKED_DEG, analytic, mesh, mesh_cell, seam_points
 from sewtwin.cell import BUILTIN_HAT, load_cell
 from sewtwin.errors import ConfigError, PlanningError
 from sewtwin.path.fit import fit_curve

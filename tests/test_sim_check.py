@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from _meshcells import mesh_cell
+from sewtwin.examples.mesh_cells import mesh_cell
 from sewtwin.cell import BUILTIN_HAT, load_cell
 from sewtwin.errors import ConfigError, ReachabilityError
 from sewtwin.plan import plan_cell
@@ -222,7 +222,7 @@ def test_mesh_cell_simulates_with_the_shipped_arm(tmp_path):
 
 def test_template_occluder_of_a_mesh(tmp_path):
     """The calibration renderer's occlusion on a mesh template: first hits of rays."""
-    from _meshcells import mesh
+    from sewtwin.examples.mesh_cells import mesh
     from sewtwin.calibration.synthetic import template_occluder
 
     cell = load_cell(mesh_cell(tmp_path, "cylinder", np.random.default_rng(1)))

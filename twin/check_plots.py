@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["plot_check"]
+__all__ = ["plot_check", "plot_needle_frame"]
 
 _FRAME_LEN = 0.015   # m
 
@@ -127,3 +127,64 @@ def plot_check(result, cell, out_dir) -> Path:
         fig.savefig(f, format="png", dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_needle_frame(path) -> Path:
+    """Draw the needle frame on a curved piece of fabric (docs/img/needle_frame.png).
+
+    A patch of a 75 mm cylinder (pbase), a seam across it and, at one seam point, the
+    outward fabric normal n, the motion t and the needle frame: Z = -n, X = -t, Y = Z x X.
+    ``python -m sewtwin.check_plots docs/img/needle_frame.png`` draws it.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sewtwin.fileio import atomic_write
+    from sewtwin.path.orientation import frame_from_tangent_normal
+
+    r = 0.075
+    phi, z = np.meshgrid(np.linspace(-0.6, 0.6, 30), np.linspace(-0.04, 0.04, 12))
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot_surface(r * np.cos(phi), r * np.sin(phi), z, color="tan", alpha=0.35, lw=0)
+    s = np.linspace(-0.5, 0.5, 100)
+    seam = np.c_[r * np.cos(s), r * np.sin(s), 0.03 * s]
+    ax.plot(*seam.T, color="k", lw=2, label="seam (sewing direction ->)")
+    p = seam[50]
+    t = seam[51] - seam[49]
+    n = np.array([p[0], p[1], 0.0]) / np.hypot(p[0], p[1])
+    t = t - np.dot(t, n) * n
+    R = Rotation.from_quat(frame_from_tangent_normal(t, n)).as_matrix()
+    L = 0.03
+    for k, (lab, col) in enumerate((("X = -t", "r"), ("Y = Z x X", "g"), ("Z = -n", "b"))):
+        d = R[:, k] * L
+        ax.quiver(*p, *d, color=col, lw=2.5, arrow_length_ratio=0.15)
+        ax.text(*(p + d * 1.2), lab, color=col, fontsize=11)
+    ax.quiver(*p, *(n * L), color="0.4", lw=1.2, linestyle="--", arrow_length_ratio=0.15)
+    ax.text(*(p + n * L * 1.25), "n (outward normal)", color="0.3", fontsize=9)
+    tt = t / np.linalg.norm(t) * L
+    ax.quiver(*p, *tt, color="0.4", lw=1.2, linestyle=":", arrow_length_ratio=0.15)
+    ax.text(*(p + tt * 1.2), "t (motion)", color="0.3", fontsize=9)
+    ax.set_title("The needle frame: Z = -n (into the fabric), X = -t, Y = Z x X")
+    ax.view_init(elev=22, azim=-25)
+    lim = 0.06
+    ax.set_xlim(r - lim, r + lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_zlim(-lim, lim)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.legend(loc="upper left", fontsize=8)
+    path = Path(path)
+    with atomic_write(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=100)
+    plt.close(fig)
+    return path
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import sys
+
+    print(plot_needle_frame(sys.argv[1] if len(sys.argv) > 1 else "needle_frame.png"))

@@ -13,7 +13,7 @@ methods:
     The paper's eq. 9: u_{i+1} = u_i + V*T/|C'(u_i)|.
 ``taylor2``
     Second order: u_{i+1} = u_i + T u' + (T^2/2) u'' with u' = V/|C'| and
-    u'' = -V^2 (C'.C'')/|C'|^4. NOTES.md: the paper's eq. 7 drops the minus sign and has
+    u'' = -V^2 (C'.C'')/|C'|^4. docs/paper.md: the paper's eq. 7 drops the minus sign and has
     |C'| to the first power instead of the fourth, and its eq. 8 subtracts the second-order
     term; both are corrected here.
 

@@ -1,6 +1,6 @@
 """Fit a NURBS curve to calibrated seam points.
 
-Three modes (NOTES.md, "Calibrated points used as control points"):
+Three modes (docs/paper.md, "points as control points"):
 
 ``control``
     The paper's reading (section 2.1): the calibrated points are the control points, weights

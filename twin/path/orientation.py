@@ -16,7 +16,7 @@ The paper marks key poses at a few seam points (Fig. 5) and fills in between wit
 
 The schedule variable ``s`` must be arc length (m) or time (s), never the raw NURBS parameter
 u: u is not proportional to arc length, so an orientation scheduled in u turns at a rate that
-follows the curve's parametrisation instead of the feed (NOTES.md).
+follows the curve's parametrisation instead of the feed (docs/paper.md).
 
 Quaternions are scalar-last ``(x, y, z, w)``. A key quaternion ``q`` maps needle-frame vectors
 into some frame F (usually pbase: ``R_pbase_needle``); angular velocities are returned in F.

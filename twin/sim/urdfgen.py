@@ -18,6 +18,7 @@ allowance along Y. Units: m, kg, kg m^2, rad, rad/s, N m.
 from __future__ import annotations
 
 import math
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -342,7 +343,10 @@ def _segment_cylinder(p0, p1, radius: float):
     ang = math.atan2(float(np.linalg.norm(axis)), float(z[2]))
     rv = axis / np.linalg.norm(axis) * ang if np.linalg.norm(axis) > 1e-12 else \
         np.array([math.pi, 0.0, 0.0]) * (z[2] < 0)
-    rpy = Rotation.from_rotvec(rv).as_euler("xyz")
+    with warnings.catch_warnings():
+        # a cylinder along x is pitch pi/2: a gimbal-locked but exact roll-pitch-yaw
+        warnings.simplefilter("ignore", UserWarning)
+        rpy = Rotation.from_rotvec(rv).as_euler("xyz")
     return _Cyl(radius, length, tuple((p0 + p1) / 2), tuple(rpy))
 
 

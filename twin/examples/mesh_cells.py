@@ -1,7 +1,15 @@
-"""Cells on meshes made with trimesh (a cylinder and a truncated cone), for the surface tests.
+"""Example cells on CAD-like meshes: a cylinder and a truncated cone made with trimesh.
 
-The meshes are built here with trimesh's own constructors, not with anything in sewtwin, and
-the accuracy is measured against the analytic shapes they approximate.
+``python -m sewtwin.examples.mesh_cells DIR [--arm shipped|panda]`` writes ``cylinder.stl``,
+``cone.stl`` and a cell for each into DIR: two seams on the side of the template (a band and
+a helix crossing the mesh faces diagonally), each given as 8 points picked unevenly and 1-2
+mm off the surface, with no normals: ``on_surface: true`` and ``key_poses: {every_m: 0.02}``
+do the rest. The positioner turns the template under the needle while it sews (velocity
+schedules joined by a blend, with ``previous``).
+
+The meshes come from trimesh's own constructors (256 segments around), not from sewtwin;
+tests and ``bench/bench_surface.py`` measure the planned seams against the analytic shapes
+(:func:`analytic`).
 """
 
 from __future__ import annotations
@@ -128,3 +136,22 @@ def mesh_cell(tmp: Path, shape: str, rng, *, ext: str = "stl", arm: str = "shipp
     cell = json.loads(json.dumps(cell, default=float))   # plain floats for the YAML
     path.write_text(yaml.safe_dump(cell, sort_keys=False))
     return path
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m sewtwin.examples.mesh_cells",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("out", type=Path, help="folder for the meshes and cells")
+    ap.add_argument("--arm", choices=("shipped", "panda"), default="shipped")
+    ap.add_argument("--seed", type=int, default=1234)
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    for shape in ("cylinder", "cone"):
+        print(mesh_cell(args.out, shape, np.random.default_rng(args.seed), arm=args.arm))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
