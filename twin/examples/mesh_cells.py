@@ -95,7 +95,7 @@ def mesh_cell(tmp: Path, shape: str, rng, *, ext: str = "stl", arm: str = "shipp
         cell["arm"] = {"urdf": "pybullet_data:franka_panda/panda.urdf",
                        "flange_link": "panda_link8",
                        "tool": {"position_m": [0, 0, 0.2], "quaternion_xyzw": [0, 0, 0, 1]}}
-        cell["T_world_temp"] = {"position_m": [0.6, 0.1, 0.0], "quaternion_xyzw": [0, 0, 0, 1]}
+        cell["T_world_temp"] = {"position_m": [0.85, -0.1, 0.35], "quaternion_xyzw": [0, 0, 0, 1]}
     cell["name"] = f"{shape}-{arm}"
     cell["template"] = {"kind": "mesh", "mesh": mesh_file.name, "unit": "m"}
     phi = PICKED_DEG
