@@ -42,6 +42,8 @@ FAULTS = {
     "drop-command": "one command frame is lost on the way to the controller",
     "send-error": "the host's bus send raises CanOperationError",
     "bus-off": "the host's CAN controller goes bus-off",
+    "emcy-warning": "cia402: a drive sends an EMCY warning (error register 0); the stream "
+                    "must go on",
 }
 
 
@@ -177,8 +179,12 @@ class MockController(threading.Thread):
     def __init__(self, channel: str, n_axes: int = 6, space: str = "joint",
                  initial=None, limits: JointLimits | None = None, rate_hz: float = 250.0,
                  heartbeat_period: float = 0.05, watchdog_periods: int = 5,
-                 feedback_divider: int = 1, fault: FaultSpec | None = None) -> None:
+                 feedback_divider: int = 1, fault: FaultSpec | None = None,
+                 clock=None, bus=None) -> None:
         super().__init__(name=f"sewtwin-mock-{channel}", daemon=True)
+        from sewtwin.drivers.clock import RealClock
+
+        self.clock = clock or RealClock()
         self.channel = channel
         self.n_axes = int(n_axes)
         self.space = space
@@ -208,7 +214,8 @@ class MockController(threading.Thread):
         self._quit = threading.Event()
         self._ready = threading.Event()
         self._lock = threading.Lock()
-        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self.bus = bus if bus is not None else can.Bus(interface="virtual", channel=channel,
+                                                       receive_own_messages=False)
         self._reset_stream()
         self._status_counter = 0
         self._fb_counter = 0
@@ -230,10 +237,20 @@ class MockController(threading.Thread):
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def start(self) -> None:
+        """Run in a thread on real time, or on a SimClock's steps (no thread)."""
+        if self.clock.simulated:
+            self._begin()
+            self.clock.add(self.poll)
+        else:
+            super().start()
+
     def close(self) -> None:
         """Stop the thread and close its bus (safe to call twice)."""
         self._quit.set()
-        if self.is_alive():
+        if self.clock.simulated:
+            self.clock.remove(self.poll)
+        elif self.is_alive():
             self.join(2.0)
         self.bus.shutdown()
 
@@ -247,7 +264,8 @@ class MockController(threading.Thread):
 
     @property
     def command_ids(self) -> set[int]:
-        n = (self.n_axes + 1) // 2 if self.space == "joint" else 3
+        n = ((min(self.n_axes, 8) + 1) // 2 + (self.n_axes == D.WIDE_SLOT)
+             if self.space == "joint" else 3)
         base = D.JOINT_CMD if self.space == "joint" else D.POSE_CMD
         return {base + i for i in range(n)}
 
@@ -281,24 +299,36 @@ class MockController(threading.Thread):
         vals = self.servo.pos + self._offset
         if self.space == "joint":
             raw = [int(v) for v in np.rint(vals / D.JOINT_SCALE)]
-            if len(raw) % 2:
-                raw.append(0)
             base = D.JOINT_FB
         else:
+            # The servo moves the four quaternion components independently: renormalise
+            # before packing, as a controller reporting its pose would (a component above 1
+            # does not fit the signal).
+            vals = vals.copy()
+            vals[3:7] /= np.linalg.norm(vals[3:7])
             raw = D.pose_to_raw(vals)
             base = D.POSE_FB
         c = self._fb_counter
         self._fb_counter = (c + 1) & 0xF
-        frames = [(base + k, D.pack_pair(base + k, raw[2 * k], raw[2 * k + 1], c, ack))
-                  for k in range(len(raw) // 2)]
+        frames = self._pack_set(base, raw, c, ack)
         if self.velocity_fb and self.space == "joint":
-            rv = [int(v) for v in np.rint(np.clip(self.servo.vel / D.VELOCITY_SCALE,
-                                                  -(1 << 23), (1 << 23) - 1))]
-            if len(rv) % 2:
-                rv.append(0)
-            frames += [(D.JOINT_VEL + k, D.pack_pair(D.JOINT_VEL + k, rv[2 * k], rv[2 * k + 1], c, ack))
-                       for k in range(len(rv) // 2)]
+            lim = (1 << 23) - 1
+            rv = [int(v) for v in np.rint(self.servo.vel / D.VELOCITY_SCALE)]
+            rv = [r if k == 8 else max(-lim, min(lim, r)) for k, r in enumerate(rv)]
+            frames += self._pack_set(D.JOINT_VEL, rv, c, ack)
         return frames
+
+    @staticmethod
+    def _pack_set(base: int, raw: list, c: int, ack: int) -> list[tuple[int, bytes]]:
+        raw = list(raw)
+        out = []
+        for k in range((min(len(raw), 8) + 1) // 2):
+            a = raw[2 * k]
+            b = raw[2 * k + 1] if 2 * k + 1 < min(len(raw), 8) else 0
+            out.append((base + k, D.pack_pair(base + k, a, b, c, ack)))
+        if len(raw) == D.WIDE_SLOT:
+            out.append((base + 4, D.pack_wide(base + 4, raw[8], c, ack)))
+        return out
 
     def _emit_feedback(self, ack: int, set_index: int) -> None:
         f = self.fault if self.injected_at is not None else None
@@ -340,7 +370,11 @@ class MockController(threading.Thread):
         if len(data) != 8 or not D.check_crc(fid, data):
             self._set_state("FAULT", "COMMAND_E2E")
             return
-        a, b, counter, mode, _ = D.unpack_pair(fid, data)
+        if fid == D.JOINT_CMD + 4 and self.space == "joint":
+            a, counter, mode, _ = D.unpack_wide(fid, data)
+            b = 0
+        else:
+            a, b, counter, mode, _ = D.unpack_pair(fid, data)
         exp = self._expect.get(fid)
         if exp is not None and counter != exp:
             self.events.append(f"e2e 0x{fid:03X} counter {counter} expected {exp}")
@@ -367,7 +401,7 @@ class MockController(threading.Thread):
         s = self._sets
         self._sets += 1
         self.received.append((s, counter, mode, values))
-        self._last_cmd_time = time.perf_counter()
+        self._last_cmd_time = self.clock.now()
         if self.state == "READY":
             self._set_state("TRACKING")
         # One tick of latency: follow the previous command.
@@ -417,7 +451,7 @@ class MockController(threading.Thread):
             self._reset_stream()
             self._prev_cmd = None
             self._set_state("READY")
-        self._last_cmd_time = time.perf_counter()
+        self._last_cmd_time = self.clock.now()
 
     def _on_stop(self, msg) -> None:
         if not D.check_crc(msg.arbitration_id, bytes(msg.data)):
@@ -427,34 +461,51 @@ class MockController(threading.Thread):
             self._set_state("HOLDING")
 
     # ------------------------------------------------------------------ thread
-    def run(self) -> None:
-        self._last_cmd_time = time.perf_counter()
+    def _begin(self) -> None:
+        self._last_cmd_time = self.clock.now()
+        self._last_poll = self._last_cmd_time
         self._send_status()        # BOOT
         self._set_state("READY")
         self._ready.set()
-        last = time.perf_counter()
+
+    def _on_frame(self, msg) -> None:
+        if msg is None or msg.is_error_frame:
+            return
+        fid = msg.arbitration_id
+        if fid in self.command_ids:
+            self._on_command(msg)
+        elif fid == D.HOST_CONTROL:
+            self._on_control(msg)
+        elif fid == D.STOP:
+            self._on_stop(msg)
+
+    def _timers(self, now: float) -> None:
+        if self.state != "TRACKING":
+            self.servo.brake(now - self._last_poll)
+        elif now - self._last_cmd_time > max(self.watchdog_periods * self.period, 0.02):
+            self._set_state("FAULT", "WATCHDOG")
+        if now >= self._next_hb:
+            self._next_hb = now + self.heartbeat_period
+            self._send_status()
+            if self.state != "TRACKING":
+                self._emit_idle_feedback()
+        self._last_poll = now
+
+    def poll(self, now: float) -> None:
+        """Handle every frame queued so far, then the timers (SimClock steps)."""
+        with self._lock:
+            while (msg := self.bus.recv(timeout=0)) is not None:
+                self._on_frame(msg)
+            self._timers(now)
+
+    def run(self) -> None:
+        self._begin()
         while not self._quit.is_set():
             msg = self.bus.recv(timeout=0.001)
-            now = time.perf_counter()
+            now = self.clock.now()
             with self._lock:
-                if msg is not None and not msg.is_error_frame:
-                    fid = msg.arbitration_id
-                    if fid in self.command_ids:
-                        self._on_command(msg)
-                    elif fid == D.HOST_CONTROL:
-                        self._on_control(msg)
-                    elif fid == D.STOP:
-                        self._on_stop(msg)
-                if self.state != "TRACKING":
-                    self.servo.brake(now - last)
-                elif now - self._last_cmd_time > max(self.watchdog_periods * self.period, 0.02):
-                    self._set_state("FAULT", "WATCHDOG")
-                if now >= self._next_hb:
-                    self._next_hb = now + self.heartbeat_period
-                    self._send_status()
-                    if self.state != "TRACKING":
-                        self._emit_idle_feedback()
-            last = now
+                self._on_frame(msg)
+                self._timers(now)
 
     def _emit_idle_feedback(self) -> None:
         ack = self.received[-1][1] if self.received else 0

@@ -30,9 +30,9 @@ _SW = {"NOT READY TO SWITCH ON": 0x0000, "SWITCH ON DISABLED": 0x0040,
 
 
 class _Drive:
-    def __init__(self, node: canopen.LocalNode) -> None:
+    def __init__(self, node: canopen.LocalNode, state: str = "SWITCH ON DISABLED") -> None:
         self.node = node
-        self.state = "SWITCH ON DISABLED"
+        self.state = state
         self.cw = 0
         self.rx: tuple[int, int] | None = None      # (controlword, target) since last SYNC
         self.target: int | None = None
@@ -59,7 +59,7 @@ class _Drive:
             if s in ("READY TO SWITCH ON", "OPERATION ENABLED"):
                 self.state = "SWITCHED ON"
         elif cw & 0x8F == 0x0F:                                # enable operation
-            if s in ("SWITCHED ON", "READY TO SWITCH ON"):
+            if s in ("SWITCHED ON", "QUICK STOP ACTIVE"):
                 self.state = "OPERATION ENABLED"
 
     @property
@@ -72,19 +72,33 @@ class MockCia402Controller:
 
     Parameters match :class:`sewtwin.drivers.mock.MockController` (``space`` must be ``"joint"``).
     A drive in operation that sees no SYNC for ``max(watchdog_periods, 20 ms)`` faults and
-    stops (EMCY 0x8100), as a drive's SYNC monitoring would.
+    stops (EMCY 0x8100), as a drive's SYNC monitoring would. Each drive also consumes the
+    host's heartbeat as configured in 0x1016 and reacts as 0x6007 says (EMCY 0x8130; 1 fault,
+    2 disable voltage, 3 quick stop), enforces CiA 301's rule that 0x1019 changes only while
+    0x1006 is 0 (abort 0x08000022), and reports in 0x6061 the mode written to 0x6060 (unless
+    ``refuse_csp``). ``initial_state`` is the CiA 402 state every drive starts in.
+
+    ``initial`` and ``limits`` are in the drives' own terms (device rad: after the bus file's
+    sign and zero offset); ``counts_per_rad`` may be one number or one per drive.
     """
 
     def __init__(self, channel: str, n_axes: int = 6, space: str = "joint", initial=None,
                  limits: JointLimits | None = None, rate_hz: float = 250.0,
                  heartbeat_period: float = 0.05, watchdog_periods: int = 5,
                  feedback_divider: int = 1, fault: FaultSpec | None = None,
-                 counts_per_rad: float = 1e7, node_ids=None, eds=None) -> None:
+                 counts_per_rad=1e7, node_ids=None, eds=None,
+                 initial_state: str = "SWITCH ON DISABLED", refuse_csp: bool = False,
+                 bus=None, clock=None) -> None:
+        from sewtwin.drivers.clock import RealClock
+
+        self.clock = clock or RealClock()
         if space != "joint":
             raise ValueError("the CiA 402 mock drives joints only")
         self.channel = channel
         self.n_axes = int(n_axes)
-        self.counts_per_rad = counts_per_rad
+        self.counts_per_rad = np.broadcast_to(np.asarray(counts_per_rad, dtype=float),
+                                              (self.n_axes,)).copy()
+        self.refuse_csp = refuse_csp
         limits = limits or JointLimits.default(self.n_axes)
         self.servo = Servo(np.zeros(self.n_axes) if initial is None else initial,
                            1.5 * limits.velocity, 1.5 * limits.acceleration)
@@ -95,22 +109,35 @@ class MockCia402Controller:
         self.events: list[str] = []
         self.stops: list[int] = []
         self._offset = np.zeros(self.n_axes)
+        #: (node id, 0x6007 code) of every host-loss reaction taken.
+        self.host_loss_reactions: list[tuple[int, int]] = []
         self._sets = 0
         self._held: list[tuple[int, int, bytes]] = []
         self._lock = threading.RLock()
-        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self.bus = bus if bus is not None else can.Bus(interface="virtual", channel=channel,
+                                                       receive_own_messages=False)
         self.network = canopen.Network(self.bus)
         ids = list(node_ids) if node_ids is not None else list(range(1, self.n_axes + 1))
         self.drives: list[_Drive] = []
+        self._host_hb: dict[int, float] = {}
         for nid in ids:
             node = canopen.LocalNode(nid, canopen.import_od(str(eds or EDS_PATH), nid))
             self.network.add_node(node)
-            drive = _Drive(node)
+            drive = _Drive(node, initial_state)
+            # Heartbeats on the mock's own clock (SimClock steps or its watch thread), not
+            # canopen's periodic-send thread: the producer time is what 0x1017 says.
+            drive.hb_ms = 0
+            drive.next_hb = 0.0
+            node.nmt.start_heartbeat = self._hb_starter(drive)
+            node.nmt.stop_heartbeat = self._hb_stopper(drive)
             node.add_read_callback(self._reader(len(self.drives)))
             node.add_write_callback(self._writer(len(self.drives)))
             self.drives.append(drive)
         self.network.subscribe(0x080, self._on_sync)
         self.network.subscribe(0x000, self._on_nmt)
+        for hid in range(1, 128):
+            if hid not in ids:
+                self.network.subscribe(0x700 + hid, self._on_host_heartbeat)
         self.notifier = None
         self.watchdog = max(watchdog_periods * self.period, 0.02)
         self._last_sync = None
@@ -126,10 +153,52 @@ class MockCia402Controller:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    @staticmethod
+    def _hb_starter(drive):
+        def start(ms: int) -> None:
+            drive.hb_ms = int(ms)
+            drive.next_hb = 0.0
+        return start
+
+    @staticmethod
+    def _hb_stopper(drive):
+        def stop() -> None:
+            drive.hb_ms = 0
+        return stop
+
+    def poll(self, now: float) -> None:
+        """Handle every queued frame, then the timers (SimClock steps)."""
+        while (msg := self.bus.recv(timeout=0)) is not None:
+            if not (msg.is_error_frame or msg.is_remote_frame):
+                self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+        self._timers(now)
+
+    def _timers(self, now: float) -> None:
+        with self._lock:
+            for d in self.drives:
+                if d.hb_ms and now >= d.next_hb:
+                    d.next_hb = now + d.hb_ms / 1000.0
+                    try:
+                        self.network.send_message(0x700 + d.node.id, [d.node.nmt._state])
+                    except can.CanError:
+                        pass
+                self._host_loss(d, now)
+            last = self._last_sync
+            if last is not None and now - last > self.watchdog:
+                for d in self.drives:
+                    if d.state == "OPERATION ENABLED":
+                        d.state = "FAULT"
+                        d.node.emcy.send(0x8100, 0x11)     # communication: SYNC lost
+                        self.events.append(f"drive {d.node.id}: SYNC lost, stopped")
+                self._last_sync = None
+
     def start(self) -> None:
         """Start receiving (canopen's notifier thread) and send boot-up messages."""
-        self.notifier = can.Notifier(self.bus, self.network.listeners, 0.01)
-        self._watch.start()
+        if self.clock.simulated:
+            self.clock.add(self.poll)
+        else:
+            self.notifier = can.Notifier(self.bus, self.network.listeners, 0.01)
+            self._watch.start()
         for d in self.drives:
             d.node.nmt.state = "PRE-OPERATIONAL"
             self.network.send_message(0x700 + d.node.id, [0])
@@ -137,6 +206,8 @@ class MockCia402Controller:
     def close(self) -> None:
         """Stop heartbeats and the notifier, close the bus (safe to call twice)."""
         self._quit.set()
+        if self.clock.simulated:
+            self.clock.remove(self.poll)
         if self._watch.is_alive():
             self._watch.join(1.0)
         for d in self.drives:
@@ -153,7 +224,7 @@ class MockCia402Controller:
             self._offset[:] = 0
             for d in self.drives:
                 d.flags = 0
-                if d.node.nmt._send_task is None and d.node.nmt.state != "INITIALISING":
+                if d.hb_ms == 0 and d.node.nmt.state != "INITIALISING":
                     d.node.nmt.start_heartbeat(d.node.sdo[0x1017].raw)
 
     # ------------------------------------------------------------------ OD access
@@ -165,12 +236,19 @@ class MockCia402Controller:
                 if index == 0x6064:
                     return self._counts(k)
                 if index == 0x6061:
-                    return 8
+                    mode = self.drives[k].node.data_store.get(0x6060, {}).get(0)
+                    mode = int.from_bytes(mode, "little", signed=True) if mode else 0
+                    return 0 if self.refuse_csp else mode
             return None
         return read
 
     def _writer(self, k: int):
         def write(index, subindex, od, data):
+            if index == 0x1019:
+                cycle = self.drives[k].node.data_store.get(0x1006, {}).get(0)
+                if cycle and int.from_bytes(cycle, "little"):
+                    # CiA 301: the SYNC counter overflow value changes only while 0x1006 = 0.
+                    raise canopen.SdoAbortedError(0x08000022)
             if index == 0x6040:
                 with self._lock:
                     self.drives[k].apply_cw(int.from_bytes(bytes(data), "little"))
@@ -180,7 +258,7 @@ class MockCia402Controller:
         return write
 
     def _counts(self, k: int) -> int:
-        return int(round((self.servo.pos[k] + self._offset[k]) * self.counts_per_rad))
+        return int(round((self.servo.pos[k] + self._offset[k]) * self.counts_per_rad[k]))
 
     # ------------------------------------------------------------------ NMT / PDO
     def _on_nmt(self, can_id, data, timestamp) -> None:
@@ -208,23 +286,36 @@ class MockCia402Controller:
                 self.drives[k].rx = (int(pdo_map[0x6040].raw), int(pdo_map[0x607A].raw))
         return on_rpdo
 
+    def _on_host_heartbeat(self, can_id, data, timestamp) -> None:
+        with self._lock:
+            self._host_hb[can_id - 0x700] = self.clock.now()
+
+    def _host_loss(self, d: _Drive, now: float) -> None:
+        """Heartbeat consumer (0x1016 sub 1) and the abort connection reaction (0x6007)."""
+        raw = d.node.data_store.get(0x1016, {}).get(1)
+        if not raw or d.state != "OPERATION ENABLED":
+            return
+        word = int.from_bytes(raw, "little")
+        host, ms = (word >> 16) & 0x7F, word & 0xFFFF
+        last = self._host_hb.get(host)
+        if ms == 0 or last is None or now - last <= ms / 1000.0:
+            return
+        opt = d.node.data_store.get(0x6007, {}).get(0)
+        code = int.from_bytes(opt, "little", signed=True) if opt else 1
+        d.node.emcy.send(0x8130, 0x11)
+        self.events.append(f"drive {d.node.id}: host heartbeat lost, reaction {code}")
+        d.state = {0: d.state, 1: "FAULT", 2: "SWITCH ON DISABLED",
+                   3: "QUICK STOP ACTIVE"}.get(code, "FAULT")
+        self.host_loss_reactions.append((d.node.id, code))
+
     def _watchdog(self) -> None:
-        """SYNC monitoring (0x1006): a drive in operation that loses SYNC stops itself."""
+        """Real-time driver of the timers: heartbeats, host loss, SYNC monitoring (0x1006)."""
         while not self._quit.wait(0.002):
-            with self._lock:
-                last = self._last_sync
-                if last is None or time.perf_counter() - last <= self.watchdog:
-                    continue
-                for d in self.drives:
-                    if d.state == "OPERATION ENABLED":
-                        d.state = "FAULT"
-                        d.node.emcy.send(0x8100, 0x11)     # communication: SYNC lost
-                        self.events.append(f"drive {d.node.id}: SYNC lost, stopped")
-                self._last_sync = None
+            self._timers(self.clock.now())
 
     def _on_sync(self, can_id, data, timestamp) -> None:
         with self._lock:
-            self._last_sync = time.perf_counter()
+            self._last_sync = self.clock.now()
             counter = data[0] if len(data) else 0
             s = self._sets
             self._sets += 1
@@ -248,10 +339,11 @@ class MockCia402Controller:
             if any(d.state == "OPERATION ENABLED" for d in self.drives):
                 self.received.append((s, counter, 1, np.array(
                     [np.nan if t is None else t for t in targets], dtype=float) / self.counts_per_rad))
+
             prev = getattr(self, "_prev_targets", None)
             goal = np.array([self.servo.pos[k] if (prev is None or prev[k] is None or
                                                     self.drives[k].state != "OPERATION ENABLED")
-                             else prev[k] / self.counts_per_rad for k in range(self.n_axes)])
+                             else prev[k] / self.counts_per_rad[k] for k in range(self.n_axes)])
             if all(d.state == "OPERATION ENABLED" for d in self.drives):
                 self.servo.step(goal, self.period)
             else:
@@ -285,6 +377,8 @@ class MockCia402Controller:
             for dd in self.drives:
                 dd.state = "FAULT"
             d.node.emcy.send(0x9000, 0x01)
+        elif f.name == "emcy-warning":
+            d.node.emcy.send(0x4210, 0x00)          # temperature warning, no error state
         elif f.name == "reboot":
             d.state = "SWITCH ON DISABLED"
             d.node.nmt.stop_heartbeat()

@@ -35,14 +35,16 @@ import can
 import numpy as np
 
 from sewtwin.drivers.bus import bus_load
+from sewtwin.drivers.clock import Clock, RealClock
 from sewtwin.drivers.framelog import FrameLog
-from sewtwin.drivers.protocols import Feedback, Protocol, ProtocolFault, Status
+from sewtwin.drivers.protocols import Feedback, Protocol, ProtocolFault, ProtocolWarning, Status
 from sewtwin.drivers.safety import (JointLimits, approach, check_limits, resample, resample_poses,
                             stop_ramp)
 from sewtwin.drivers.safety import retime as retime_fn
 from sewtwin.errors import ConfigError, HardwareInitError, SafetyError
 
-__all__ = ["StreamConfig", "CommandPlan", "StreamResult", "Streamer", "POSE_LIMITS"]
+__all__ = ["StreamConfig", "CommandPlan", "StreamResult", "Streamer", "POSE_LIMITS",
+           "stream_values"]
 
 #: Limits used to check pose streams: x, y, z (m, m/s, m/s^2) and quaternion components.
 POSE_LIMITS = JointLimits(np.r_[[-5.0] * 3, [-1.0001] * 4], np.r_[[5.0] * 3, [1.0001] * 4],
@@ -85,6 +87,9 @@ class StreamConfig:
         Try SCHED_FIFO for the streaming thread (never required).
     spin_s : float, s
         Spin (instead of sleep) for the last ``spin_s`` before each deadline.
+    max_commands : int
+        Refuse a plan of more commands than this before allocating it (20 million: 22 h at
+        250 Hz, about 1.4 GB for nine axes).
     """
 
     rate_hz: float = 250.0
@@ -101,6 +106,7 @@ class StreamConfig:
     bringup_timeout: float = 2.0
     realtime: bool = False
     spin_s: float = 0.0008
+    max_commands: int = 20_000_000
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.rate_hz <= 2000.0:
@@ -202,6 +208,61 @@ class StreamResult:
     feedback_log: list = field(default_factory=list)
 
 
+def stream_values(trajectory, protocol: Protocol) -> tuple[np.ndarray, dict]:
+    """The values a protocol streams, from a trajectory: (n, k) samples and exact columns.
+
+    Joint space: one column per axis of the protocol (:meth:`Protocol.columns`): arm joints
+    ``q1..qN``, positioner joints ``theta1..thetaM``, the needle shaft (``needle``, from
+    :func:`sewtwin.drivers.needle.needle_profile`, returned in ``exact`` as a function of
+    trajectory time). Pose space: ``x, y, z, qx, qy, qz, qw``.
+
+    Raises
+    ------
+    ConfigError
+        A column the protocol needs is missing from the trajectory.
+    """
+    caps = protocol.capabilities
+    if caps.space != "joint":
+        return np.hstack([trajectory.p_world, trajectory.q_world]), {}
+    n_arm = trajectory.joints.shape[1] if trajectory.joints is not None else 0
+    cols = []
+    exact = {}
+    for j, name in enumerate(protocol.columns()):
+        if name.startswith("q"):
+            k = int(name[1:])
+            if trajectory.joints is None:
+                raise ConfigError("trajectory has no joint columns q1..qN; plan with "
+                                  "`sewtwin plan --joints` or stream in pose space",
+                                  field="q1..qN")
+            if k > n_arm:
+                raise ConfigError(f"trajectory has {n_arm} joint columns (q1..q{n_arm}), the "
+                                  f"controller expects {name}", field="q1..qN")
+            cols.append(trajectory.joints[:, k - 1])
+        elif name.startswith("theta"):
+            k = int(name[5:])
+            if k > trajectory.theta.shape[1]:
+                raise ConfigError(f"trajectory has {trajectory.theta.shape[1]} positioner "
+                                  f"columns, the bus names {name}", field="theta1..thetaM")
+            cols.append(trajectory.theta[:, k - 1])
+        else:
+            from sewtwin.drivers.needle import needle_profile, stitch_length_of
+
+            axis = protocol.axes[j] if protocol.axes is not None else None
+            pen = axis.penetration_rad if axis is not None else 2.0
+            try:
+                d = stitch_length_of(trajectory)
+            except ValueError:
+                d = 1.0
+            prof = needle_profile(trajectory.t, trajectory.sewing, trajectory.needle_rate,
+                                  trajectory.segment, penetration=pen, d=d)
+            exact[j] = prof
+            cols.append(prof(trajectory.t))
+    if protocol.axes is None and n_arm != caps.n_values:
+        raise ConfigError(f"trajectory has {n_arm} joint columns (q1..q{n_arm}), the "
+                          f"controller expects {caps.n_values}", field="q1..qN")
+    return np.column_stack(cols), exact
+
+
 class _Fault(Exception):
     def __init__(self, kind: str, detail: str) -> None:
         super().__init__(f"{kind}: {detail}")
@@ -223,14 +284,20 @@ class Streamer:
     config : StreamConfig
     log : FrameLog, optional
         Where every frame goes.
+    clock : Clock, optional
+        Real time by default; a :class:`sewtwin.drivers.clock.SimClock` runs the protocol on
+        time a test controls.
     """
 
     def __init__(self, bus: can.BusABC, protocol: Protocol, limits: JointLimits | None = None,
-                 config: StreamConfig | None = None, log: FrameLog | None = None) -> None:
+                 config: StreamConfig | None = None, log: FrameLog | None = None,
+                 clock: Clock | None = None) -> None:
         self.bus = bus
         self.protocol = protocol
         self.config = config or StreamConfig()
         self.log = log
+        #: Time base (:class:`sewtwin.drivers.clock.RealClock`, or a SimClock in tests).
+        self.clock = clock or RealClock(self.config.spin_s)
         caps = protocol.capabilities
         if caps.space == "joint":
             self.limits = limits if limits is not None else JointLimits.default(caps.n_values)
@@ -243,10 +310,16 @@ class Streamer:
         self._sent_hist: collections.deque = collections.deque(maxlen=64)
         self._frames_sent = 0
         self._frames_received = 0
+        #: Frames logged whose ``send`` raised (they never left).
+        self.frames_failed = 0
         self.stop_requested = False
         #: Called as ``sink(seq, actual, command, previous_command)`` for every feedback set
         #: while streaming (from the streaming thread: keep it quick, e.g. a queue put).
         self.feedback_sink: Callable | None = None
+        #: Called with each warning line (EMCY warnings...) as it arrives.
+        self.warning_sink: Callable | None = None
+        #: Every warning of this streamer's runs, in order.
+        self.warnings: list[str] = []
         self._reset_watch()
 
     # ------------------------------------------------------------------ planning
@@ -261,30 +334,21 @@ class Streamer:
         SafetyError
             A command violates a limit, or the frame set exceeds the bus-load limit.
         """
-        caps = self.protocol.capabilities
-        if caps.space == "joint":
-            if trajectory.joints is None:
-                raise ConfigError("trajectory has no joint columns q1..qN; plan with "
-                                  "`sewtwin plan --joints` or stream in pose space",
-                                  field="q1..qN")
-            if trajectory.joints.shape[1] != caps.n_values:
-                raise ConfigError(f"trajectory has {trajectory.joints.shape[1]} joint columns "
-                                  f"(q1..q{trajectory.joints.shape[1]}), the controller "
-                                  f"expects {caps.n_values}", field="q1..qN")
-            values = trajectory.joints
-        else:
-            values = np.hstack([trajectory.p_world, trajectory.q_world])
-        return self.prepare_values(trajectory.t, values, time_scale, ease, retime)
+        values, exact = stream_values(trajectory, self.protocol)
+        return self.prepare_values(trajectory.t, values, time_scale, ease, retime, exact=exact)
 
     def prepare_values(self, t: np.ndarray, values: np.ndarray, time_scale: float = 1.0,
-                       ease: bool = True, retime: bool = False) -> CommandPlan:
+                       ease: bool = True, retime: bool = False,
+                       exact: dict | None = None) -> CommandPlan:
         """Like :meth:`prepare` for raw samples ``t`` (n,) s and ``values`` (n, k).
 
         ``time_scale`` >= 1 slows the whole trajectory down (speed override 1/time_scale);
         ``ease`` lets a trajectory that starts or ends in motion start and end at rest along
         the same path (see :func:`sewtwin.drivers.safety.resample`); ``retime`` (joint space) slows the
         trajectory down locally where it would exceed a velocity or acceleration limit
-        (:func:`sewtwin.drivers.safety.retime`) instead of refusing it.
+        (:func:`sewtwin.drivers.safety.retime`) instead of refusing it. ``exact`` maps a
+        value index to a function of trajectory time (s) evaluated at the commands' times
+        instead of interpolating (the needle shaft, :mod:`sewtwin.drivers.needle`).
         """
         caps = self.protocol.capabilities
         t = np.asarray(t, dtype=float)
@@ -299,6 +363,14 @@ class Streamer:
             raise ConfigError("expected at least 2 samples with strictly increasing time")
         if not (time_scale >= 1.0 and math.isfinite(time_scale)):
             raise ValueError(f"Expected time_scale >= 1, got {time_scale}")
+        span = (float(t[-1]) - float(t[0])) * time_scale
+        n_cmd = span * self.config.rate_hz
+        if not n_cmd <= self.config.max_commands:
+            raise ConfigError(f"the trajectory lasts {span:.6g} s: {n_cmd:.3g} commands at "
+                              f"{self.config.rate_hz:g} Hz, more than the cap of "
+                              f"{self.config.max_commands} (StreamConfig.max_commands); "
+                              f"nothing sent", field="t")
+        t0_traj = float(t[0])
         t = t[0] + (t - t[0]) * time_scale
         period = self.config.period
         speed = None
@@ -309,7 +381,17 @@ class Streamer:
         else:
             tt, q = resample_poses(t, values, period, acceleration=self.limits.acceleration,
                                    ease=ease)
+        for j, fn in (exact or {}).items():
+            q[:, j] = fn(t0_traj + (tt - t0_traj) / time_scale)
         check_limits(q, period, self.limits)
+        lo, hi = self.protocol.value_range()
+        out = (q < lo) | (q > hi)
+        if out.any():
+            i, j = np.argwhere(out)[0]
+            name = self.protocol.axis_names()[j]
+            raise SafetyError(f"refused before the first frame: {name} sample {i} = "
+                              f"{q[i, j]:.6g} does not fit the {self.protocol.name} frame "
+                              f"([{lo[j]:.6g}, {hi[j]:.6g}] after sign and zero offset)")
         load = self.bus_load()
         if load > self.config.max_bus_load:
             raise SafetyError(
@@ -337,24 +419,32 @@ class Streamer:
 
     # ------------------------------------------------------------------ I/O helpers
     def _send(self, msg: can.Message) -> None:
-        msg.timestamp = time.time()
-        self.bus.send(msg)
-        self._frames_sent += 1
+        msg.timestamp = self.clock.wall()
         if self.log is not None:
-            self.log.tx(msg, msg.timestamp)
+            self.log.tx(msg, msg.timestamp)           # logged before it leaves
+        try:
+            self.bus.send(msg)
+        except can.CanError:
+            self.frames_failed += 1                   # in the log, but it did not leave
+            raise
+        self._frames_sent += 1
+        self.clock.delivered()
 
     def _drain(self, timeout: float = 0.0, until: Callable[[], bool] | None = None) -> list:
         """Receive for ``timeout`` s (0: what is queued), or until ``until()`` holds."""
         events = []
-        end = time.perf_counter() + timeout
+        clock = self.clock
+        end = clock.now() + timeout
         while True:
             if until is not None and until():
                 return events
-            rem = end - time.perf_counter()
-            msg = self.bus.recv(timeout=max(0.0, rem))
+            rem = end - clock.now()
+            msg = self.bus.recv(timeout=0.0 if clock.simulated else max(0.0, rem))
             if msg is None:
                 if rem <= 0:
                     return events
+                if clock.simulated:
+                    clock.sleep_until(min(end, clock.now() + clock.step))
                 continue
             events += self.received(msg)
 
@@ -384,12 +474,7 @@ class Streamer:
         return self.config.feedback_divider
 
     def _wait_until(self, deadline: float) -> None:
-        spin = self.config.spin_s
-        while True:
-            rem = deadline - time.perf_counter()
-            if rem <= 0:
-                return
-            time.sleep(rem - spin if rem > spin else 0)
+        self.clock.sleep_until(deadline)
 
     # ------------------------------------------------------------------ watchdogs
     def _reset_watch(self) -> None:
@@ -414,7 +499,7 @@ class Streamer:
                                        self._command_of(seq - 1))
         elif isinstance(ev, Status):
             if ev.heartbeat:
-                self._last_hb[ev.source] = time.perf_counter()
+                self._last_hb[ev.source] = self.clock.now()
             if self._boot_id is not None and ev.boot_id != self._boot_id:
                 self._pending.append(_Fault("reboot", f"controller restarted (boot id "
                                                       f"{self._boot_id} -> {ev.boot_id})"))
@@ -430,6 +515,10 @@ class Streamer:
                                                   f"{ev.fault}{axis}"))
         elif isinstance(ev, ProtocolFault):
             self._pending.append(_Fault(ev.kind, ev.detail))
+        elif isinstance(ev, ProtocolWarning):
+            self.warnings.append(ev.detail)
+            if self.warning_sink is not None:
+                self.warning_sink(ev.detail)
 
     def _command_of(self, seq: int):
         for s, _, v in reversed(self._sent_hist):
@@ -586,12 +675,17 @@ class Streamer:
                                          self.config.bringup_timeout)
         if initial is not None:
             self._absorb(initial)
-        deadline = time.monotonic() + self.config.bringup_timeout
-        while self._last_fb is None and time.monotonic() < deadline:
+        deadline = self.clock.now() + self.config.bringup_timeout
+        while self._last_fb is None and self.clock.now() < deadline:
             self._drain(0.01)
         if self._last_fb is None:
             raise HardwareInitError("controller sends no feedback after set-up")
         self._pending.clear()
+        # Every expected heartbeat producer is watched from now on, heard yet or not: one that
+        # never sends one is a heartbeat loss after the timeout, not a silent success.
+        now = self.clock.now()
+        for src in getattr(self.protocol, "heartbeat_sources", lambda: [-1])():
+            self._last_hb.setdefault(src, now)
 
     def _stream(self, plan: CommandPlan, items, progress=None) -> StreamResult:
         cfg = self.config
@@ -603,10 +697,11 @@ class Streamer:
             res.start_feedback = self._last_fb.values.copy()
         f0 = self._frames_sent
         r0 = self._frames_received
+        w0 = len(self.warnings)
         lateness = np.zeros(len(items) + cfg.max_ack_lag + cfg.feedback_divider + 2)
         self._fb_log = res.feedback_log
         res.realtime = self._enter_realtime()
-        t0 = time.perf_counter() + P
+        t0 = self.clock.now() + P
         c = 0
         last_values = None
         prev_values = None
@@ -615,12 +710,14 @@ class Streamer:
                 for idx, values in items:
                     deadline = t0 + c * P
                     self._wait_until(deadline)
-                    now = time.perf_counter()
+                    now = self.clock.now()
                     lateness[c] = now - deadline
                     c += 1
                     self._drain()
                     if self.stop_requested:
-                        raise _Fault("user", "stop requested (Ctrl-C)")
+                        why = (self.stop_requested if isinstance(self.stop_requested, str)
+                               else "SIGINT")
+                        raise _Fault("user", f"stop requested ({'Ctrl-C' if why == 'SIGINT' else why})")
                     self._check(now, streaming=True)
                     frames = self.protocol.command_frames(self._seq, values)
                     frames += self.protocol.keepalive_frames(now)
@@ -646,7 +743,7 @@ class Streamer:
                 self._drain((cfg.max_ack_lag + cfg.feedback_divider + 1) * P,
                             until=lambda: bool(self._pending) or
                             self._last_acked_seq >= last_fb)
-                self._check(time.perf_counter(), streaming=False)
+                self._check(self.clock.now(), streaming=False)
                 if self._last_acked_seq < last_fb:
                     raise _Fault("feedback-timeout", "last command never acknowledged")
                 self._send_stop(res, "end")
@@ -670,6 +767,7 @@ class Streamer:
         if res.sent:
             res.hold = np.array(res.sent[-1][2], dtype=float)
         res.feedback = None if self._last_fb is None else self._last_fb.values.copy()
+        res.warnings = self.warnings[w0:]
         acked = [idx for seq, idx, _, hold in res.sent if seq <= self._last_acked_seq and idx >= 0]
         res.last_acked = max(acked) if acked else -1
         return res

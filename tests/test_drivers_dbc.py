@@ -149,6 +149,6 @@ def test_registry_loads_lazily_and_rejects_unknown_names():
     with pytest.raises(HardwareInitError):
         get_protocol("profibus")
     with pytest.raises(ValueError):
-        D.DbcProtocol(9)
+        D.DbcProtocol(10)
     with pytest.raises(ValueError):
         D.pack_pair(D.JOINT_CMD, 1 << 23, 0, 0, 0)

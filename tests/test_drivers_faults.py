@@ -1,5 +1,8 @@
 """Every injected fault ends in a controlled stop within 3 periods; resume continues smoothly.
 
+The streamer and the mock run on a :class:`sewtwin.drivers.clock.SimClock`: protocol logic on
+time the test controls, so the outcome does not depend on the machine's load.
+
 Each case streams a smooth six-axis motion at 250 Hz to a mock controller (dbc stream or CiA 402
 drives) on python-can's virtual bus, injects one fault at command 60 and checks, from the
 python-can log and the mock's own decoding: the stop came within 3 control periods (heartbeat
@@ -14,6 +17,7 @@ import numpy as np
 import pytest
 
 from sewtwin.drivers.bus import open_bus
+from sewtwin.drivers.clock import SimClock
 from sewtwin.drivers.framelog import FrameLog
 from sewtwin.drivers.mock import FaultSpec, FaultyBus, MockController
 from sewtwin.drivers.mock_cia402 import MockCia402Controller
@@ -80,11 +84,13 @@ def test_fault_stops_within_three_periods_and_resumes(proto_name, fault_name, tm
                else {0x200 + i for i in proto.node_ids})
     bus = FaultyBus(raw, fault, cmd_ids) if on_bus else raw
     log1 = FrameLog(tmp_path / "run.log")
-    st = Streamer(bus, proto, limits, StreamConfig(rate_hz=250), log1)
+    # Simulated time: the exchange is deterministic whatever else runs on the machine.
+    clock = SimClock()
+    st = Streamer(bus, proto, limits, StreamConfig(rate_hz=250), log1, clock=clock)
     plan = st.prepare(traj)
     Mock = MockController if proto_name == "dbc" else MockCia402Controller
     mock = Mock(channel, n_axes=6, initial=plan.values[0], limits=limits,
-                heartbeat_period=HB, fault=None if on_bus else fault)
+                heartbeat_period=HB, fault=None if on_bus else fault, clock=clock)
     mock.start()
     try:
         res = st.run(plan)
@@ -106,7 +112,9 @@ def test_fault_stops_within_three_periods_and_resumes(proto_name, fault_name, tm
         # --- the log is complete and holds nothing but the hold/stop sequence after the stop
         frames = _read_log(tmp_path / "run.log")
         sent = [m for m in frames if not m.is_rx]
-        assert len(sent) == st.frames_sent and len(frames) - len(sent) == st.frames_received
+        # Every frame is logged before it is sent (one whose send raised is logged too).
+        assert len(sent) == st.frames_sent + st.frames_failed
+        assert len(frames) - len(sent) == st.frames_received
         after = [s for s in res.sent if s[0] >= res.fault_seq]
         assert all(hold for *_, hold in after)
         tracking = [s for s in res.sent if not s[3]]
@@ -121,11 +129,14 @@ def test_fault_stops_within_three_periods_and_resumes(proto_name, fault_name, tm
                 else:
                     kinds.append((m.arbitration_id, None, False))
             n_track = sum(1 for k in kinds if k[0] == "cmd" and k[1] == D.MODE_TRACK and k[2])
-            assert n_track == res.fault_seq
+            # On a failing bus the first refused frame is in the log too (logged, then sent).
+            assert n_track == res.fault_seq + (1 if on_bus else 0)
             last_track = max(i for i, k in enumerate(kinds) if k[0] == "cmd" and k[1] == D.MODE_TRACK)
             tail = kinds[last_track + 1:]
             assert all((k[0] == "cmd" and k[1] == D.MODE_HOLD) or k[0] == D.STOP for k in tail)
-            assert (bool(tail) and tail[-1][0] == D.STOP) == res.stop_sent
+            # The stop frame was always tried (and so logged); stop_sent says whether it left.
+            assert bool(tail) and tail[-1][0] == D.STOP
+            assert res.stop_sent == (not on_bus)
         else:
             syncs = [i for i, m in enumerate(sent) if m.arbitration_id == 0x080]
             assert len(syncs) >= res.fault_seq

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from sewtwin.drivers.bus import open_bus
+from sewtwin.drivers.clock import SimClock
 from sewtwin.drivers.framelog import FrameLog
 from sewtwin.drivers.mock import MockController
 from sewtwin.drivers.mock_cia402 import MockCia402Controller
@@ -22,11 +23,13 @@ from sewtwin.cli import main
 
 
 def _run(channel, proto, mock_cls, traj, log_path, space="joint", rate=250.0):
+    clock = SimClock()
     bus = open_bus("virtual", channel)
     log = FrameLog(log_path)
-    st = Streamer(bus, proto, None, StreamConfig(rate_hz=rate), log)
+    st = Streamer(bus, proto, None, StreamConfig(rate_hz=rate), log, clock=clock)
     plan = st.prepare(traj)
-    mock = mock_cls(channel, n_axes=6, space=space, initial=plan.values[0], rate_hz=rate)
+    mock = mock_cls(channel, n_axes=6, space=space, initial=plan.values[0], rate_hz=rate,
+                    clock=clock)
     mock.start()
     try:
         res = st.run(plan)
@@ -171,7 +174,8 @@ def test_cli_load_check_uses_python_can_configured_bitrate(tmp_path, capsys, mon
         assert main(["stream", str(good), "--interface", "virtual", "--channel", "cli-rate",
                      "--no-progress"]) == 2
         err = capsys.readouterr().err
-        assert "bus load 166.3 %" in err and "125000 bit/s" in err and "--retime" not in err
+        # nine axes (the hat bus file: arm, positioner, needle) on the dbc stream
+        assert "bus load 274.3 %" in err and "125000 bit/s" in err and "--retime" not in err
         assert ear.recv(timeout=0.05) is None
 
 
@@ -246,31 +250,38 @@ def test_shadow_compares_the_twin_needle_with_the_commands(capsys):
     assert np.allclose(shadow.dp, dp)
 
 
-def test_ctrl_c_gives_a_controlled_stop_in_a_subprocess(tmp_path):
+@pytest.mark.parametrize("sig, suffix", [("SIGINT", ".log"), ("SIGTERM", ".blf"),
+                                         ("SIGHUP", ".asc"), ("SIGTERM", ".csv")])
+def test_signals_give_a_controlled_stop_and_a_readable_log(sig, suffix, tmp_path):
+    # Ctrl-C, SIGTERM and SIGHUP: the same ramp and stop frames, exit 130, and every log
+    # format closed and readable. Simulated time: streaming has begun when the signal comes,
+    # whatever the machine's load.
     import signal
     import subprocess
     import sys
     import time
 
     path = tmp_path / "t.csv"
-    sine_trajectory(4.0, amplitude=0.1).write(path)
-    log = tmp_path / "int.log"
+    sine_trajectory(120.0, amplitude=0.1, T=0.5).write(path)
+    log = tmp_path / f"int{suffix}"
     proc = subprocess.Popen([sys.executable, "-m", "sewtwin.cli", "stream", str(path), "--mock",
-                             "--no-progress", "--log", str(log)],
+                             "--mock-clock", "sim", "--no-progress", "--log", str(log)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         for line in proc.stdout:             # wait until streaming has begun
             if line.startswith("bus load"):
                 break
         time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
+        proc.send_signal(getattr(signal, sig))
+        out, err = proc.communicate(timeout=120)
     finally:
         proc.kill()
-    assert proc.returncode == 1, err
-    assert "STOPPED       user: stop requested (Ctrl-C)" in out
+    assert proc.returncode == 130, err
+    want = "Ctrl-C" if sig == "SIGINT" else sig
+    assert f"STOPPED       user: stop requested ({want})" in out
     db = cantools.database.load_file(str(D.DBC_PATH))
-    sent = [m for m in can.LogReader(str(log)) if not m.is_rx]
+    frames = list(can.LogReader(str(log)))
+    sent = [m for m in frames if not m.is_rx] if suffix != ".csv" else frames
     modes = [db.decode_message(m.arbitration_id, m.data, decode_choices=False)["MODE"]
              for m in sent if m.arbitration_id == D.JOINT_CMD]
     first_hold = modes.index(D.MODE_HOLD)

@@ -19,7 +19,8 @@ import numpy as np
 
 from sewtwin.errors import HardwareInitError
 
-__all__ = ["PROTOCOLS", "get_protocol", "Protocol", "Feedback", "Status", "ProtocolFault"]
+__all__ = ["PROTOCOLS", "get_protocol", "Protocol", "Feedback", "Status", "ProtocolFault",
+           "ProtocolWarning"]
 
 #: Protocol name -> "module:Class".
 PROTOCOLS: dict[str, str] = {
@@ -119,6 +120,19 @@ class ProtocolFault:
 
 
 @dataclass
+class ProtocolWarning:
+    """Something worth showing that does not stop the stream (e.g. an EMCY warning).
+
+    Attributes
+    ----------
+    detail : str
+        One line for the report.
+    """
+
+    detail: str
+
+
+@dataclass
 class Capabilities:
     """What the streamer needs to know about a protocol instance."""
 
@@ -141,13 +155,59 @@ class Protocol(ABC):
 
     name: str = ""
 
-    def __init__(self, n_axes: int, space: str = "joint") -> None:
+    def __init__(self, n_axes: int, space: str = "joint", axes=None) -> None:
         if space not in ("joint", "pose"):
             raise ValueError(f"Expected space 'joint' or 'pose', got {space!r}")
         if int(n_axes) < 1:
             raise ValueError(f"Expected at least one axis, got {n_axes}")
         self.n_axes = int(n_axes)
         self.space = space
+        #: Per-axis bus-file settings (:class:`sewtwin.drivers.busfile.AxisConfig`), stream
+        #: order; None: axes 1..n with unit sign, no offset, the protocol's default scaling.
+        self.axes = list(axes) if axes is not None else None
+        if self.axes is not None and space == "joint" and len(self.axes) != self.n_axes:
+            raise ValueError(f"Expected {self.n_axes} axis settings, got {len(self.axes)}")
+        n = self.n_axes if space == "joint" else 0
+        self._sign = np.array([a.sign for a in self.axes][:n] if self.axes else [1.0] * n,
+                              dtype=float)
+        self._zero = np.array([a.zero_offset_rad for a in self.axes][:n] if self.axes
+                              else [0.0] * n, dtype=float)
+
+    # Joint values (rad, stream order) <-> device values (rad, after sign and zero offset).
+    def to_device(self, values: np.ndarray) -> np.ndarray:
+        """Device-side values (rad) of joint values ``values`` (k,) rad."""
+        v = np.asarray(values, dtype=float)
+        if self.space != "joint":
+            return v
+        return self._sign * (v - self._zero)
+
+    def from_device(self, values: np.ndarray) -> np.ndarray:
+        """Joint values (rad) of device-side values (k,) rad."""
+        v = np.asarray(values, dtype=float)
+        if self.space != "joint":
+            return v
+        return self._sign * v + self._zero
+
+    def value_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """Joint values (rad, stream order) the frames can carry: (lower, upper) (k,)."""
+        n = self.capabilities.n_values
+        return np.full(n, -np.inf), np.full(n, np.inf)
+
+    def columns(self) -> list[str]:
+        """Trajectory column of each stream value (``q1``.., ``theta1``.., ``needle``)."""
+        if self.space == "pose":
+            return ["x", "y", "z", "qx", "qy", "qz", "qw"]
+        if self.axes is not None:
+            return [a.column for a in self.axes]
+        return [f"q{j + 1}" for j in range(self.n_axes)]
+
+    def axis_names(self) -> list[str]:
+        """Names of the stream's values (bus-file node names where known)."""
+        if self.axes is not None and self.space == "joint":
+            return [a.name for a in self.axes]
+        if self.space == "pose":
+            return ["x", "y", "z", "qx", "qy", "qz", "qw"]
+        return [f"q{j + 1}" for j in range(self.n_axes)]
 
     @property
     @abstractmethod
@@ -190,6 +250,11 @@ class Protocol(ABC):
     def ack_of(self, sample: int) -> int:
         """The ack value the controller reports after applying ``sample``."""
         return sample % self.capabilities.ack_modulus
+
+    def heartbeat_sources(self) -> list[int]:
+        """Heartbeat producers the host must hear (``Status.source`` values; -1: one
+        controller)."""
+        return [-1]
 
     def missing_feedback(self) -> str | None:
         """Why the feedback of the last period is incomplete, or None (checked before sending)."""

@@ -30,7 +30,8 @@ import can
 import numpy as np
 
 from sewtwin.drivers.bus import FrameSpec
-from sewtwin.drivers.protocols import Capabilities, Feedback, Protocol, ProtocolFault, Status
+from sewtwin.drivers.protocols import (Capabilities, Feedback, Protocol, ProtocolFault,
+                                       ProtocolWarning, Status)
 
 __all__ = ["EDS_PATH", "Cia402Protocol", "CW", "SW_MASK", "SW_STATES", "sw_state",
            "NMT_HEARTBEAT_STATES"]
@@ -55,6 +56,13 @@ EMCY_KINDS = {0x8611: ("following-error", "following error"),
               0x8250: ("controller-fault", "RPDO timeout"),
               0x8130: ("heartbeat-loss", "life guard / heartbeat error"),
               0x9000: ("estop", "external error (e-stop input)")}
+
+
+def SdoAbortText(code: int) -> str:
+    """CiA 301 text of an SDO abort code (canopen's table)."""
+    import canopen
+
+    return canopen.SdoAbortedError.CODES.get(code, "unknown abort code")
 
 
 def sw_state(sw: int) -> str:
@@ -94,7 +102,7 @@ class _Listener(can.Listener):
 
 
 class Cia402Protocol(Protocol):
-    """Host side of CiA 402 CSP streaming (one drive per joint).
+    """Host side of CiA 402 CSP streaming (one drive per axis).
 
     Parameters
     ----------
@@ -103,30 +111,51 @@ class Cia402Protocol(Protocol):
     space : {"joint"}
         CiA 402 drives take joint positions only.
     node_ids : sequence of int, optional
-        CANopen node ids, default ``1..n_axes``.
+        CANopen node ids, default ``1..n_axes`` (the bus file's ``node_id`` when ``axes``).
     counts_per_rad : float
-        Drive position increments per radian.
+        Drive position increments per radian (every drive; ``axes`` give one per drive).
     heartbeat_period : float, s
         Producer heartbeat time written to each drive (0x1017).
     eds : path, optional
-        Object dictionary (default the shipped ``cia402_drive.eds``).
+        Object dictionary (default the shipped ``cia402_drive.eds``; ``axes`` give one each).
+    axes : sequence of AxisConfig, optional
+        Bus-file settings per drive: node id, EDS, scaling, sign, zero offset, SDO writes,
+        heartbeat, host-loss reaction, EMCY warning codes.
+    host_node_id : int
+        The host's node id: it produces a heartbeat (0x700 + id) that the drives consume
+        (0x1016) to detect a lost host.
+    host_heartbeat_period : float, s
     """
 
     name = "cia402"
 
     def __init__(self, n_axes: int, space: str = "joint", node_ids=None,
                  counts_per_rad: float = 1e7, heartbeat_period: float = 0.05,
-                 eds=None) -> None:
+                 eds=None, axes=None, host_node_id: int = 127,
+                 host_heartbeat_period: float = 0.05) -> None:
         if space != "joint":
             raise ValueError("cia402 streams joint positions only; use the dbc protocol for "
                              "Cartesian needle poses")
-        super().__init__(n_axes, space)
+        super().__init__(n_axes, space, axes)
+        if self.axes is not None:
+            node_ids = [a.node_id for a in self.axes]
         self.node_ids = list(node_ids) if node_ids is not None else list(range(1, self.n_axes + 1))
         if len(self.node_ids) != self.n_axes or not all(1 <= i <= 127 for i in self.node_ids):
             raise ValueError(f"Expected {self.n_axes} node ids in 1..127, got {self.node_ids}")
-        self.counts_per_rad = float(counts_per_rad)
+        if not 1 <= int(host_node_id) <= 127 or host_node_id in self.node_ids:
+            raise ValueError(f"Expected a host node id in 1..127 not used by a drive, got "
+                             f"{host_node_id}")
+        self.host_node_id = int(host_node_id)
+        self.host_heartbeat_period = float(host_heartbeat_period)
+        self.counts = (np.array([a.counts_per_rad for a in self.axes]) if self.axes is not None
+                       else np.full(self.n_axes, float(counts_per_rad)))
+        self.counts_per_rad = float(self.counts[0])
         self.heartbeat_period = float(heartbeat_period)
+        if self.axes is not None:
+            self.heartbeat_period = max(a.heartbeat_ms for a in self.axes) / 1000.0
         self.eds = Path(eds) if eds is not None else EDS_PATH
+        self._eds_of = ([Path(a.eds) for a in self.axes] if self.axes is not None
+                        else [self.eds] * self.n_axes)
         self._rpdo_ids = [0x200 + i for i in self.node_ids]
         self._tpdo_index = {0x180 + i: k for k, i in enumerate(self.node_ids)}
         self._hb_index = {0x700 + i: k for k, i in enumerate(self.node_ids)}
@@ -137,15 +166,31 @@ class Cia402Protocol(Protocol):
         self._last_targets = [0] * self.n_axes
         self._feedback_divider = 1
         self._sent_syncs = 0
+        self._next_keepalive = 0.0
         self.network = None
+        self._heard: set[int] | None = None
         self.nodes: list = []
+        #: What the drives were told to do on losing the host (per drive, for reports).
+        self.host_loss_setup: list[str] = []
 
     @property
     def capabilities(self) -> Capabilities:
-        return Capabilities("joint", self.n_axes, np.full(self.n_axes, 1.0 / self.counts_per_rad), 240)
+        return Capabilities("joint", self.n_axes, 1.0 / self.counts, 240)
 
     def ack_of(self, sample: int) -> int:
         return sample % 240 + 1
+
+    def value_range(self):
+        lim = (2 ** 31 - 1) / self.counts
+        a, b = self.from_device(-lim), self.from_device(lim)
+        return np.minimum(a, b), np.maximum(a, b)
+
+    def heartbeat_sources(self) -> list[int]:
+        """Heartbeat producers the host must hear (drive indices)."""
+        return list(range(self.n_axes))
+
+    def _axis(self, k: int):
+        return self.axes[k] if self.axes is not None else None
 
     # ------------------------------------------------------------------ set-up
     def bring_up(self, bus, period, link, timeout):
@@ -157,54 +202,114 @@ class Cia402Protocol(Protocol):
         self._cycle = {}
         self._cycle_expected = False
         self._feedback_divider = getattr(link, "feedback_divider", 1)
+        self._clock = link.clock
         network = canopen.Network(_HookBus(bus, link.send))
         listener = _Listener(network, link.received)
         notifier = can.Notifier(bus, [listener], timeout=0.01)
         self.network = network
+        self._heard: set[int] = set()
         try:
             self.nodes = []
-            for nid in self.node_ids:
-                node = canopen.RemoteNode(nid, canopen.import_od(str(self.eds), nid))
+            for k, nid in enumerate(self.node_ids):
+                node = canopen.RemoteNode(nid, canopen.import_od(str(self._eds_of[k]), nid))
                 node.sdo.RESPONSE_TIMEOUT = min(timeout, 0.5)
                 network.add_node(node)
                 self.nodes.append(node)
-            for node in self.nodes:
-                self._configure(node, period)
+            self.host_loss_setup = []
+            for k, node in enumerate(self.nodes):
+                self._configure(k, node, period)
             for node in self.nodes:
                 node.nmt.state = "OPERATIONAL"
-            for node in self.nodes:
-                self._enable(node, timeout)
-            actual = np.array(self._last_targets, dtype=float) / self.counts_per_rad
-            return Feedback(actual, -1, time.time())
-        except canopen.SdoAbortedError as e:
-            raise HardwareInitError(f"cia402 set-up refused by a drive: {e}") from e
+            self._wait_heartbeats(link, timeout)
+            for k, node in enumerate(self.nodes):
+                self._enable(k, node, timeout)
+            actual = self.from_device(np.array(self._last_targets, dtype=float) / self.counts)
+            return Feedback(actual, -1, link.clock.wall())
         except canopen.SdoCommunicationError as e:
             raise HardwareTimeoutError(f"cia402 set-up: no SDO answer ({e}); is every drive "
                                        f"(node ids {self.node_ids}) powered and on the bus?") from e
         finally:
             notifier.stop()
 
-    def _configure(self, node, period: float) -> None:
+    def _wait_heartbeats(self, link, timeout: float) -> None:
+        """Every drive must produce its heartbeat before it is enabled (loss = fault later)."""
+        from sewtwin.errors import HardwareInitError
+
+        end = link.clock.now() + min(timeout, max(0.3, 4 * self.heartbeat_period))
+        while link.clock.now() < end:
+            if len(self._heard) == self.n_axes:
+                return
+            link.clock.sleep(0.005)
+        silent = [self.node_ids[k] for k in range(self.n_axes) if k not in self._heard]
+        raise HardwareInitError(f"drive(s) {silent} send no heartbeat (0x700 + node id) after "
+                                f"0x1017 = {round(self.heartbeat_period * 1000)} ms was written")
+
+    def _sdo_write(self, node, index: int, sub: int | None, value) -> None:
+        """One SDO download; an abort names the drive, the object and the abort code."""
+        import canopen
+        from sewtwin.errors import HardwareInitError
+
+        where = f"0x{index:04X}" + (f" sub {sub}" if sub is not None else "")
+        try:
+            var = node.sdo[index] if sub is None else node.sdo[index][sub]
+            var.raw = int(value) if isinstance(value, float) and value.is_integer() else value
+        except canopen.SdoAbortedError as e:
+            raise HardwareInitError(f"drive {node.id}: SDO write {where} = {value} aborted with "
+                                    f"0x{e.code:08X} ({SdoAbortText(e.code)})") from e
+        except KeyError as e:
+            raise HardwareInitError(f"drive {node.id}: object {where} is not in its object "
+                                    f"dictionary ({e})") from e
+
+    def _sdo_read(self, node, index: int, sub: int | None = None) -> int:
+        import canopen
+        from sewtwin.errors import HardwareInitError
+
+        where = f"0x{index:04X}" + (f" sub {sub}" if sub is not None else "")
+        try:
+            var = node.sdo[index] if sub is None else node.sdo[index][sub]
+            return var.raw
+        except canopen.SdoAbortedError as e:
+            raise HardwareInitError(f"drive {node.id}: SDO read {where} aborted with "
+                                    f"0x{e.code:08X} ({SdoAbortText(e.code)})") from e
+
+    def _configure(self, k: int, node, period: float) -> None:
+        axis = self._axis(k)
+        w = self._sdo_write
         node.nmt.state = "PRE-OPERATIONAL"
-        node.sdo[0x6060].raw = 8                          # cyclic synchronous position
+        w(node, 0x6060, None, 8)                          # cyclic synchronous position
         # Interpolation period = value * 10^index s; choose the coarsest exact index.
         us = int(round(period * 1e6))
         for index, unit in ((-3, 1000), (-4, 100), (-5, 10), (-6, 1)):
             if us % unit == 0 and us // unit <= 255:
-                node.sdo[0x60C2][1].raw = us // unit
-                node.sdo[0x60C2][2].raw = index
+                w(node, 0x60C2, 1, us // unit)
+                w(node, 0x60C2, 2, index)
                 break
-        node.sdo[0x1006].raw = us
-        node.sdo[0x1019].raw = 240
-        node.sdo[0x1017].raw = int(round(self.heartbeat_period * 1000))
+        # CiA 301: 0x1019 may only change while 0x1006 is 0.
+        w(node, 0x1006, None, 0)
+        w(node, 0x1019, None, 240)
+        w(node, 0x1006, None, us)
+        hb_ms = axis.heartbeat_ms if axis is not None else int(round(self.heartbeat_period * 1000))
+        w(node, 0x1017, None, hb_ms)
+        hl = axis.host_loss if axis is not None else None
+        from sewtwin.drivers.busfile import HOST_LOSS_REACTIONS, HostLoss
+
+        hl = hl or HostLoss()
+        w(node, 0x1016, 1, (self.host_node_id << 16) | hl.timeout_ms)
+        w(node, 0x6007, None, HOST_LOSS_REACTIONS[hl.reaction])
+        self.host_loss_setup.append(
+            f"drive {node.id}: host heartbeat 0x{0x700 + self.host_node_id:03X} consumed "
+            f"({hl.timeout_ms} ms), then {hl.reaction} (0x6007 = "
+            f"{HOST_LOSS_REACTIONS[hl.reaction]})"
+            + (f", RPDO deadline {hl.rpdo_timeout_ms} ms" if hl.rpdo_timeout_ms else ""))
         rpdo = node.rpdo[1]
         rpdo.clear()
         rpdo.add_variable(0x6040)
         rpdo.add_variable(0x607A)
         rpdo.cob_id = 0x200 + node.id
         rpdo.trans_type = 1
+        rpdo.event_timer = hl.rpdo_timeout_ms
         rpdo.enabled = True
-        rpdo.save()
+        self._pdo_save(node, rpdo, "RPDO1 (0x1400/0x1600)")
         tpdo = node.tpdo[1]
         tpdo.clear()
         tpdo.add_variable(0x6041)
@@ -212,37 +317,75 @@ class Cia402Protocol(Protocol):
         tpdo.cob_id = 0x180 + node.id
         tpdo.trans_type = self._feedback_divider
         tpdo.enabled = True
-        tpdo.save()
+        self._pdo_save(node, tpdo, "TPDO1 (0x1800/0x1A00)")
+        for sdo in (axis.sdo if axis is not None else ()):
+            w(node, sdo.index, sdo.sub_index if sdo.sub_index else None, sdo.value)
 
-    def _wait_state(self, node, want: str, timeout: float) -> int:
+    def _pdo_save(self, node, pdo, what: str) -> None:
+        import canopen
+        from sewtwin.errors import HardwareInitError
+
+        try:
+            pdo.save()
+        except canopen.SdoAbortedError as e:
+            raise HardwareInitError(f"drive {node.id}: writing the {what} mapping aborted with "
+                                    f"0x{e.code:08X} ({SdoAbortText(e.code)})") from e
+
+    def _wait_state(self, node, want: tuple[str, ...], timeout: float) -> int:
         from sewtwin.errors import HardwareTimeoutError
-        end = time.monotonic() + timeout
+        end = self._clock.now() + timeout
         while True:
-            sw = node.sdo[0x6041].raw
-            if sw_state(sw) == want:
+            sw = self._sdo_read(node, 0x6041)
+            if sw_state(sw) in want:
                 return sw
-            if time.monotonic() > end:
+            if self._clock.now() > end:
                 raise HardwareTimeoutError(f"drive {node.id} stays in {sw_state(sw)} "
-                                           f"(statusword 0x{sw:04X}), expected {want}")
-            time.sleep(0.002)
+                                           f"(statusword 0x{sw:04X}), expected "
+                                           f"{' or '.join(want)}")
+            self._clock.sleep(0.002)
 
-    def _enable(self, node, timeout: float) -> None:
-        sw = node.sdo[0x6041].raw
-        if sw_state(sw) in ("FAULT", "FAULT REACTION ACTIVE"):
-            node.sdo[0x6040].raw = 0
-            node.sdo[0x6040].raw = CW["fault_reset"]
-        if sw_state(sw) in ("OPERATION ENABLED", "QUICK STOP ACTIVE"):
-            node.sdo[0x6040].raw = CW["disable_voltage"]
-        self._wait_state(node, "SWITCH ON DISABLED", timeout)
-        node.sdo[0x6040].raw = CW["shutdown"]
-        self._wait_state(node, "READY TO SWITCH ON", timeout)
-        node.sdo[0x6040].raw = CW["switch_on"]
-        self._wait_state(node, "SWITCHED ON", timeout)
-        actual = node.sdo[0x6064].raw
-        node.sdo[0x607A].raw = actual                 # enabling must not move the joint
-        self._last_targets[self.node_ids.index(node.id)] = actual
-        node.sdo[0x6040].raw = CW["enable_operation"]
-        self._wait_state(node, "OPERATION ENABLED", timeout)
+    def _enable(self, k: int, node, timeout: float) -> None:
+        """CiA 402 state machine from whatever state the drive is in to OPERATION ENABLED."""
+        from sewtwin.errors import HardwareInitError
+
+        w = self._sdo_write
+        sw = self._sdo_read(node, 0x6041)
+        state = sw_state(sw)
+        if state == "FAULT REACTION ACTIVE":
+            sw = self._wait_state(node, ("FAULT",), timeout)
+            state = "FAULT"
+        if state == "FAULT":
+            w(node, 0x6040, None, 0)                       # fault reset acts on a rising edge
+            w(node, 0x6040, None, CW["fault_reset"])
+            self._wait_state(node, ("SWITCH ON DISABLED",), timeout)
+            state = "SWITCH ON DISABLED"
+        if state == "NOT READY TO SWITCH ON":             # leaves by itself (self-test)
+            self._wait_state(node, ("SWITCH ON DISABLED",), timeout)
+            state = "SWITCH ON DISABLED"
+        if state in ("OPERATION ENABLED", "QUICK STOP ACTIVE"):
+            # Hold where it stands, then step back so that enabling starts from SWITCHED ON.
+            w(node, 0x607A, None, self._sdo_read(node, 0x6064))
+            w(node, 0x6040, None, CW["disable_voltage"] if state == "QUICK STOP ACTIVE"
+              else CW["disable_operation"])
+            state = sw_state(self._wait_state(node, ("SWITCHED ON", "SWITCH ON DISABLED"),
+                                              timeout))
+        if state == "SWITCH ON DISABLED":
+            w(node, 0x6040, None, CW["shutdown"])
+            self._wait_state(node, ("READY TO SWITCH ON",), timeout)
+            state = "READY TO SWITCH ON"
+        if state == "READY TO SWITCH ON":
+            w(node, 0x6040, None, CW["switch_on"])
+            self._wait_state(node, ("SWITCHED ON",), timeout)
+        mode = self._sdo_read(node, 0x6061)
+        if mode != 8:
+            raise HardwareInitError(f"drive {node.id}: modes of operation display 0x6061 reads "
+                                    f"{mode}, expected 8 (cyclic synchronous position) after "
+                                    f"0x6060 = 8; not enabled")
+        actual = self._sdo_read(node, 0x6064)
+        w(node, 0x607A, None, actual)                     # enabling must not move the joint
+        self._last_targets[k] = actual
+        w(node, 0x6040, None, CW["enable_operation"])
+        self._wait_state(node, ("OPERATION ENABLED",), timeout)
 
     def shutdown(self) -> None:
         self.network = None
@@ -253,7 +396,7 @@ class Cia402Protocol(Protocol):
         return can.Message(arbitration_id=SYNC_ID, data=bytes((self._sync,)), is_extended_id=False)
 
     def command_frames(self, sample, values, hold=False):
-        counts = np.rint(np.asarray(values, dtype=float) * self.counts_per_rad).astype(np.int64)
+        counts = np.rint(self.to_device(values) * self.counts).astype(np.int64)
         out = []
         for k, fid in enumerate(self._rpdo_ids):
             c = int(counts[k])
@@ -284,7 +427,12 @@ class Cia402Protocol(Protocol):
         return out
 
     def keepalive_frames(self, now):
-        return []
+        # The host's own heartbeat (NMT state operational), consumed by the drives (0x1016).
+        if now < self._next_keepalive:
+            return []
+        self._next_keepalive = now + self.host_heartbeat_period
+        return [can.Message(arbitration_id=0x700 + self.host_node_id, data=b"\x05",
+                            is_extended_id=False)]
 
     # ------------------------------------------------------------------ decoding
     def decode(self, msg):
@@ -314,7 +462,7 @@ class Cia402Protocol(Protocol):
                                                           f"{sw_state(sw)} (0x{sw:04X})")]
             if len(self._cycle) == self.n_axes:
                 vals = np.array([self._cycle[j] for j in range(self.n_axes)], dtype=float)
-                return [Feedback(vals / self.counts_per_rad, self._sync, msg.timestamp)]
+                return [Feedback(self.from_device(vals / self.counts), self._sync, msg.timestamp)]
             return []
         k = self._hb_index.get(fid)
         if k is not None and len(msg.data) >= 1:
@@ -322,14 +470,23 @@ class Cia402Protocol(Protocol):
             state = msg.data[0] & 0x7F
             if state == 0:
                 return [ProtocolFault("reboot", f"drive {nid} sent a boot-up message (restarted)")]
+            if getattr(self, "_heard", None) is not None:
+                self._heard.add(k)
             return [Status("TRACKING", "NONE", 0, msg.timestamp, source=k)]
         k = self._emcy_index.get(fid)
         if k is not None and len(msg.data) >= 3:
             code, reg = struct.unpack_from("<HB", bytes(msg.data))
+            nid = self.node_ids[k]
             if code == 0:
-                return []
+                return [ProtocolWarning(f"drive {nid} EMCY 0x0000: error reset / no error")]
+            axis = self._axis(k)
+            warn_codes = axis.emcy_warnings if axis is not None else ()
             kind, what = EMCY_KINDS.get(code, ("emcy", "error"))
-            return [ProtocolFault(kind, f"drive {self.node_ids[k]} EMCY 0x{code:04X} {what} "
+            if reg == 0 or code in warn_codes:
+                # Error register 0: the drive reports no error state, only a condition.
+                return [ProtocolWarning(f"drive {nid} EMCY 0x{code:04X} warning (error "
+                                        f"register 0x{reg:02X}); the stream goes on")]
+            return [ProtocolFault(kind, f"drive {nid} EMCY 0x{code:04X} {what} "
                                         f"(error register 0x{reg:02X})")]
         return []
 
@@ -337,4 +494,5 @@ class Cia402Protocol(Protocol):
         n = self.n_axes
         return [FrameSpec("RPDO", 6, rate_hz * n), FrameSpec("SYNC", 1, rate_hz),
                 FrameSpec("TPDO", 6, rate_hz * n / feedback_divider),
-                FrameSpec("heartbeat", 1, n / self.heartbeat_period)]
+                FrameSpec("heartbeat", 1, n / self.heartbeat_period),
+                FrameSpec("host heartbeat", 1, 1.0 / self.host_heartbeat_period)]

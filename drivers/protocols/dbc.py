@@ -41,14 +41,19 @@ __all__ = [
     "DBC_PATH", "DbcProtocol", "crc8", "pack_pair", "unpack_pair", "pack_bytes",
     "JOINT_CMD", "JOINT_FB", "POSE_CMD", "POSE_FB", "JOINT_VEL", "VELOCITY_SCALE", "ESTOP", "STOP", "STATUS", "HOST_CONTROL",
     "STATES", "FAULTS", "COMMANDS", "STOP_REASONS", "MODE_TRACK", "MODE_HOLD",
-    "JOINT_SCALE", "POSE_SCALES", "MAX_AXES", "pose_to_raw3", "raw3_to_pose", "pose_to_raw", "raw_to_pose", "check_crc",
+    "JOINT_SCALE", "POSE_SCALES", "MAX_AXES", "DBC_VERSION", "SLOT_RANGE", "pack_wide",
+    "unpack_wide", "WIDE_SLOT", "pose_to_raw3", "raw3_to_pose", "pose_to_raw", "raw_to_pose", "check_crc",
 ]
 
 DBC_PATH = Path(__file__).resolve().parent.parent / "sewtwin.dbc"
 
 JOINT_CMD, JOINT_FB, POSE_CMD, POSE_FB, JOINT_VEL = 0x100, 0x180, 0x110, 0x190, 0x1A0
 ESTOP, STOP, STATUS, HOST_CONTROL = 0x010, 0x020, 0x1F0, 0x1F1
-MAX_AXES = 8
+MAX_AXES = 9
+#: Slot 9 is carried alone in a 48-bit signal (JOINT_CMD_5 / JOINT_FB_5).
+WIDE_SLOT = 9
+#: DBC version this codec speaks (``VERSION`` line of sewtwin.dbc).
+DBC_VERSION = "sewtwin-stream 2"
 JOINT_SCALE = 1e-6
 VELOCITY_SCALE = 1e-5
 #: Scale of x, y, z, qx, qy, qz in the POSE frames (m, 1).
@@ -62,6 +67,10 @@ STOP_REASONS = ("end", "fault", "user")
 _WORD = struct.Struct("<Q")
 _I24 = 1 << 24
 _I24_MAX = (1 << 23) - 1
+_I48 = 1 << 48
+_I48_MAX = (1 << 47) - 1
+#: Largest |value| (device rad) of slots 1..8 (24 bit) and of slot 9 (48 bit).
+SLOT_RANGE = (_I24_MAX * JOINT_SCALE, _I48_MAX * JOINT_SCALE)
 
 
 def _table() -> tuple[int, ...]:
@@ -101,6 +110,31 @@ def pack_pair(arbitration_id: int, a: int, b: int, counter: int, nibble: int) ->
     return head + bytes((crc,))
 
 
+def pack_wide(arbitration_id: int, a: int, counter: int, nibble: int) -> bytes:
+    """The 8 data bytes of a wide frame (slot 9): raw int48 ``a``, COUNTER, MODE/ACK, CRC.
+
+    Raises
+    ------
+    ValueError
+        ``a`` outside the signed 48-bit range.
+    """
+    if not -_I48_MAX - 1 <= a <= _I48_MAX:
+        raise ValueError(f"Expected a raw value within signed 48 bits, got {a}")
+    word = (a % _I48) | ((counter & 0xF) << 48) | ((nibble & 0xF) << 52)
+    head = _WORD.pack(word)[:7]
+    crc = crc8(bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF)) + head)
+    return head + bytes((crc,))
+
+
+def unpack_wide(arbitration_id: int, data: bytes) -> tuple[int, int, int, bool]:
+    """Decode a wide frame into (raw a, COUNTER, MODE/ACK, CRC ok)."""
+    word = _WORD.unpack(data)[0]
+    a = word & (_I48 - 1)
+    a -= (a & (1 << 47)) << 1
+    ok = crc8(bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF)) + data[:7]) == data[7]
+    return a, (word >> 48) & 0xF, (word >> 52) & 0xF, ok
+
+
 def pack_bytes(arbitration_id: int, payload: bytes, counter: int) -> bytes:
     """8 data bytes of a non-pair frame: ``payload`` (<= 6 bytes), COUNTER, CRC."""
     head = payload.ljust(6, b"\0") + bytes((counter & 0xF,))
@@ -131,8 +165,13 @@ def pose_to_raw(pose: np.ndarray) -> list[int]:
     Used for feedback (POSE_FB): qw is implied, so orientation resolution degrades as qw -> 0.
     """
     p = np.asarray(pose, dtype=float)
-    q = p[3:7] * (1.0 if p[6] >= 0 else -1.0)
+    q = p[3:7]
+    nq = float(np.linalg.norm(q))
+    if not (math.isfinite(nq) and nq > 0.5):
+        raise ValueError(f"Expected a unit quaternion, got {q}")
+    q = q / nq * (1.0 if p[6] >= 0 else -1.0)      # packed components stay within +-1
     vals = np.concatenate([p[:3], q[:3]]) / POSE_SCALES
+    _check_raw(vals, "pose feedback")
     return [int(v) for v in np.rint(vals)]
 
 
@@ -151,11 +190,25 @@ def pose_to_raw3(pose: np.ndarray) -> tuple[list[int], int]:
     """
     p = np.asarray(pose, dtype=float)
     q = p[3:7]
+    nq = float(np.linalg.norm(q))
+    if not (math.isfinite(nq) and nq > 0.5):
+        raise ValueError(f"Expected a unit quaternion, got {q}")
+    q = q / nq
     drop = int(np.argmax(np.abs(q)))
     q = q * (1.0 if q[drop] >= 0 else -1.0)
     rest = np.delete(q, drop)
     vals = np.concatenate([p[:3], rest]) / POSE_SCALES
+    _check_raw(vals, "pose command")
     return [int(v) for v in np.rint(vals)], drop
+
+
+def _check_raw(vals: np.ndarray, what: str) -> None:
+    """Refuse raw values that do not fit their signed 24-bit signals (never wrap)."""
+    big = np.flatnonzero(~(np.abs(np.rint(vals)) <= _I24_MAX))
+    if big.size:
+        j = int(big[0])
+        raise ValueError(f"{what}: value {j} = {float(vals[j]):.6g} raw does not fit a "
+                         f"signed 24-bit signal (|raw| <= {_I24_MAX})")
 
 
 def raw3_to_pose(raw, drop: int) -> np.ndarray:
@@ -185,14 +238,20 @@ class DbcProtocol(Protocol):
     name = "dbc"
 
     def __init__(self, n_axes: int, space: str = "joint", heartbeat_period: float = 0.05,
-                 velocity_feedback: bool = False) -> None:
-        super().__init__(n_axes, space)
-        self.velocity_feedback = bool(velocity_feedback) and space == "joint"
-        if space == "joint" and self.n_axes > MAX_AXES:
+                 velocity_feedback: bool = False, axes=None) -> None:
+        if space == "joint" and int(n_axes) > MAX_AXES:
             raise ValueError(f"Expected at most {MAX_AXES} axes for the dbc protocol, got {n_axes}")
+        super().__init__(n_axes, space, axes)
+        self.velocity_feedback = bool(velocity_feedback) and space == "joint"
         self.heartbeat_period = float(heartbeat_period)
+        # Stream value j travels in slot self._slot[j] (0-based); slots 0..n-1 are all used.
+        self._slot = ([a.dbc_slot - 1 for a in self.axes] if self.axes is not None
+                      else list(range(self.n_axes)))
+        if space == "joint" and sorted(self._slot) != list(range(self.n_axes)):
+            raise ValueError(f"Expected dbc slots 1..{self.n_axes}, got "
+                             f"{sorted(s + 1 for s in self._slot)}")
         if space == "joint":
-            self._n_frames = (self.n_axes + 1) // 2
+            self._n_frames = (min(self.n_axes, 8) + 1) // 2 + (self.n_axes == WIDE_SLOT)
             self._cmd_base, self._fb_base = JOINT_CMD, JOINT_FB
             self._n_values = self.n_axes
         else:
@@ -223,6 +282,26 @@ class DbcProtocol(Protocol):
             quantum = np.concatenate([POSE_SCALES, [POSE_SCALES[3]]])
         return Capabilities(self.space, self._n_values, quantum, 16)
 
+    def value_range(self):
+        if self.space != "joint":
+            return super().value_range()
+        lim = np.array([SLOT_RANGE[1] if s == WIDE_SLOT - 1 else SLOT_RANGE[0]
+                        for s in self._slot])
+        a, b = self.from_device(-lim), self.from_device(lim)
+        return np.minimum(a, b), np.maximum(a, b)
+
+    def _raw_slots(self, values) -> list[int]:
+        """Raw integers per slot (slot order) of joint values (rad, stream order)."""
+        dev = self.to_device(values)
+        raw = [0] * (self._n_frames * 2)
+        for j, s in enumerate(self._slot):
+            raw[s] = int(np.rint(dev[j] / JOINT_SCALE))
+        return raw
+
+    def _values_of_slots(self, raw) -> np.ndarray:
+        dev = np.array([raw[s] for s in self._slot], dtype=float) * JOINT_SCALE
+        return self.from_device(dev)
+
     # ------------------------------------------------------------------ host frames
     def _control(self, command: int) -> can.Message:
         payload = struct.pack("<BBBHB", command, self.n_axes, 0 if self.space == "joint" else 1,
@@ -238,11 +317,11 @@ class DbcProtocol(Protocol):
         self._fb_counter.clear()
         self._fb_meta = [None] * self._n_slots
         self._status_counter = None
-        deadline = time.monotonic() + timeout
+        deadline = link.clock.now() + timeout
         have_fb = False
         state = None
         resets = 0
-        while time.monotonic() < deadline:
+        while link.clock.now() < deadline:
             cmd = 1
             if state in ("FAULT", "ESTOP", "HOLDING") and resets < 3:
                 cmd = 3
@@ -264,16 +343,17 @@ class DbcProtocol(Protocol):
         mode = MODE_HOLD if hold else MODE_TRACK
         counter = sample & 0xF
         if self.space == "joint":
-            raw = [int(v) for v in np.rint(np.asarray(values, dtype=float) / JOINT_SCALE)]
-            if len(raw) % 2:
-                raw.append(0)
+            raw = self._raw_slots(values)
         else:
             raw, drop = pose_to_raw3(values)
             mode |= drop << 2
         out = []
         for k, fid in enumerate(self._cmd_ids):
-            out.append(can.Message(arbitration_id=fid, is_extended_id=False,
-                                   data=pack_pair(fid, raw[2 * k], raw[2 * k + 1], counter, mode)))
+            if k == 4:
+                data = pack_wide(fid, raw[8], counter, mode)
+            else:
+                data = pack_pair(fid, raw[2 * k], raw[2 * k + 1], counter, mode)
+            out.append(can.Message(arbitration_id=fid, is_extended_id=False, data=data))
         return out
 
     def stop_frames(self, reason):
@@ -318,7 +398,11 @@ class DbcProtocol(Protocol):
         fid = msg.arbitration_id
         if len(msg.data) != 8:
             return [ProtocolFault("e2e", f"feedback 0x{fid:03X}: {len(msg.data)} bytes, expected 8")]
-        a, b, counter, ack, ok = unpack_pair(fid, bytes(msg.data))
+        if fid in (JOINT_FB + 4, JOINT_VEL + 4):
+            a, counter, ack, ok = unpack_wide(fid, bytes(msg.data))
+            b = 0
+        else:
+            a, b, counter, ack, ok = unpack_pair(fid, bytes(msg.data))
         if not ok:
             return [ProtocolFault("e2e", f"feedback 0x{fid:03X}: CRC mismatch")]
         prev = self._fb_counter.get(fid)
@@ -341,10 +425,11 @@ class DbcProtocol(Protocol):
         self._fb_meta = [None] * self._n_slots
         velocities = None
         if self.space == "joint":
-            values = np.asarray(raw[: self.n_axes], dtype=float) * JOINT_SCALE
+            values = self._values_of_slots(raw)
             if self.velocity_feedback:
                 rv = [v for pair in self._fb_raw[self._n_frames:] for v in pair]
-                velocities = np.asarray(rv[: self.n_axes], dtype=float) * VELOCITY_SCALE
+                velocities = (self._sign * np.array([rv[s] for s in self._slot], dtype=float)
+                              * VELOCITY_SCALE)
         else:
             values = raw_to_pose(raw[:6])
         return [Feedback(values, ack, msg.timestamp, velocities)]

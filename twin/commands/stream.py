@@ -4,12 +4,14 @@ With ``--mock`` a simulated controller runs on python-can's in-process virtual b
 stream, or one CiA 402 drive per axis for ``--protocol cia402``), optionally with an injected
 fault; afterwards the command prints what the mock received against the resampled plan and
 replays the log. Exit codes: 0 streamed to the end, 1 stopped by a fault (reason printed),
-2 bad input (unknown interface, unreadable file, limit violation, ...), as everywhere.
+2 bad input (unknown interface, unreadable file, limit violation, ...), 130 stopped by the
+user (Ctrl-C, SIGTERM or SIGHUP: the same controlled stop), as everywhere.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import time
@@ -21,62 +23,111 @@ __all__ = ["register", "run"]
 
 _FAULT_NAMES = ("drop", "delay", "duplicate", "reorder", "stale", "heartbeat-loss",
                 "following-error", "limit-violation", "estop", "reboot", "drop-command",
-                "send-error", "bus-off")
+                "send-error", "bus-off", "emcy-warning")
+
+
+def _number(lo=None, hi=None, *, integer=False, lo_open=False, what="a number"):
+    """argparse type: a finite number within bounds, else one clear line."""
+    def conv(text: str):
+        try:
+            v = int(text, 10) if integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not integer and not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+        if lo is not None and (v <= lo if lo_open else v < lo):
+            raise argparse.ArgumentTypeError(
+                f"expected {what} {'>' if lo_open else '>='} {lo:g}, got {text}")
+        if hi is not None and v > hi:
+            raise argparse.ArgumentTypeError(f"expected {what} <= {hi:g}, got {text}")
+        return v
+    return conv
+
+
+def _one_line_error(parser):
+    """Argument errors as one line (no usage block), exit 2, as every bad input."""
+    def error(message: str):
+        parser.exit(2, f"{parser.prog}: error: {message} (see --help)\n")
+    return error
+
+
+EXIT_CODES = ("exit codes: 0 streamed to the end and acknowledged; 1 stopped by a fault (the "
+              "reason and the last acknowledged sample are printed); 2 bad input, nothing sent; "
+              "130 stopped by the user (Ctrl-C, SIGTERM or SIGHUP: deceleration ramp and stop "
+              "frames, the log closed)")
 
 
 def register(sub) -> None:
     """Add the ``stream`` subcommand to an argparse subparsers object."""
     p = sub.add_parser(
         "stream", help="stream a trajectory to a controller over CAN (or to a mock)",
-        description="Resample a trajectory to the controller rate, check it against the joint "
-                    "limits and the bus load, and stream it over any python-can interface "
-                    "(python-can's config files and CAN_* variables fill in what is not given). "
-                    "SOURCE is a trajectory file (.csv/.json) or a cell (.yaml, planned here); "
-                    "default the built-in hat cell.")
+        description="Resample a trajectory to the controller rate, check every axis (arm, "
+                    "positioner, needle) against its limits and the bus load, and stream it "
+                    "over any python-can interface (python-can's config files and CAN_* "
+                    "variables fill in what is not given). SOURCE is a trajectory file "
+                    "(.csv/.json) or a cell (.yaml, planned here); default the built-in hat "
+                    "cell. The axes, their node ids or dbc slots and scaling come from the bus "
+                    "file (--bus; default the hat's).",
+        epilog=EXIT_CODES)
+    p.error = _one_line_error(p)
+    pos = _number(0, lo_open=True, what="a number")
     p.add_argument("source", nargs="?", type=Path, help="trajectory .csv/.json or cell .yaml")
+    p.add_argument("--bus", type=Path,
+                   help="bus file naming every axis (default: the built-in hat's "
+                        "drivers/hat_bus.yaml)")
     p.add_argument("--interface", "-i", help="python-can interface (socketcan, pcan, virtual, ...)")
     p.add_argument("--channel", "-c", help="interface channel (can0, PCAN_USBBUS1, ...)")
-    p.add_argument("--bitrate", "-b", type=int,
+    p.add_argument("--bitrate", "-b", type=_number(10_000, 8_000_000, integer=True,
+                                                  what="a bit rate in bit/s"),
                    help="nominal bit rate, bit/s (default: python-can's configured bit rate, "
-                        "else 1000000, for the bus-load check)")
+                        "else the bus file's, else 1000000, for the bus-load check)")
     p.add_argument("--fd", action="store_true", help="open the bus in CAN FD mode")
-    p.add_argument("--data-bitrate", type=int, help="CAN FD data bit rate, bit/s")
-    p.add_argument("--protocol", choices=("dbc", "cia402"), default="dbc",
-                   help="dbc: sewtwin.dbc joint/pose stream; cia402: CiA 402 CSP drives")
+    p.add_argument("--data-bitrate", type=_number(10_000, 16_000_000, integer=True,
+                                                 what="a bit rate in bit/s"),
+                   help="CAN FD data bit rate, bit/s")
+    p.add_argument("--protocol", choices=("dbc", "cia402"), default=None,
+                   help="dbc: sewtwin.dbc stream; cia402: CiA 402 CSP drives "
+                        "(default: the bus file's master.protocol)")
     p.add_argument("--space", choices=("joint", "pose"), default=None,
-                   help="stream joints q1..qN (default when present) or needle poses x..qw")
-    p.add_argument("--rate", type=float, default=250.0, help="controller rate, Hz (250..1000)")
-    p.add_argument("--limits", type=Path, help="joint limits YAML (default: the cell's URDF, "
-                                               "else built-in defaults)")
-    p.add_argument("--max-acceleration", type=float, default=10.0,
-                   help="joint acceleration limit, rad/s^2, where the URDF or defaults give none")
-    p.add_argument("--time-scale", type=float, default=1.0,
+                   help="stream joints (default when present) or needle poses x..qw")
+    p.add_argument("--rate", type=_number(250, 1000, what="a rate in Hz"), default=250.0,
+                   help="controller rate, Hz (250..1000)")
+    p.add_argument("--limits", type=Path, help="arm joint limits YAML (default: the cell's "
+                                               "URDF, else built-in defaults)")
+    p.add_argument("--max-acceleration", type=pos, default=10.0,
+                   help="joint acceleration limit, rad/s^2, where the URDF or bus file give none")
+    p.add_argument("--time-scale", type=_number(1.0, 1e6, what="a factor"), default=1.0,
                    help="slow the trajectory down by this factor (>= 1)")
     p.add_argument("--retime", action="store_true",
                    help="slow down locally where a velocity/acceleration limit would be "
                         "exceeded (same path) instead of refusing")
-    p.add_argument("--feedback-divider", type=int, default=1,
-                   help="controller feedback every N commands (lowers the bus load)")
+    p.add_argument("--feedback-divider", type=_number(1, 240, integer=True, what="an integer"),
+                   default=1, help="controller feedback every N commands (lowers the bus load)")
     p.add_argument("--velocity-feedback", action="store_true",
                    help="dbc: the controller also reports joint speeds (JOINT_VEL), checked "
                         "against the limits")
-    p.add_argument("--max-bus-load", type=float, default=0.70, help="refuse above this fraction")
-    p.add_argument("--following-error", type=float, default=0.05,
+    p.add_argument("--max-bus-load", type=_number(0, 1, lo_open=True, what="a fraction"),
+                   default=0.70, help="refuse above this fraction of the bus (0..1)")
+    p.add_argument("--following-error", type=pos, default=0.05,
                    help="largest |actual - command| before stopping (rad; m in pose space)")
     p.add_argument("--log", type=Path,
-                   help="CAN log of every frame (.log candump, .blf, .asc); without --mock it "
-                        "defaults to ./sewtwin-stream-<UTC time>.log")
+                   help="CAN log of every frame (.log candump, .blf, .asc, .csv); without "
+                        "--mock it defaults to ./sewtwin-stream-<UTC time>.log")
     p.add_argument("--mock", action="store_true",
                    help="simulated controller on python-can's virtual bus")
+    p.add_argument("--mock-clock", choices=("real", "sim"), default="real",
+                   help="with --mock: real time (default), or simulated time (deterministic, "
+                        "as fast as the CPU allows; for tests and quick checks)")
     p.add_argument("--fault", choices=_FAULT_NAMES, help="with --mock: inject this fault")
-    p.add_argument("--fault-at", type=int, help="command index of the fault (default: midway)")
+    p.add_argument("--fault-at", type=_number(0, integer=True, what="a command index"),
+                   help="command index of the fault (default: midway)")
     p.add_argument("--resume", action="store_true",
                    help="with --mock --fault: clear the fault and resume from the last "
                         "acknowledged sample")
     p.add_argument("--shadow", action="store_true",
-                   help="digital shadow: while streaming, the joint feedback drives the PyBullet "
-                        "twin of the cell and the actual needle's deviation from the commanded "
-                        "one is reported")
+                   help="digital shadow: while streaming, the feedback drives the arm and "
+                        "positioner of the PyBullet twin and the actual needle's deviation "
+                        "from the commanded one (in the template frame) is reported")
     p.add_argument("--realtime", action="store_true", help="try SCHED_FIFO (never required)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -121,27 +172,109 @@ def _load_source(args):
     return traj, limits, note, cell
 
 
-def run(args: argparse.Namespace) -> int:
-    """Stream and report. Returns the exit code."""
+def _stream_limits(args, bus, limits, cell, traj, space):
+    """JointLimits for every streamed axis: arm (URDF / --limits), positioner (cell), needle
+    (the process's needle rate), each overridden by the bus file's ``limits``."""
     import numpy as np
 
-    from sewtwin.drivers.bus import open_bus
-    from sewtwin.drivers.framelog import FrameLog
-    from sewtwin.drivers.mock import FaultSpec, FaultyBus
-    from sewtwin.drivers.protocols import get_protocol
     from sewtwin.drivers.safety import JointLimits
-    from sewtwin.drivers.streamer import StreamConfig, Streamer
 
+    if space != "joint":
+        return None
+    n_arm = bus.n_arm
+    if limits is None:
+        d = JointLimits.default(n_arm)
+        limits = JointLimits(d.lower, d.upper, d.velocity, np.full(n_arm, args.max_acceleration))
+        print(f"sewtwin stream: no arm limits given: using defaults (+-2 pi rad, 2 rad/s, "
+              f"{args.max_acceleration:g} rad/s^2)", file=sys.stderr)
+    if len(limits) != n_arm:
+        raise ConfigError(f"the limits give {len(limits)} arm joints, the bus file and the "
+                          f"trajectory have {n_arm}", file=args.limits or bus.path, field="joints")
+    rows = {}
+    for j in range(n_arm):
+        rows[f"q{j + 1}"] = [limits.lower[j], limits.upper[j], limits.velocity[j],
+                             limits.acceleration[j]]
+    pos = cell.positioner if cell is not None else None
+    for j in range(bus.n_positioner):
+        if pos is not None and j < len(pos.lower):
+            rows[f"theta{j + 1}"] = [pos.lower[j], pos.upper[j], pos.max_velocity[j],
+                                     args.max_acceleration]
+        else:
+            rows[f"theta{j + 1}"] = [-2 * math.pi, 2 * math.pi, 2.0, args.max_acceleration]
+    if bus.has_needle:
+        n = (cell.process.n if cell is not None else
+             float(np.max(traj.needle_rate)) if len(traj.needle_rate) else 0.0)
+        # +2 %: the plan's own feed tolerance; the shaft never turns faster than its rate.
+        rows["needle"] = [-1e8, 1e8, max(2 * math.pi * n / 60 * 1.02, 1e-3), 2e4]
+    keys = ("lower_rad", "upper_rad", "max_velocity_rad_s", "max_acceleration_rad_s2")
+    cols, names = [], []
+    for a in bus.axes:
+        row = list(rows[a.column])
+        for k, key in enumerate(keys):
+            if key in a.limits:
+                row[k] = a.limits[key]
+        cols.append(row)
+        names.append(a.name)
+    arr = np.array(cols, dtype=float)
+    try:
+        return JointLimits(arr[:, 0], arr[:, 1], arr[:, 2], arr[:, 3], names=tuple(names))
+    except ValueError as e:
+        raise ConfigError(str(e), file=bus.path, field="nodes.*.limits") from e
+
+
+def _make_protocol(args, bus, space, n_axes):
+    from sewtwin.drivers.protocols import get_protocol
+
+    proto_cls = get_protocol(bus.protocol)
+    hb = bus.host_heartbeat_ms / 1000.0
+    try:
+        if args.velocity_feedback and (bus.protocol != "dbc" or space != "joint"):
+            raise ValueError("--velocity-feedback is for the dbc protocol in joint space")
+        if bus.protocol == "dbc":
+            return proto_cls(n_axes, space, heartbeat_period=hb,
+                             velocity_feedback=args.velocity_feedback,
+                             axes=list(bus.axes) if space == "joint" else None)
+        return proto_cls(n_axes, space, axes=list(bus.axes), host_node_id=bus.host_node_id,
+                         host_heartbeat_period=hb)
+    except ValueError as e:
+        raise ConfigError(str(e), field="--protocol") from e
+
+
+def _check_args(args) -> None:
     if args.fault and not args.mock:
         raise ConfigError("--fault needs --mock", field="--fault")
+    if args.resume and not args.fault:
+        raise ConfigError("--resume needs --mock --fault", field="--resume")
+    if args.mock_clock == "sim" and not args.mock:
+        raise ConfigError("--mock-clock needs --mock", field="--mock-clock")
+    if args.data_bitrate is not None and not args.fd:
+        raise ConfigError("--data-bitrate needs --fd", field="--data-bitrate")
+
+
+def _bus_file(args):
+    from sewtwin.drivers.busfile import HAT_BUS, load_bus
+
+    bus = load_bus(args.bus if args.bus is not None else HAT_BUS)
+    return bus.with_protocol(args.protocol) if args.protocol else bus
+
+
+def run(args: argparse.Namespace) -> int:
+    """Stream and report. Returns the exit code (0, 1, 2 or 130; see EXIT_CODES)."""
+    import numpy as np
+
+    from sewtwin.drivers.streamer import StreamConfig, Streamer
+
+    _check_args(args)
+    bus_cfg = _bus_file(args)
     if args.log is None and not args.mock:
         # Toward a real controller every frame is logged, asked for or not.
         args.log = Path(time.strftime("sewtwin-stream-%Y%m%d-%H%M%S.log", time.gmtime()))
         print(f"log           {args.log} (every frame; --log FILE to choose)", file=sys.stderr)
-    if not 250.0 <= args.rate <= 1000.0:
-        raise ConfigError(f"expected a controller rate of 250..1000 Hz, got {args.rate:g}",
-                          field="--rate")
     traj, limits, note, cell = _load_source(args)
+    if args.limits is not None:
+        from sewtwin.drivers.safety import JointLimits
+
+        limits = JointLimits.from_yaml(args.limits)
     space = args.space or ("joint" if traj.joints is not None else "pose")
     if args.shadow and (cell is None or space != "joint"):
         raise ConfigError("--shadow needs a cell (SOURCE .yaml or the built-in hat) streamed "
@@ -150,35 +283,27 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("the trajectory has no joint columns q1..qN (run `sewtwin plan "
                           "--joints`) ; or stream needle poses with --space pose",
                           file=args.source, field="q1..qN")
-    n_axes = traj.joints.shape[1] if space == "joint" else 6
-    if args.limits is not None:
-        limits = JointLimits.from_yaml(args.limits)
-    elif limits is None and space == "joint":
-        d = JointLimits.default(n_axes)
-        limits = JointLimits(d.lower, d.upper, d.velocity, np.full(n_axes, args.max_acceleration))
-        print(f"sewtwin stream: no limits given: using defaults (+-2 pi rad, 2 rad/s, "
-              f"{args.max_acceleration:g} rad/s^2)", file=sys.stderr)
-    if space == "joint" and len(limits) != n_axes:
-        raise ConfigError(f"the limits give {len(limits)} joints, the trajectory has {n_axes}",
-                          file=args.limits, field="joints")
-    proto_cls = get_protocol(args.protocol)
-    try:
-        if args.velocity_feedback:
-            if args.protocol != "dbc" or space != "joint":
-                raise ValueError("--velocity-feedback is for the dbc protocol in joint space")
-            protocol = proto_cls(n_axes, space, velocity_feedback=True)
-        else:
-            protocol = proto_cls(n_axes, space)
-    except ValueError as e:
-        raise ConfigError(str(e), field="--protocol") from e
-    bitrate = args.bitrate or (None if args.mock else _configured_bitrate(args)) or 1_000_000
+    if space == "joint":
+        n_arm, n_pos = traj.joints.shape[1], traj.theta.shape[1]
+        if bus_cfg.n_arm != n_arm or bus_cfg.n_positioner != n_pos:
+            raise ConfigError(f"the bus file names {bus_cfg.n_arm} arm and "
+                              f"{bus_cfg.n_positioner} positioner axes, the trajectory has "
+                              f"{n_arm} joints q1..q{n_arm} and {n_pos} positioner joints",
+                              file=bus_cfg.path, field="nodes")
+    n_axes = len(bus_cfg.axes) if space == "joint" else 6
+    limits = _stream_limits(args, bus_cfg, limits, cell, traj, space)
+    protocol = _make_protocol(args, bus_cfg, space, n_axes)
+    bitrate = (args.bitrate or (None if args.mock else _configured_bitrate(args))
+               or bus_cfg.bitrate or 1_000_000)
     cfg = StreamConfig(rate_hz=args.rate, bitrate=bitrate,
                        data_bitrate=args.data_bitrate, max_bus_load=args.max_bus_load,
                        feedback_divider=args.feedback_divider, realtime=args.realtime,
-                       following_error=args.following_error)
+                       following_error=args.following_error,
+                       heartbeat_timeout=2.5 * max([a.heartbeat_ms for a in bus_cfg.axes] +
+                                                   [bus_cfg.host_heartbeat_ms]) / 1000.0)
 
     # Plan and check before any bus is opened: a refused plan sends nothing.
-    planner = Streamer(_NullBus(), protocol, limits if space == "joint" else None, cfg)
+    planner = Streamer(_NullBus(), protocol, limits, cfg)
     try:
         plan = planner.prepare(traj, time_scale=args.time_scale, retime=args.retime)
     except SafetyError as e:
@@ -186,10 +311,18 @@ def run(args: argparse.Namespace) -> int:
                 not ("velocity" in e.message or "acceleration" in e.message)
                 else " (--retime slows down locally instead)")
         raise SafetyError(e.message + hint) from e
+    _print_plan(args, note, plan, space, protocol, bus_cfg, cfg)
+    return _run_stream(args, plan, protocol, limits, cfg, cell, space, n_axes)
+
+
+def _print_plan(args, note, plan, space, protocol, bus_cfg, cfg) -> None:
+    import numpy as np
+
     print(f"source        {note}")
+    print(f"bus file      {bus_cfg.path}: {', '.join(protocol.axis_names())} ({protocol.name})")
     print(f"plan          {len(plan)} commands at {args.rate:g} Hz ({plan.t[-1] - plan.t[0]:.3f} s "
           f"of trajectory, {len(plan) / args.rate:.3f} s streamed), {space} space, "
-          f"{args.protocol}; limits checked")
+          f"{protocol.name}; limits checked for every axis")
     if args.retime:
         i = int(np.argmin(plan.speed))
         print(f"retimed       slowest {100 * plan.speed[i]:.0f} % of planned speed at trajectory "
@@ -197,73 +330,113 @@ def run(args: argparse.Namespace) -> int:
     print(f"bus load      {100 * plan.bus_load:.1f} % worst case at {cfg.bitrate} bit/s "
           f"(limit {100 * cfg.max_bus_load:.0f} %)")
 
+
+def _start_mock(args, plan, protocol, limits, space, n_axes, clock):
+    import numpy as np
+
+    from sewtwin.drivers.mock import FaultSpec
+    from sewtwin.drivers.safety import JointLimits
+
+    channel = args.channel or f"sewtwin-mock-{id(args)}"
+    fault = None
+    if args.fault:
+        fault = FaultSpec(args.fault, args.fault_at if args.fault_at is not None
+                          else len(plan) // 2)
+    dev_limits = None
+    if space == "joint":
+        # The mock is a controller: it knows its axes in its own (device) terms.
+        dev_limits = JointLimits(np.full(n_axes, -1e9), np.full(n_axes, 1e9),
+                                 limits.velocity, limits.acceleration)
+    kwargs = dict(n_axes=n_axes, space=space, initial=protocol.to_device(plan.values[0]),
+                  limits=dev_limits, rate_hz=args.rate, feedback_divider=args.feedback_divider,
+                  fault=None if fault and fault.name in ("send-error", "bus-off") else fault,
+                  clock=clock)
+    if args.protocol == "cia402" or protocol.name == "cia402":
+        from sewtwin.drivers.mock_cia402 import MockCia402Controller
+
+        mock = MockCia402Controller(channel, counts_per_rad=protocol.counts,
+                                    node_ids=protocol.node_ids, **kwargs)
+    else:
+        from sewtwin.drivers.mock import MockController
+
+        mock = MockController(channel, **kwargs)
+    mock.start()
+    return mock, channel, fault
+
+
+def _run_stream(args, plan, protocol, limits, cfg, cell, space, n_axes) -> int:
+    from sewtwin.drivers.bus import open_bus
+    from sewtwin.drivers.clock import RealClock, SimClock
+    from sewtwin.drivers.framelog import FrameLog
+    from sewtwin.drivers.mock import FaultyBus
+    from sewtwin.drivers.streamer import Streamer
+
+    clock = SimClock() if args.mock_clock == "sim" else RealClock(cfg.spin_s)
     mock = None
     interface, channel = args.interface, args.channel
-    if args.mock:
-        interface = interface or "virtual"
-        if interface != "virtual":
-            raise ConfigError("--mock runs on python-can's virtual interface", field="--interface")
-        channel = channel or f"sewtwin-mock-{id(args)}"
-        fault = None
-        if args.fault:
-            fault = FaultSpec(args.fault, args.fault_at if args.fault_at is not None
-                              else len(plan) // 2)
-        mock_kwargs = dict(n_axes=n_axes, space=space, initial=plan.values[0],
-                           limits=limits if space == "joint" else None, rate_hz=args.rate,
-                           feedback_divider=args.feedback_divider,
-                           fault=None if fault and fault.name in ("send-error", "bus-off") else fault)
-        if args.protocol == "cia402":
-            from sewtwin.drivers.mock_cia402 import MockCia402Controller
-            mock = MockCia402Controller(channel, **mock_kwargs)
-            mock.start()
-        else:
-            from sewtwin.drivers.mock import MockController
-            mock = MockController(channel, **mock_kwargs)
-            mock.start()
-    bus = None
-    log = None
-    shadow = None
+    fault = None
+    bus = log = shadow = None
+    results = []
     try:
+        if args.mock:
+            interface = interface or "virtual"
+            if interface != "virtual":
+                raise ConfigError("--mock runs on python-can's virtual interface",
+                                  field="--interface")
+            mock, channel, fault = _start_mock(args, plan, protocol, limits, space, n_axes,
+                                               clock)
         bus = open_bus(interface, channel, args.bitrate if not args.mock else None,
                        True if args.fd else None, args.data_bitrate)
         if args.mock and args.fault in ("send-error", "bus-off"):
-            ids = ({0x200 + i for i in protocol.node_ids} if args.protocol == "cia402" else
+            ids = ({0x200 + i for i in protocol.node_ids} if protocol.name == "cia402" else
                    set(getattr(protocol, "_cmd_ids")))
             bus = FaultyBus(bus, fault, ids)
         if args.log is not None:
             log = FrameLog(args.log, channel=str(channel or "can0"))
-        streamer = Streamer(bus, protocol, limits if space == "joint" else None, cfg, log)
+        streamer = Streamer(bus, protocol, limits, cfg, log, clock=clock)
+        streamer.warning_sink = lambda line: print(f"warning       {line}", file=sys.stderr)
         if args.shadow:
-            shadow = _LiveShadow(cell)
+            shadow = _LiveShadow(cell, protocol.columns())
             streamer.feedback_sink = shadow.sink
         result = _stream(streamer, plan, args, shadow=shadow)
-        code = 0 if result.completed else 1
-        results = [result]
-        if not result.completed and args.resume and mock is not None:
+        results.append(result)
+        if not result.completed and args.resume and mock is not None and \
+                result.fault_kind != "user":
             mock.clear_fault()
             if isinstance(bus, FaultyBus):
                 bus = bus._bus
                 streamer.bus = bus
             print(f"resume        from acknowledged sample {result.last_acked}")
-            r2 = _stream(streamer, plan, args, previous=result, shadow=shadow)
-            results.append(r2)
-            code = 0 if r2.completed else 1
+            results.append(_stream(streamer, plan, args, previous=result, shadow=shadow))
+        if getattr(protocol, "host_loss_setup", None):
+            print(f"host loss     {protocol.host_loss_setup[0]}"
+                  + (f" (and {len(protocol.host_loss_setup) - 1} more drives alike)"
+                     if len(protocol.host_loss_setup) > 1 else ""))
     finally:
         if shadow is not None:
             shadow.close()
+        log_error = None
         if log is not None:
-            log.close()
+            try:
+                log.close()
+            except Exception as e:          # reported below; the bus is closed regardless
+                log_error = e
         if bus is not None:
             bus.shutdown()
         if mock is not None:
             mock.close()
+    if log_error is not None:
+        raise log_error
+    last = results[-1]
     if mock is not None:
         _mock_report(mock, plan, protocol, results)
     if shadow is not None:
         shadow.report()
     if args.log is not None:
         _replay_report(args.log, log)
-    return code
+    if last.completed:
+        return 0
+    return 130 if last.fault_kind == "user" else 1
 
 
 def _configured_bitrate(args) -> int | None:
@@ -283,6 +456,7 @@ def _configured_bitrate(args) -> int | None:
 
 
 def _stream(streamer, plan, args, previous=None, shadow=None):
+    """One run (or resume) with the progress bar and signal handling; prints its summary."""
     import numpy as np
 
     bar = None
@@ -301,10 +475,12 @@ def _stream(streamer, plan, args, previous=None, shadow=None):
             bar.update(max(0, idx - last[0]))
             last[0] = idx
 
-    def on_sigint(signum, frame):
-        streamer.stop_requested = True
+    def on_signal(signum, frame):
+        streamer.stop_requested = signal.Signals(signum).name
 
-    old = signal.signal(signal.SIGINT, on_sigint)
+    # SIGINT (Ctrl-C), SIGTERM and SIGHUP all give the same controlled stop.
+    sigs = [signal.SIGINT, signal.SIGTERM] + ([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])
+    old = {sg: signal.signal(sg, on_signal) for sg in sigs}
     try:
         t0 = time.perf_counter()
         if previous is None:
@@ -313,7 +489,8 @@ def _stream(streamer, plan, args, previous=None, shadow=None):
             res = streamer.resume(plan, previous, progress=progress)
         wall = time.perf_counter() - t0
     finally:
-        signal.signal(signal.SIGINT, old)
+        for sg, handler in old.items():
+            signal.signal(sg, handler)
         streamer.stop_requested = False
         if bar is not None:
             bar.close()
@@ -324,8 +501,11 @@ def _stream(streamer, plan, args, previous=None, shadow=None):
           f"received {res.frames_received}; {res.realtime}")
     print(f"lateness      p50 {np.percentile(late, 50):.0f} us  p99 {np.percentile(late, 99):.0f} us"
           f"  max {late.max():.0f} us")
+    for w in res.warnings:
+        print(f"warning       {w}")
     if res.completed:
-        print("status        completed; stop sequence sent (controller holds the last pose)")
+        print("status        completed; stop sequence sent (the controller holds the last "
+              "pose: dbc HOLDING, cia402 drives SWITCHED ON)")
     else:
         ramp = sum(1 for s in res.sent if s[3])
         print(f"STOPPED       {res.reason}")
@@ -339,7 +519,7 @@ def _mock_report(mock, plan, protocol, results) -> None:
     import numpy as np
 
     q = protocol.capabilities.quantum
-    received = [r[3] for r in mock.received]
+    received = [protocol.from_device(r[3]) for r in mock.received]
     print(f"mock          received {len(received)} command sets; events: "
           f"{', '.join(mock.events[-4:]) or 'none'}")
     # The mock's command sets, in order, against what was sent and against the plan itself.
@@ -349,28 +529,36 @@ def _mock_report(mock, plan, protocol, results) -> None:
         rec = np.asarray(received[:n])[:, : plan.values.shape[1]]
         err = np.max(np.abs(rec - np.asarray([v for _, v, _ in sent_all[:n]])), axis=0)
         track = [(k, idx) for k, (idx, _, hold) in enumerate(sent_all[:n]) if idx >= 0 and not hold]
-        vs_plan = (np.max(np.abs(rec[[k for k, _ in track]] - plan.values[[i for _, i in track]]))
-                   if track else float("nan"))
+        vs_plan = (np.max(np.abs(rec[[k for k, _ in track]] - plan.values[[i for _, i in track]])
+                          / q) if track else float("nan"))
         lost = len(sent_all) - len(received)
-        print(f"mock check    max |received - sent| per value {np.array2string(err, precision=2)}"
-              f" (quantum {q[0]:.0e}); frames lost {max(lost, 0)}")
+        print(f"mock check    max |received - sent| / quantum per axis "
+              f"{np.array2string(err / q, precision=2)} (quantum {np.array2string(q, precision=2)}"
+              f"); frames lost {max(lost, 0)}")
+        print(f"              every axis within half its quantum: "
+              f"{'yes' if np.all(err <= 0.5 * q * (1 + 1e-6) + 1e-12) else 'NO'}")
         print(f"              max |received - resampled plan| over {len(track)} plan commands: "
-              f"{vs_plan:.2e}")
+              f"{vs_plan:.2f} quantum")
 
 
 class _LiveShadow:
     """The digital shadow while streaming: joint feedback drives the cell's PyBullet twin.
 
     The streamer hands every feedback set (with the command it acknowledges and the one
-    before) to a queue; this thread puts the twin's arm at the actual joints and measures the
-    actual needle against the commanded one (float64 chain of the twin).
+    before) to a queue; this thread puts the twin's arm and positioner at the actual joints
+    (stream columns ``q1..qN``, ``theta1..thetaM``; the needle shaft is not drawn) and
+    measures the actual needle against the commanded one in the template frame pbase
+    (float64 chains of the twin), where the seam is.
     """
 
-    def __init__(self, cell) -> None:
+    def __init__(self, cell, columns=None) -> None:
         import queue
         import threading
 
         self.cell = cell
+        cols = list(columns) if columns is not None else None
+        self._arm = [i for i, c in enumerate(cols or []) if c.startswith("q")] or None
+        self._pos = [i for i, c in enumerate(cols or []) if c.startswith("theta")]
         self.q: "queue.SimpleQueue" = queue.SimpleQueue()
         self.dp: list[float] = []
         self.da: list[float] = []
@@ -407,15 +595,29 @@ class _LiveShadow:
                 if item is None:
                     break
                 act, cmd, prev = (np.asarray(x, dtype=float) for x in item)
-                scene.set_arm(act)
-                T_act = scene.T_world_needle(act)
+                T_act = self._needle(scene, act, move=True)
                 for ref, dp, da in ((cmd, self.dp, self.da), (prev, self.dp_prev, self.da_prev)):
-                    T = scene.T_world_needle(ref)
+                    T = self._needle(scene, ref)
                     dp.append(float(np.linalg.norm(T_act[:3, 3] - T[:3, 3])))
                     da.append(float((Rotation.from_matrix(T_act[:3, :3]).inv() *
                                      Rotation.from_matrix(T[:3, :3])).magnitude()))
         finally:
             scene.close()
+
+    def _needle(self, scene, values, move: bool = False):
+        """T_pbase_needle (4, 4) of stream values (the world frame when no positioner)."""
+        import numpy as np
+
+        q = values if self._arm is None else values[self._arm]
+        T = scene.T_world_needle(q)
+        if move:
+            scene.set_arm(q)
+        if self._pos:
+            th = values[self._pos]
+            if move:
+                scene.set_positioner(th)
+            T = np.linalg.inv(scene.T_world_pbase(th)) @ T
+        return T
 
     def close(self) -> None:
         self.q.put(None)
