@@ -26,6 +26,7 @@ COMMANDS = {
     "simulate": "sewtwin.commands.simulate",
     "calibrate": "sewtwin.commands.calibrate",
     "stream": "sewtwin.commands.stream",
+    "replay": "sewtwin.commands.replay",
 }
 
 

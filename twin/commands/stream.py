@@ -92,6 +92,9 @@ def register(sub) -> None:
                    help="stream joints (default when present) or needle poses x..qw")
     p.add_argument("--rate", type=_number(250, 1000, what="a rate in Hz"), default=250.0,
                    help="controller rate, Hz (250..1000)")
+    p.add_argument("--plan-step", type=_number(1e-3, 1.0, what="a time step in s"),
+                   default=0.02, help="a cell SOURCE is planned at this sampling time, s, "
+                                      "when finer than its own (default 0.02)")
     p.add_argument("--limits", type=Path, help="arm joint limits YAML (default: the cell's "
                                                "URDF, else built-in defaults)")
     p.add_argument("--max-acceleration", type=pos, default=10.0,
@@ -148,8 +151,15 @@ def _load_source(args):
     except ImportError as e:
         raise ConfigError(f"cannot plan a cell here (planner unavailable: {e}); give a "
                           f"trajectory file", file=src) from e
-    traj = plan_cell(cell)
-    note = f"cell {cell.path} planned ({len(traj)} samples)"
+    import dataclasses
+
+    step = min(cell.process.T, args.plan_step)
+    # The same plan (curve, feed, schedule), sampled finer: the streamer interpolates between
+    # samples, and joint interpolation between 0.1 s samples bends the seam (the hat: 0.28 mm).
+    planned = dataclasses.replace(cell, process=dataclasses.replace(cell.process, T=step))
+    traj = plan_cell(planned)
+    cell = planned
+    note = f"cell {cell.path} planned ({len(traj)} samples at {step:g} s)"
     limits = None
     want_joints = args.space in (None, "joint")
     if want_joints:
