@@ -38,6 +38,9 @@ class JointLimits:
         Acceleration limits (> 0).
     names : tuple of str
         Joint names for reports.
+    units : tuple of str
+        Position unit of each value for reports (``rad`` by default; ``m`` for positions,
+        ``""`` for quaternion components in pose space); rates add ``/s``, ``/s^2``.
     """
 
     lower: np.ndarray
@@ -45,6 +48,7 @@ class JointLimits:
     velocity: np.ndarray
     acceleration: np.ndarray
     names: tuple[str, ...] = ()
+    units: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         arrs = [np.atleast_1d(np.asarray(getattr(self, n), dtype=float))
@@ -62,6 +66,10 @@ class JointLimits:
         if len(names) != k:
             raise ValueError(f"JointLimits.names: expected {k} names, got {len(names)}")
         object.__setattr__(self, "names", names)
+        units = tuple(self.units) or ("rad",) * k
+        if len(units) != k:
+            raise ValueError(f"JointLimits.units: expected {k} units, got {len(units)}")
+        object.__setattr__(self, "units", units)
 
     def __len__(self) -> int:
         return len(self.lower)
@@ -275,22 +283,25 @@ def limit_violations(q: np.ndarray, period: float, limits: JointLimits,
         i, j = np.argwhere(bad)[0]
         return [f"{limits.names[j]} sample {i}: not a finite number"]
     tol = 1e-9
-    for kind, arr, lo, hi, unit in (
-        ("position", q, limits.lower, limits.upper, "rad"),
-    ):
+    u = limits.units
+
+    def per(j: int, rate: str) -> str:
+        return f"{u[j]}/{rate}" if u[j] else f"1/{rate}"
+    for kind, arr, lo, hi in (("position", q, limits.lower, limits.upper),):
         for i, j in np.argwhere((arr < lo - tol) | (arr > hi + tol))[:max_report]:
             found.append((int(i), f"{limits.names[j]} sample {i} (t={i * period:.4f} s): {kind} "
-                                  f"{arr[i, j]:.6g} {unit} outside [{lo[j]:.6g}, {hi[j]:.6g}]"))
+                                  f"{arr[i, j]:.6g} {u[j]} outside [{lo[j]:.6g}, {hi[j]:.6g}]"
+                          .replace("  outside", " outside")))
     v0 = np.zeros(q.shape[1]) if v0 is None else np.asarray(v0, dtype=float)
     v = np.diff(q, axis=0) / period
     vv = np.vstack([v0, v])
     for i, j in np.argwhere(np.abs(v) > limits.velocity * (1 + 1e-9))[:max_report]:
         found.append((int(i) + 1, f"{limits.names[j]} sample {i + 1} (t={(i + 1) * period:.4f} s): "
-                                  f"velocity {v[i, j]:.6g} rad/s exceeds {limits.velocity[j]:.6g}"))
+                                  f"velocity {v[i, j]:.6g} {per(j, 's')} exceeds {limits.velocity[j]:.6g}"))
     a = np.diff(vv, axis=0) / period
     for i, j in np.argwhere(np.abs(a) > limits.acceleration * (1 + 1e-9))[:max_report]:
         found.append((int(i) + 1, f"{limits.names[j]} sample {i + 1} (t={(i + 1) * period:.4f} s): "
-                                  f"acceleration {a[i, j]:.6g} rad/s^2 exceeds "
+                                  f"acceleration {a[i, j]:.6g} {per(j, 's^2')} exceeds "
                                   f"{limits.acceleration[j]:.6g}"))
     found.sort(key=lambda x: x[0])
     return [s for _, s in found[:max_report]]

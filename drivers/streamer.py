@@ -49,7 +49,8 @@ __all__ = ["StreamConfig", "CommandPlan", "StreamResult", "Streamer", "POSE_LIMI
 #: Limits used to check pose streams: x, y, z (m, m/s, m/s^2) and quaternion components.
 POSE_LIMITS = JointLimits(np.r_[[-5.0] * 3, [-1.0001] * 4], np.r_[[5.0] * 3, [1.0001] * 4],
                           np.r_[[1.0] * 3, [6.0] * 4], np.r_[[10.0] * 3, [60.0] * 4],
-                          names=("x", "y", "z", "qx", "qy", "qz", "qw"))
+                          names=("x", "y", "z", "qx", "qy", "qz", "qw"),
+                          units=("m",) * 3 + ("",) * 4)
 
 # Faults after which the controller still follows and the bus still works: ramp down.
 _RAMP_KINDS = {"e2e", "feedback-timeout", "heartbeat-loss", "following-error",
@@ -88,8 +89,8 @@ class StreamConfig:
     spin_s : float, s
         Spin (instead of sleep) for the last ``spin_s`` before each deadline.
     max_commands : int
-        Refuse a plan of more commands than this before allocating it (20 million: 22 h at
-        250 Hz, about 1.4 GB for nine axes).
+        Refuse a plan of more commands than this before allocating it (5 million: 5.5 h at
+        250 Hz, 1.4 h at 1 kHz; about 360 MB for nine axes).
     """
 
     rate_hz: float = 250.0
@@ -106,7 +107,7 @@ class StreamConfig:
     bringup_timeout: float = 2.0
     realtime: bool = False
     spin_s: float = 0.0008
-    max_commands: int = 20_000_000
+    max_commands: int = 5_000_000
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.rate_hz <= 2000.0:

@@ -230,6 +230,19 @@ def read_trajectory(path) -> Trajectory:
                                       file=path, field="columns")
         raw = doc["columns"]
         meta = doc.get("meta") or {}
+        if not isinstance(meta, dict):
+            raise TrajectoryFileError(f"expected 'meta' to be a mapping, got "
+                                      f"{type(meta).__name__}", file=path, field="meta")
+        for name, col in raw.items():
+            if not isinstance(col, list):
+                raise TrajectoryFileError(f"expected a list of values, got "
+                                          f"{type(col).__name__}", file=path,
+                                          field=f"columns.{name}")
+        t_len = len(raw.get("t", []))
+        for name, col in raw.items():
+            if len(col) != t_len:
+                raise TrajectoryFileError(f"expected {t_len} values (as many as t), got "
+                                          f"{len(col)}", file=path, field=f"columns.{name}")
     else:
         reader = csv.reader(text.splitlines())
         try:
@@ -262,11 +275,18 @@ def read_trajectory(path) -> Trajectory:
 
     def numeric(name: str) -> np.ndarray:
         vals = raw[name]
+        if len(vals) != n:                       # never read past a short column
+            raise TrajectoryFileError(f"expected {n} values (as many as t), got {len(vals)}",
+                                      file=path, field=name)
         out = np.empty(n)
         for i, v in enumerate(vals):
+            if isinstance(v, bool):
+                raise TrajectoryFileError(f"expected a number, got {v!r}", file=path,
+                                          line=lines[i] if lines else None,
+                                          field=f"{name}[{i}]")
             try:
                 out[i] = float(v)
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise TrajectoryFileError(f"expected a number, got {v!r}", file=path,
                                           line=lines[i] if lines else None,
                                           field=f"{name}[{i}]") from None
