@@ -88,7 +88,7 @@ class MockCia402Controller:
                  feedback_divider: int = 1, fault: FaultSpec | None = None,
                  counts_per_rad=1e7, node_ids=None, eds=None,
                  initial_state: str = "SWITCH ON DISABLED", refuse_csp: bool = False,
-                 bus=None, clock=None) -> None:
+                 bus=None, clock=None, silent=()) -> None:
         from sewtwin.drivers.clock import RealClock
 
         self.clock = clock or RealClock()
@@ -99,6 +99,8 @@ class MockCia402Controller:
         self.counts_per_rad = np.broadcast_to(np.asarray(counts_per_rad, dtype=float),
                                               (self.n_axes,)).copy()
         self.refuse_csp = refuse_csp
+        #: Node ids that never send a heartbeat (a drive whose producer is broken).
+        self.silent = set(silent)
         limits = limits or JointLimits.default(self.n_axes)
         self.servo = Servo(np.zeros(self.n_axes) if initial is None else initial,
                            1.5 * limits.velocity, 1.5 * limits.acceleration)
@@ -176,7 +178,12 @@ class MockCia402Controller:
     def _timers(self, now: float) -> None:
         with self._lock:
             for d in self.drives:
-                if d.hb_ms and now >= d.next_hb:
+                if d.state == "NOT READY TO SWITCH ON":
+                    # The drive's self-test: it leaves by itself after 50 ms.
+                    d.boot_t = getattr(d, "boot_t", now)
+                    if now - d.boot_t > 0.05:
+                        d.state = "SWITCH ON DISABLED"
+                if d.hb_ms and now >= d.next_hb and d.node.id not in self.silent:
                     d.next_hb = now + d.hb_ms / 1000.0
                     try:
                         self.network.send_message(0x700 + d.node.id, [d.node.nmt._state])
