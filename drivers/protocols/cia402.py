@@ -161,8 +161,10 @@ class Cia402Protocol(Protocol):
         self._hb_index = {0x700 + i: k for k, i in enumerate(self.node_ids)}
         self._emcy_index = {0x080 + i: k for k, i in enumerate(self.node_ids)}
         self._sync = 0
-        self._cycle: dict[int, int] = {}
-        self._cycle_expected = False
+        self._reset_cycles()
+        #: Feedback sets a drive's TPDOs may trail the SYNCs by before it counts as missing
+        #: (0: the previous cycle must be complete; more over a relay with latency).
+        self.tpdo_lag = 0
         self._last_targets = [0] * self.n_axes
         self._feedback_divider = 1
         self._sent_syncs = 0
@@ -199,10 +201,11 @@ class Cia402Protocol(Protocol):
 
         self._sync = 0
         self._sent_syncs = 0
-        self._cycle = {}
-        self._cycle_expected = False
+        self._reset_cycles()
         self._feedback_divider = getattr(link, "feedback_divider", 1)
         self._clock = link.clock
+        self._link = link
+        self._next_keepalive = 0.0
         network = canopen.Network(_HookBus(bus, link.send))
         listener = _Listener(network, link.received)
         notifier = can.Notifier(bus, [listener], timeout=0.01)
@@ -231,6 +234,11 @@ class Cia402Protocol(Protocol):
         finally:
             notifier.stop()
 
+    def _bringup_keepalive(self) -> None:
+        # The host's heartbeat runs during set-up too: drives enabled early consume it.
+        for f in self.keepalive_frames(self._clock.now()):
+            self._link.send(f)
+
     def _wait_heartbeats(self, link, timeout: float) -> None:
         """Every drive must produce its heartbeat before it is enabled (loss = fault later)."""
         from sewtwin.errors import HardwareInitError
@@ -239,6 +247,7 @@ class Cia402Protocol(Protocol):
         while link.clock.now() < end:
             if len(self._heard) == self.n_axes:
                 return
+            self._bringup_keepalive()
             link.clock.sleep(0.005)
         silent = [self.node_ids[k] for k in range(self.n_axes) if k not in self._heard]
         raise HardwareInitError(f"drive(s) {silent} send no heartbeat (0x700 + node id) after "
@@ -338,6 +347,7 @@ class Cia402Protocol(Protocol):
             sw = self._sdo_read(node, 0x6041)
             if sw_state(sw) in want:
                 return sw
+            self._bringup_keepalive()
             if self._clock.now() > end:
                 raise HardwareTimeoutError(f"drive {node.id} stays in {sw_state(sw)} "
                                            f"(statusword 0x{sw:04X}), expected "
@@ -392,6 +402,23 @@ class Cia402Protocol(Protocol):
         self.nodes = []
 
     # ------------------------------------------------------------------ cyclic frames
+    def _reset_cycles(self) -> None:
+        # TPDOs carry no counter: drive k's j-th TPDO answers the j-th SYNC that asked for
+        # feedback (they arrive in order), so latency longer than a period does not confuse
+        # which command they acknowledge.
+        import collections
+
+        self._queues = [collections.deque() for _ in range(self.n_axes)]
+        self._acks: collections.deque = collections.deque()
+        self._expected = 0
+        self._done = 0
+
+    def _sync_sent(self) -> None:
+        self._sent_syncs += 1
+        if self._sent_syncs % self._feedback_divider == 0:
+            self._expected += 1
+            self._acks.append(self._sync)
+
     def _sync_frame(self) -> can.Message:
         return can.Message(arbitration_id=SYNC_ID, data=bytes((self._sync,)), is_extended_id=False)
 
@@ -404,16 +431,17 @@ class Cia402Protocol(Protocol):
             out.append(can.Message(arbitration_id=fid, is_extended_id=False,
                                    data=_PDO.pack(CW["enable_operation"], c)))
         self._sync = self.ack_of(sample)
-        self._sent_syncs += 1
-        self._cycle = {}
-        self._cycle_expected = self._sent_syncs % self._feedback_divider == 0
+        self._sync_sent()
         out.append(self._sync_frame())
         return out
 
     def missing_feedback(self) -> str | None:
-        if self._cycle_expected and len(self._cycle) < self.n_axes:
-            miss = [self.node_ids[k] for k in range(self.n_axes) if k not in self._cycle]
-            return f"no TPDO from drive(s) {miss} after SYNC {self._sync}"
+        if self._expected - self._done > self.tpdo_lag:
+            have = self._done
+            miss = [self.node_ids[k] for k in range(self.n_axes)
+                    if have + len(self._queues[k]) < self._expected - self.tpdo_lag]
+            if miss:
+                return f"no TPDO from drive(s) {miss} after SYNC {self._sync}"
         return None
 
     def stop_frames(self, reason):
@@ -422,8 +450,8 @@ class Cia402Protocol(Protocol):
                            data=_PDO.pack(cw, self._last_targets[k]))
                for k, fid in enumerate(self._rpdo_ids)]
         self._sync = self._sync % 240 + 1
+        self._sync_sent()
         out.append(self._sync_frame())
-        self._cycle_expected = False
         return out
 
     def keepalive_frames(self, now):
@@ -445,10 +473,10 @@ class Cia402Protocol(Protocol):
                 return [ProtocolFault("e2e", f"TPDO 0x{fid:03X}: {len(msg.data)} bytes, expected 6")]
             sw, pos = _PDO.unpack(bytes(msg.data))
             nid = self.node_ids[k]
-            if k in self._cycle:
+            if self._done + len(self._queues[k]) >= self._expected:
                 return [ProtocolFault("e2e", f"drive {nid}: second TPDO after SYNC {self._sync} "
-                                             f"(duplicated or reordered)")]
-            self._cycle[k] = pos
+                                             f"(more TPDOs than SYNCs: duplicated)")]
+            self._queues[k].append(pos)
             if sw & 0x0008:
                 return [ProtocolFault("controller-fault", f"drive {nid} in FAULT (statusword 0x{sw:04X})")]
             if sw & 0x2000:
@@ -460,9 +488,11 @@ class Cia402Protocol(Protocol):
             if sw & SW_MASK != 0x0027:
                 return [ProtocolFault("controller-fault", f"drive {nid} left OPERATION ENABLED: "
                                                           f"{sw_state(sw)} (0x{sw:04X})")]
-            if len(self._cycle) == self.n_axes:
-                vals = np.array([self._cycle[j] for j in range(self.n_axes)], dtype=float)
-                return [Feedback(self.from_device(vals / self.counts), self._sync, msg.timestamp)]
+            if all(self._queues):
+                vals = np.array([q.popleft() for q in self._queues], dtype=float)
+                ack = self._acks.popleft()
+                self._done += 1
+                return [Feedback(self.from_device(vals / self.counts), ack, msg.timestamp)]
             return []
         k = self._hb_index.get(fid)
         if k is not None and len(msg.data) >= 1:
