@@ -122,11 +122,11 @@ def test_cli_streams_a_trajectory_to_the_mock(tmp_path, capsys):
     path = tmp_path / "t.csv"
     sine_trajectory(1.0, amplitude=0.05).write(path)
     log = tmp_path / "cli.log"
-    assert main(["stream", str(path), "--mock", "--no-progress", "--log", str(log)]) == 0
+    assert main(["stream", str(path), "--mock", "--mock-clock", "sim", "--no-progress", "--log", str(log)]) == 0
     out = capsys.readouterr().out
     assert "completed" in out and "frames lost 0" in out and "replayed with can.LogReader" in out
     blf = tmp_path / "cli.blf"
-    assert main(["stream", str(path), "--mock", "--no-progress", "--fault", "estop",
+    assert main(["stream", str(path), "--mock", "--mock-clock", "sim", "--no-progress", "--fault", "estop",
                  "--log", str(blf)]) == 1
     out = capsys.readouterr().out
     assert "STOPPED       estop" in out
@@ -215,7 +215,7 @@ def test_builtin_hat_is_checked_against_the_urdf_limits_and_retimed(tmp_path):
 def test_cli_resume_after_a_fault_completes(tmp_path, capsys):
     path = tmp_path / "t.csv"
     sine_trajectory(1.0, amplitude=0.05).write(path)
-    assert main(["stream", str(path), "--mock", "--no-progress", "--fault", "drop",
+    assert main(["stream", str(path), "--mock", "--mock-clock", "sim", "--no-progress", "--fault", "drop",
                  "--resume"]) == 0
     out = capsys.readouterr().out
     assert "STOPPED       e2e" in out and "resume        from acknowledged sample" in out
@@ -356,3 +356,66 @@ def test_cli_logs_every_frame_toward_a_real_controller_without_being_asked(
     sent = [m for m in can.LogReader(str(logs[0])) if not m.is_rx]
     assert heard and [(m.arbitration_id, bytes(m.data)) for m in sent] == \
         [(m.arbitration_id, bytes(m.data)) for m in heard]
+
+
+def test_hat_pose_stream_completes_regression_24_bit_quaternion_overflow(capsys):
+    # Issue 8: the dbc pose-stream mock crashed at command 4126 packing a quaternion
+    # component > 1 in its feedback; every packed value is range-checked now, and the mock
+    # renormalises its pose before reporting it.
+    assert main(["stream", "--mock", "--mock-clock", "sim", "--space", "pose",
+                 "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "completed" in out and "every axis within half its quantum: yes" in out
+
+
+def test_packing_refuses_values_that_do_not_fit_instead_of_wrapping():
+    with pytest.raises(ValueError, match="24-bit"):
+        D.pose_to_raw(np.array([9.0, 0, 0, 0, 0, 0, 1]))       # x beyond +-8.388 m
+    with pytest.raises(ValueError, match="48 bits"):
+        D.pack_wide(D.JOINT_CMD + 4, 1 << 47, 0, 0)
+    raw = D.pose_to_raw(np.array([0.1, 0, 0, 0.6, 0.0, 0.0, 0.9]))   # not unit: normalised
+    assert max(abs(r) for r in raw[3:]) * D.POSE_SCALES[3] <= 1.0
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["--bitrate", "abc"], "--bitrate/-b: expected a bit rate in bit/s, got 'abc'"),
+    (["--bitrate", "-500000"], "expected a bit rate in bit/s >= 10000"),
+    (["--bitrate", "0"], ">= 10000"),
+    (["--feedback-divider", "0"], "--feedback-divider: expected an integer >= 1"),
+    (["--time-scale", "0.5"], "--time-scale: expected a factor >= 1"),
+    (["--following-error", "-1"], "--following-error: expected a number > 0"),
+    (["--following-error", "nan"], "expected a finite number"),
+    (["--rate", "5000"], "--rate: expected a rate in Hz <= 1000"),
+    (["--max-bus-load", "0"], "--max-bus-load: expected a fraction > 0"),
+    (["--fault-at", "-3"], "--fault-at: expected a command index >= 0"),
+    (["--data-bitrate", "2000000"], "--data-bitrate needs --fd"),
+])
+def test_every_option_is_validated_in_one_line_before_anything_is_sent(argv, expect, tmp_path,
+                                                                       capsys):
+    good = tmp_path / "t.csv"
+    sine_trajectory(1.0, amplitude=0.05).write(good)
+    with can.Bus(interface="virtual", channel="cli-opt", receive_own_messages=False) as ear:
+        try:
+            code = main(["stream", str(good), "--interface", "virtual", "--channel", "cli-opt",
+                         "--no-progress", "--log", str(tmp_path / "x.log")] + argv)
+        except SystemExit as e:
+            code = e.code
+        assert ear.recv(timeout=0.05) is None
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and expect in err[0], err
+
+
+def test_help_and_docs_give_the_same_exit_codes(capsys):
+    from pathlib import Path
+
+    from sewtwin.commands.stream import EXIT_CODES
+
+    with pytest.raises(SystemExit):
+        main(["stream", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "130 stopped by the user" in out and "1 stopped by a fault" in out
+    root = Path(__file__).resolve().parent.parent
+    docs = (root / "docs" / "drivers.md").read_text()
+    readme = (root / "README.md").read_text()
+    assert "130" in EXIT_CODES
+    assert "Exit 130: stopped by the user" in docs and "130 interrupted" in readme

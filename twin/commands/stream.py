@@ -536,8 +536,13 @@ def _mock_report(mock, plan, protocol, results) -> None:
     sent_all = [(idx, v, hold) for res in results for _, idx, v, hold in res.sent]
     n = min(len(sent_all), len(received))
     if n:
-        rec = np.asarray(received[:n])[:, : plan.values.shape[1]]
-        err = np.max(np.abs(rec - np.asarray([v for _, v, _ in sent_all[:n]])), axis=0)
+        rec = np.asarray(received[:n])[:, : plan.values.shape[1]].copy()
+        sent_v = np.asarray([v for _, v, _ in sent_all[:n]])
+        if plan.space == "pose":
+            # q and -q are one orientation: compare on the sent quaternion's side.
+            flip = np.sum(rec[:, 3:] * sent_v[:, 3:], axis=1) < 0
+            rec[flip, 3:] *= -1
+        err = np.max(np.abs(rec - sent_v), axis=0)
         track = [(k, idx) for k, (idx, _, hold) in enumerate(sent_all[:n]) if idx >= 0 and not hold]
         vs_plan = (np.max(np.abs(rec[[k for k, _ in track]] - plan.values[[i for _, i in track]])
                           / q) if track else float("nan"))
@@ -545,8 +550,15 @@ def _mock_report(mock, plan, protocol, results) -> None:
         print(f"mock check    max |received - sent| / quantum per axis "
               f"{np.array2string(err / q, precision=2)} (quantum {np.array2string(q, precision=2)}"
               f"); frames lost {max(lost, 0)}")
+        # Pose streams send the smallest three quaternion components; the fourth is rebuilt
+        # from them, within about twice their quantum.
+        tol = 0.5 * q * (1 + 1e-6) + 1e-12
+        if plan.space == "pose":
+            tol[3:] = 2.0 * q[3:]
         print(f"              every axis within half its quantum: "
-              f"{'yes' if np.all(err <= 0.5 * q * (1 + 1e-6) + 1e-12) else 'NO'}")
+              f"{'yes' if np.all(err <= tol) else 'NO'}"
+              + (" (quaternion components: within 2 quanta, the rebuilt one)"
+                 if plan.space == "pose" else ""))
         print(f"              max |received - resampled plan| over {len(track)} plan commands: "
               f"{vs_plan:.2f} quantum")
 
