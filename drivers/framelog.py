@@ -57,6 +57,11 @@ class FrameLog:
                 except Exception as e:      # reported by close(): a log must not go quiet
                     self.error = e
 
+    @property
+    def pending(self) -> int:
+        """Frames handed over but not yet written."""
+        return self._q.qsize()
+
     def tx(self, msg: can.Message, timestamp: float | None = None) -> None:
         """Log a frame this side sent (``timestamp`` in s, ``time.time()`` base)."""
         m = copy.copy(msg)

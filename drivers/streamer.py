@@ -537,6 +537,11 @@ class Streamer:
         cfg = self.config
         if self._pending:
             raise self._pending[0]
+        err = getattr(self.log, "error", None) if self.log is not None else None
+        if err is not None:
+            # Every frame is logged before it is sent, or the stream stops.
+            raise _Fault("log-error", f"the CAN log cannot be written ({err.__class__.__name__}: "
+                                      f"{err}); stopping: no frame leaves unlogged")
         state = getattr(self.bus, "state", can.BusState.ACTIVE)
         if state == can.BusState.ERROR:
             raise _Fault("bus-off", "the CAN controller reports bus-off (BusState.ERROR)")

@@ -169,3 +169,45 @@ def test_fault_stops_within_three_periods_and_resumes(proto_name, fault_name, tm
     finally:
         mock.close()
         raw.shutdown()
+
+
+@pytest.mark.parametrize("proto_name", ["dbc", "cia402"])
+def test_log_that_cannot_be_written_stops_the_stream(proto_name, tmp_path):
+    # Issue 12: a full disk let 12,700 frames out unlogged. The log writer fails after 200
+    # frames; the streamer stops within a few periods with only the stop frames after it.
+    import errno
+
+    channel = f"faults-logfull-{proto_name}"
+    clock = SimClock()
+    bus = open_bus("virtual", channel)
+    log = FrameLog(tmp_path / "full.log")
+    real = log._writer.on_message_received
+    count = [0]
+
+    def writer(msg):
+        count[0] += 1
+        if count[0] > 200:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(msg)
+    log._writer.on_message_received = writer
+    proto = D.DbcProtocol(6) if proto_name == "dbc" else Cia402Protocol(6)
+    st = Streamer(bus, proto, None, StreamConfig(rate_hz=250), log, clock=clock)
+    plan = st.prepare(sine_trajectory(2.0, amplitude=0.03))
+    Mock = MockController if proto_name == "dbc" else MockCia402Controller
+    mock = Mock(channel, n_axes=6, initial=plan.values[0], clock=clock)
+    mock.start()
+    try:
+        import time as _time
+
+        def slow(idx, total, late):          # give the writer thread time to fail
+            _time.sleep(0.02)
+        res = st.run(plan, progress=slow)
+    finally:
+        mock.close()
+        bus.shutdown()
+    assert not res.completed and res.fault_kind == "log-error", res.reason
+    assert "No space left" in res.reason
+    assert not any(hold for *_, hold in res.sent)         # no ramp: stop frames only
+    assert res.stop_sent and res.next_index < len(plan)
+    with pytest.raises(Exception, match="CAN log incomplete"):
+        log.close()

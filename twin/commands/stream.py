@@ -435,15 +435,18 @@ def _run_stream(args, plan, protocol, limits, cfg, cell, space, n_axes) -> int:
             bus.shutdown()
         if mock is not None:
             mock.close()
-    if log_error is not None:
-        raise log_error
     last = results[-1]
+    if log_error is not None:
+        # The stream already stopped on it (or ended); the log is incomplete: say so once.
+        print(f"sewtwin stream: error: {log_error.one_line()}", file=sys.stderr)
     if mock is not None:
         _mock_report(mock, plan, protocol, results)
     if shadow is not None:
         shadow.report()
-    if args.log is not None:
+    if args.log is not None and log_error is None:
         _replay_report(args.log, log)
+    if log_error is not None:
+        return 1
     if last.completed:
         return 0
     return 130 if last.fault_kind == "user" else 1
