@@ -5,7 +5,7 @@ virtual bus between processes over a loopback websocket; nothing leaves the mach
 controller runs in its own process (``python -m sewtwin.drivers.mockserve``); the streamer here
 talks to it through ``can.Bus(interface="remote", channel="ws://127.0.0.1:PORT/")``. Real time
 on a possibly busy machine: the margins are stated below (acknowledgement may trail by 12
-periods at 100 Hz, heartbeat timeout 1 s, controller watchdog 100 periods); the protocol logic itself is
+(dbc) or 60 (cia402) periods at 100 Hz, heartbeat timeouts 2 s, controller watchdog 100 periods); the protocol logic itself is
 tested on simulated time elsewhere.
 """
 
@@ -63,7 +63,7 @@ def test_stream_to_a_controller_in_another_process(relay, protocol):
     bus_cfg = default_bus().with_protocol(protocol)
     # The drives' host-heartbeat consumer gets 1 s: the relay's own jitter is not a lost host.
     bus_cfg = dataclasses.replace(bus_cfg, axes=tuple(
-        dataclasses.replace(a, host_loss=HostLoss("quick_stop", 1000)) for a in bus_cfg.axes))
+        dataclasses.replace(a, host_loss=HostLoss("quick_stop", 2000)) for a in bus_cfg.axes))
     ctrl = subprocess.Popen([sys.executable, "-m", "sewtwin.drivers.mockserve", "--channel",
                              relay, "--protocol", protocol, "--axes", "9",
                              "--watchdog-periods", "100", "--rate", "100"],
@@ -76,10 +76,12 @@ def test_stream_to_a_controller_in_another_process(relay, protocol):
         # dbc acknowledges with a 4-bit counter: a lag must stay under 16 periods.
         # 100 Hz: the relay is Python over a websocket; at 250 Hz nine axes (~2500 frames/s
         # each way) outrun it on a loaded 2-core machine and its latency grows.
-        cfg = StreamConfig(rate_hz=100, max_ack_lag=12, heartbeat_timeout=1.0,
+        # cia402 acknowledges by SYNC order (any lag), dbc with a 4-bit counter (< 16).
+        lag = 12 if protocol == "dbc" else 60
+        cfg = StreamConfig(rate_hz=100, max_ack_lag=lag, heartbeat_timeout=2.0,
                            bringup_timeout=5.0)
         if protocol == "cia402":
-            proto.tpdo_lag = 12
+            proto.tpdo_lag = lag
         traj = sine_trajectory(1.0, amplitude=0.03)
         st = Streamer(bus, proto, None, cfg)
         from sewtwin.drivers.safety import JointLimits

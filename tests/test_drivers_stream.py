@@ -415,7 +415,7 @@ def test_help_and_docs_give_the_same_exit_codes(capsys):
     out = " ".join(capsys.readouterr().out.split())
     assert "130 stopped by the user" in out and "1 stopped by a fault" in out
     root = Path(__file__).resolve().parent.parent
-    docs = (root / "docs" / "drivers.md").read_text()
-    readme = (root / "README.md").read_text()
+    docs = " ".join((root / "docs" / "drivers.md").read_text().split())
+    readme = " ".join((root / "README.md").read_text().split())
     assert "130" in EXIT_CODES
     assert "Exit 130: stopped by the user" in docs and "130 interrupted" in readme
