@@ -6,16 +6,15 @@ expected, e.g. ``cell.yaml:42: segments[0].points_m[3]: expected 3 numbers, got 
 
 from __future__ import annotations
 
-import ast
 import difflib
 import math
-import operator
 from pathlib import Path
 
 import numpy as np
 
 from sewtwin.cell import (ArmSpec, Cell, DHRow, KeyPose, PositionerSpec, ProcessSpec, Schedule,
                        SewSegment, TemplateSpec, TransitionSegment)
+from sewtwin._numbers import MAX_EXPR_CHARS, eval_angle, magnitude_cap
 from sewtwin.errors import ConfigError
 from sewtwin.yamlio import YamlDoc, load_yaml
 
@@ -27,27 +26,10 @@ ORIENTATIONS = ("slerp", "spline")
 MIN_POINT_SPACING_M = 1e-6
 
 
-_OPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
-        ast.Div: operator.truediv}
-
-
-def _eval_angle(text: str) -> float:
-    """Evaluate ``-pi/2``, ``50/360*pi`` and the like: numbers, ``pi``, + - * / only."""
-    def ev(n):
-        if isinstance(n, ast.Expression):
-            return ev(n.body)
-        if isinstance(n, ast.Constant) and isinstance(n.value, (int, float)) \
-                and not isinstance(n.value, bool):
-            return float(n.value)
-        if isinstance(n, ast.Name) and n.id == "pi":
-            return math.pi
-        if isinstance(n, ast.UnaryOp) and isinstance(n.op, (ast.USub, ast.UAdd)):
-            v = ev(n.operand)
-            return -v if isinstance(n.op, ast.USub) else v
-        if isinstance(n, ast.BinOp) and type(n.op) in _OPS:
-            return _OPS[type(n.op)](ev(n.left), ev(n.right))
-        raise ValueError
-    return ev(ast.parse(text.strip(), mode="eval"))
+def _show(v, limit: int = 60) -> str:
+    """repr of a value from the file, cut short (a message stays one readable line)."""
+    r = repr(float(v)) if isinstance(v, np.floating) else repr(v)
+    return r if len(r) <= limit else r[:limit] + "..."
 
 
 class _Ctx:
@@ -85,19 +67,24 @@ class _Ctx:
     def number(self, v, path: str, *, positive: bool = False, nonneg: bool = False,
                angle: bool = False) -> float:
         if isinstance(v, bool):
-            raise self.err(path, f"expected a number, got {v!r}")
+            raise self.err(path, f"expected a number, got {_show(v)}")
         if isinstance(v, str) and angle:
             try:
-                x = _eval_angle(v)
-            except (ValueError, SyntaxError, ZeroDivisionError):
+                x = eval_angle(v)
+            except ValueError as e:
                 raise self.err(path, f"expected a number or an expression of numbers and pi "
-                                     f"such as -pi/2, got {v!r}") from None
+                                     f"such as -pi/2 (at most {MAX_EXPR_CHARS} characters), "
+                                     f"got {_show(v)}: {e}") from None
         elif isinstance(v, (int, float)):
             x = float(v)
         else:
-            raise self.err(path, f"expected a number, got {type(v).__name__} {v!r}")
+            raise self.err(path, f"expected a number, got {type(v).__name__} {_show(v)}")
         if not math.isfinite(x):
-            raise self.err(path, f"expected a finite number, got {v!r}")
+            raise self.err(path, f"expected a finite number, got {x!r}")
+        cap, unit = magnitude_cap(path)
+        if abs(x) > cap:
+            raise self.err(path, f"expected a number of magnitude at most {cap:g}"
+                                 f"{' ' + unit if unit else ''}, got {x!r}")
         if positive and x <= 0:
             raise self.err(path, f"expected a number > 0, got {x!r}")
         if nonneg and x < 0:
@@ -106,7 +93,7 @@ class _Ctx:
 
     def integer(self, v, path: str, *, lo: int | None = None, hi: int | None = None) -> int:
         if isinstance(v, bool) or not isinstance(v, int):
-            raise self.err(path, f"expected an integer, got {v!r}")
+            raise self.err(path, f"expected an integer, got {_show(v)}")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             rng = f"{lo if lo is not None else '-inf'}..{hi if hi is not None else 'inf'}"
             raise self.err(path, f"expected an integer in {rng}, got {v}")
@@ -114,9 +101,9 @@ class _Ctx:
 
     def string(self, v, path: str, choices: tuple[str, ...] | None = None) -> str:
         if not isinstance(v, str) or not v.strip():
-            raise self.err(path, f"expected a non-empty string, got {v!r}")
+            raise self.err(path, f"expected a non-empty string, got {_show(v)}")
         if choices is not None and v not in choices:
-            raise self.err(path, f"expected one of {', '.join(choices)}, got {v!r}")
+            raise self.err(path, f"expected one of {', '.join(choices)}, got {_show(v)}")
         return v
 
     def vector(self, v, path: str, n: int | None, *, angle: bool = False) -> np.ndarray:
@@ -178,7 +165,7 @@ def _build(ctx: _Ctx, d: dict, path: Path) -> Cell:
     segments = _segments(ctx, d["segments"], positioner, process)
     return Cell(name=name, path=path, arm=arm, positioner=positioner,
                 T_world_temp=T_world_temp, template=template, process=process,
-                segments=segments, raw=d)
+                segments=segments, raw=d, lines=ctx.lines)
 
 
 def _arm(ctx: _Ctx, v, cell_path: Path) -> ArmSpec:
@@ -225,12 +212,12 @@ def _positioner(ctx: _Ctx, v) -> PositionerSpec:
     bad = np.flatnonzero(lower >= upper)
     if bad.size:
         raise ctx.err(f"positioner.upper_rad[{bad[0]}]",
-                      f"expected upper > lower ({lower[bad[0]]!r}), got {upper[bad[0]]!r}")
+                      f"expected upper > lower ({_show(lower[bad[0]])}), got {_show(upper[bad[0]])}")
     vmax = ctx.vector(v.get("max_velocity_rad_per_s", [1.0] * m),
                       "positioner.max_velocity_rad_per_s", m, angle=True)
     for i, x in enumerate(vmax):
         if x <= 0:
-            raise ctx.err(f"positioner.max_velocity_rad_per_s[{i}]", f"expected > 0, got {x!r}")
+            raise ctx.err(f"positioner.max_velocity_rad_per_s[{i}]", f"expected > 0, got {_show(x)}")
     return PositionerSpec(dh=tuple(dh), T_last_pbase=pbase, lower=lower, upper=upper,
                           max_velocity=vmax)
 
@@ -246,13 +233,20 @@ def _template(ctx: _Ctx, v) -> TemplateSpec:
     mesh = ctx.string(v["mesh"], "template.mesh") if "mesh" in v else None
     if kind == "mesh" and mesh is None:
         raise ctx.err("template", "missing required key 'mesh' for kind: mesh")
-    return TemplateSpec(kind=kind, semi_axes=axes,
+    spec = TemplateSpec(kind=kind, semi_axes=axes,
                         height=ctx.number(v.get("height_m", 0.12), "template.height_m",
                                           positive=True),
                         brim_z=ctx.number(v.get("brim_z_m", 0.03), "template.brim_z_m"),
                         band_height=ctx.number(v.get("band_height_m", 0.025),
                                                "template.band_height_m", nonneg=True),
                         mesh=mesh)
+    if kind == "ellipsoid_crown" and spec.band_height > spec.brim_z:
+        # the band hangs from the brim seam down to the pbase origin (the mounting plate)
+        raise ctx.err("template.brim_z_m" if "brim_z_m" in v else "template.band_height_m",
+                      f"expected brim_z_m >= band_height_m (the band below the brim seam "
+                      f"stands on the mounting plate at z = 0): brim_z_m = {spec.brim_z:g} m, "
+                      f"band_height_m = {spec.band_height:g} m")
+    return spec
 
 
 def _process(ctx: _Ctx, v) -> ProcessSpec:
@@ -335,7 +329,7 @@ def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) ->
                         ("name", "positioner"))
         name = ctx.string(s["name"], f"{p}.name")
         if name in names:
-            raise ctx.err(f"{p}.name", f"duplicate segment name {name!r}; names must be unique")
+            raise ctx.err(f"{p}.name", f"duplicate segment name {_show(name)}; names must be unique")
         names.add(name)
         sched = _schedule(ctx, s["positioner"], f"{p}.positioner", m)
         if kind == "transition":

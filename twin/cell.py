@@ -320,6 +320,9 @@ class Cell:
     segments : tuple of SewSegment | TransitionSegment
     raw : dict
         The parsed YAML document (for tools that rewrite the file).
+    lines : dict of str to int
+        Field path -> 1-based line in ``path`` (:class:`sewtwin.yamlio.YamlDoc`), so errors
+        found after loading (planning, simulation) name the line too.
     """
 
     name: str
@@ -331,6 +334,7 @@ class Cell:
     process: ProcessSpec
     segments: tuple
     raw: dict = field(default_factory=dict)
+    lines: dict = field(default_factory=dict, repr=False, compare=False)
 
 
 def load_cell(path=None) -> Cell:

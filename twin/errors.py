@@ -8,9 +8,12 @@ failure.
 
 from __future__ import annotations
 
+import re
+
 __all__ = [
     "SewTwinError",
     "ConfigError",
+    "OutputError",
     "TrajectoryFileError",
     "PlanningError",
     "ReachabilityError",
@@ -40,11 +43,17 @@ class SewTwinError(Exception):
 
     def __init__(self, message: str, *, file=None, field: str | None = None,
                  line: int | None = None) -> None:
-        self.message = str(message)
+        self.message = _plain_numbers(" ".join(str(message).split()))
         self.file = None if file is None else str(file)
         self.field = field
         self.line = line
         super().__init__(self.one_line())
+
+    def at_line(self, line: int | None) -> "SewTwinError":
+        """Set the 1-based line (e.g. from a cell's line map after the fact); returns self."""
+        self.line = line
+        self.args = (self.one_line(),)
+        return self
 
     def one_line(self) -> str:
         """The error as one line: ``file:line: field: message`` (parts that are known)."""
@@ -59,6 +68,11 @@ class SewTwinError(Exception):
 
 class ConfigError(SewTwinError):
     """A cell file, layout file or other configuration is malformed."""
+
+
+class OutputError(SewTwinError):
+    """An output cannot be written (no permission, disk full, a folder in the way, or it
+    would replace the command's input); nothing was written."""
 
 
 class TrajectoryFileError(ConfigError):
@@ -95,3 +109,12 @@ class HardwareTimeoutError(HardwareError, TimeoutError):
 
 class SafetyError(HardwareError):
     """A command was refused because it would violate a limit; nothing was sent."""
+
+
+# numpy 2 reprs numbers as np.float64(7.0); a message prints the plain number.
+_NP_SCALAR = re.compile(r"np\.(?:float|int|uint|complex)\d*\(([^()]*)\)")
+_NP_BOOL = re.compile(r"np\.(True|False)_")
+
+
+def _plain_numbers(text: str) -> str:
+    return _NP_BOOL.sub(r"\1", _NP_SCALAR.sub(r"\1", text))

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from sewtwin import plan_checks
 from sewtwin.cell import Cell, SewSegment, TransitionSegment
 from sewtwin.errors import PlanningError
 from sewtwin.path.feed import feed_errors, sample_feed
@@ -124,7 +125,18 @@ def plan_cell(cell: Cell, *, feed_method: str | None = None,
 
 def make_plan(cell: Cell, *, feed_method: str | None = None,
               orientation: str | None = None) -> Plan:
-    """Like :func:`plan_cell`, also returning every segment's curve, fit and figures."""
+    """Like :func:`plan_cell`, also returning every segment's curve, fit and figures.
+
+    Caps and the positioner's limits are checked by :mod:`sewtwin.plan_checks` (before the
+    work where they can be); an error about a field of the cell names its line.
+    """
+    with plan_checks.located(cell):
+        plan_checks.precheck(cell)
+        return _make_plan(cell, feed_method=feed_method, orientation=orientation)
+
+
+def _make_plan(cell: Cell, *, feed_method: str | None = None,
+               orientation: str | None = None) -> Plan:
     proc = cell.process
     feed_method = feed_method or proc.feed_method
     orientation = orientation or proc.orientation
@@ -138,6 +150,7 @@ def make_plan(cell: Cell, *, feed_method: str | None = None,
             planned[i] = _plan_transition(cell, i, seg, planned[i - 1], planned[i + 1])
     segs = [planned[i] for i in range(len(cell.segments))]
     _check_continuity(cell, segs)
+    plan_checks.check_planned(cell, segs)
 
     # Stitch the segments end to end in time. Sewing segments keep both ends; transitions
     # hold only interior samples; two seams back to back share the joining sample.
@@ -195,6 +208,7 @@ def _plan_sew(cell: Cell, i: int, seg: SewSegment, feed_method: str,
         raise PlanningError(f"cannot fit the seam: {e}", file=cell.path,
                             field=f"{where}.points_m") from e
     curve = fit.curve
+    plan_checks.check_feed_samples(cell, i, curve.length)
     try:
         samples = sample_feed(curve, proc.V, proc.T, method=feed_method)
     except ValueError as e:
