@@ -6,19 +6,30 @@ default takes the parsed arguments and returns the exit code. Modules import the
 dependencies (pybullet, OpenCV, python-can) inside ``func``, so ``sewtwin --help`` is fast and
 one broken area does not break the others.
 
-Exit codes: 0 success, 1 a check failed (the report says which), 2 bad input (one line
-naming the file, the field and what was expected), 130 interrupted.
+Exit codes: 0 success, 1 a check failed (the report says which) or a fault stopped a
+stream, 2 bad input or an output that cannot be written (one line naming the file, the line,
+the field and what was expected; nothing written), 3 an internal error (a bug: one line; set
+``SEWTWIN_DEBUG=1`` for the traceback and debug log), 130 interrupted (Ctrl-C, at any
+moment; nothing half-written). Usage errors are one line too (``sewtwin plan: error: ...``).
+Python warnings raised during a command are printed as one line each after it, unless the
+command failed with exit 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
+import warnings
 
 from sewtwin.errors import SewTwinError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "EXIT_OK", "EXIT_CHECK_FAILED", "EXIT_BAD_INPUT",
+           "EXIT_INTERNAL", "EXIT_INTERRUPTED"]
+
+EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 # Subcommand name -> module implementing it (in the order shown in --help).
 COMMANDS = {
@@ -29,15 +40,24 @@ COMMANDS = {
 }
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse, with a usage error as one line (the usage itself is in --help)."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {' '.join(message.split())} "
+                                  f"(see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every subcommand that imports cleanly."""
     from sewtwin import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="sewtwin",
         description="Digital twin and hardware link for robotic 3D-template sewing.")
     parser.add_argument("--version", action="version", version=f"sewtwin {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND",
+                                parser_class=_OneLineParser)
     sub.required = True
     for name, modname in COMMANDS.items():
         try:
@@ -53,22 +73,82 @@ def build_parser() -> argparse.ArgumentParser:
 def _unavailable(name, err):
     def run(args) -> int:
         print(f"sewtwin {name}: unavailable: {err}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     return run
 
 
+def _debug() -> bool:
+    return os.environ.get("SEWTWIN_DEBUG", "") not in ("", "0")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``sewtwin`` console script; returns the exit code."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Entry point of the ``sewtwin`` console script; returns the exit code.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments without the program name; None: ``sys.argv[1:]`` (the console script).
+        Then, once the command is done, Ctrl-C is ignored for the last moments of the
+        process (a SIGINT after a complete report must not turn exit 0 into a signal death).
+    """
+    who = "sewtwin"
+    caught: list = []
     try:
-        return int(args.func(args) or 0)
+        if _debug():
+            import logging
+
+            logging.basicConfig(level=logging.DEBUG, format="%(name)s: %(message)s")
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        who = f"sewtwin {args.command}"
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("default")
+            rc = int(args.func(args) or 0)
+        _print_warnings(who, caught)
+        return rc
     except SewTwinError as e:
-        print(f"sewtwin {args.command}: error: {e.one_line()}", file=sys.stderr)
-        return 2
+        print(f"{who}: error: {e.one_line()}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print(f"sewtwin {args.command}: interrupted", file=sys.stderr)
-        return 130
+        print(f"{who}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except MemoryError:
+        print(f"{who}: error: out of memory (the input asks for more than this machine has)",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as e:  # an input or output the command did not expect to fail
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"{who}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as e:  # noqa: BLE001 - a bug: one line for the user, traceback on demand
+        if _debug():
+            raise
+        msg = " ".join(str(e).split())[:300]
+        print(f"{who}: internal error (please report it; SEWTWIN_DEBUG=1 shows the "
+              f"traceback): {type(e).__name__}: {msg}", file=sys.stderr)
+        return EXIT_INTERNAL
+    finally:
+        if argv is None:
+            with _suppress_interrupt():
+                sys.stdout.flush()
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+class _suppress_interrupt:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, typ, *rest):
+        return typ is not None and issubclass(typ, (KeyboardInterrupt, BrokenPipeError))
+
+
+def _print_warnings(who: str, caught) -> None:
+    seen = set()
+    for w in caught or ():
+        text = " ".join(str(w.message).split())
+        if text not in seen:
+            seen.add(text)
+            print(f"{who}: warning: {text}", file=sys.stderr)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -61,6 +61,7 @@ def precheck(cell: Cell) -> None:
     """
     proc = cell.process
     f = cell.path
+    _check_home(cell)
     if proc.V > MAX_NEEDLE_SPEED_M_PER_S:
         fld = "process.feed_m_per_s" if "feed_m_per_s" in cell.raw.get("process", {}) \
             else "process.needle_rate_per_min"
@@ -106,6 +107,24 @@ def precheck(cell: Cell) -> None:
             f"the program would take about {total:.3g} samples, more than {MAX_SAMPLES}: "
             f"{big[2]} at V T = {step:.3g} m per sample (sampling_time_s {proc.T:.6g} s, "
             f"feed {proc.V:.6g} m/s)", file=f, field=fld)
+
+
+def _check_home(cell: Cell) -> None:
+    """``arm.home_rad`` has one angle per movable joint of the arm's URDF (when it reads)."""
+    home = cell.arm.home
+    if home is None:
+        return
+    from sewtwin.sim.chain import read_chain  # XML and numpy only: no pybullet here
+    from sewtwin.sim.scene import resolve_urdf
+
+    try:
+        chain = read_chain(resolve_urdf(cell.arm.urdf, cell.path), cell.arm.flange_link)
+    except ConfigError:
+        return  # the URDF itself is simulate's to report (plan does not need it)
+    if len(home) != chain.n:
+        raise ConfigError(f"expected {chain.n} joint angles (the movable joints of the arm up "
+                          f"to {cell.arm.flange_link!r}), got {len(home)}", file=cell.path,
+                          field="arm.home_rad")
 
 
 def check_feed_samples(cell: Cell, i: int, curve_length: float) -> None:

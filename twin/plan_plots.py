@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sewtwin.fileio import atomic_write
+
 __all__ = ["plot_feed_methods", "plot_orientation_methods", "plot_plan"]
 
 
@@ -41,7 +43,8 @@ def _seam_figure(cell, out_dir, filename: str, variants, draw, decorate) -> Path
         decorate(ax, name)
         ax.legend(loc="best")
     path = Path(out_dir) / filename
-    fig.savefig(path, dpi=110)
+    with atomic_write(path, "wb") as f:  # whole or absent
+        fig.savefig(f, format="png", dpi=110)
     plt.close(fig)
     return path
 
@@ -146,6 +149,7 @@ def plot_plan(plan, out_dir) -> Path:
     ax.legend(loc="upper left")
     ax.set_title(f"cell '{plan.cell.name}': needle path and key frames in pbase")
     path = Path(out_dir) / "plan_pbase.png"
-    fig.savefig(path, dpi=110)
+    with atomic_write(path, "wb") as f:  # whole or absent
+        fig.savefig(f, format="png", dpi=110)
     plt.close(fig)
     return path

@@ -12,6 +12,10 @@
 - ``path3d.png``: the needle path on the template (pbase) with the key frames;
 - ``snapshot.png``: the cell rendered by the twin's camera;
 - ``trajectory.csv``: the executed (time-scaled) trajectory with q1..qN.
+
+The folder is whole or absent: it is built as a temporary sibling and renamed into place
+(:func:`sewtwin.fileio.atomic_folder`); an older report there is replaced as a whole, and a
+folder holding anything else is refused (:func:`is_report_folder`).
 """
 
 from __future__ import annotations
@@ -21,12 +25,24 @@ from pathlib import Path
 
 import numpy as np
 
-from sewtwin.fileio import atomic_write
+from sewtwin.fileio import atomic_folder, atomic_write
 
-__all__ = ["write_report", "FIGURES"]
+__all__ = ["write_report", "is_report_folder", "FIGURES", "REPORT_FILES"]
 
 FIGURES = ("speed.png", "quaternion.png", "joints.png", "tracking.png", "stitch.png",
            "path3d.png", "snapshot.png")
+#: Every file a report folder may hold.
+REPORT_FILES = ("metrics.json", "trajectory.csv") + FIGURES
+
+
+def is_report_folder(path) -> bool:
+    """Whether the folder ``path`` is empty or holds only an older report's files.
+
+    Only such a folder may be replaced by a new report (``--out .`` must never remove the
+    files of the current folder).
+    """
+    names = {p.name for p in Path(path).iterdir()}
+    return not names or ("metrics.json" in names and names <= set(REPORT_FILES))
 
 
 def _plt():
@@ -76,18 +92,30 @@ def write_report(result, out_dir) -> list[Path]:
     ----------
     result : sewtwin.sim.simulate.SimResult
     out_dir : path-like
-        Created if missing.
+        Created if missing (with its parents); an older report there is replaced whole.
 
     Returns
     -------
     list of Path
-        The files written.
+        The files written (in ``out_dir``).
+
+    Raises
+    ------
+    sewtwin.errors.OutputError
+        ``out_dir`` is a file or a folder holding other files, or it cannot be written;
+        ``out_dir`` is then left as it was.
     """
+    final = Path(out_dir)
+    with atomic_folder(final, replaceable=is_report_folder) as tmp:
+        written = _write_files(result, tmp)
+    return [final / f.name for f in written]
+
+
+def _write_files(result, out: Path) -> list[Path]:
+    """Write every report file into the folder ``out``; return their paths."""
     from scipy.spatial.transform import Rotation
 
     plt = _plt()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     tr, s, rec = result.trajectory, result.series, result.recording
     V = result.cell.process.V
     d = result.cell.process.d

@@ -39,12 +39,17 @@ def run(args: argparse.Namespace) -> int:
     from sewtwin.cell import load_cell
     from sewtwin.plan import make_plan
 
+    from sewtwin.fileio import check_output
+
     out = Path(args.out)
     if out.suffix.lower() not in (".csv", ".json"):
         raise ConfigError("expected an output file ending in .csv or .json", file=out,
                           field="--out")
-    if not out.parent.exists():
-        raise ConfigError("the output folder does not exist", file=out, field="--out")
+    # before any work: the output must be writable and must not replace the cell
+    check_output(out, inputs=[args.cell])
+    if args.plot:
+        check_output(args.plot, inputs=[args.cell], folder=True,
+                     replaceable=lambda p: True)  # figures go beside whatever is there
     cell = load_cell(args.cell)
     plan = make_plan(cell, feed_method=args.feed_method, orientation=args.orientation)
     traj = plan.trajectory

@@ -36,13 +36,14 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Simulate, write the report, print the checks. Returns the exit code."""
-    import numpy as np
-    from tqdm import tqdm
-
     from sewtwin.cell import load_cell
-    from sewtwin.report import write_report
-    from sewtwin.sim.simulate import simulate
+    from sewtwin.fileio import check_output
+    from sewtwin.report import is_report_folder
 
+    # before any work: the report folder must be new, empty or an older report, writable,
+    # and must not hold the inputs
+    check_output(args.out, inputs=[args.cell, args.trajectory], folder=True,
+                 replaceable=is_report_folder)
     cell = load_cell(args.cell)
     traj = None
     if args.trajectory is not None:
@@ -53,6 +54,17 @@ def run(args: argparse.Namespace) -> int:
         from sewtwin.plan import plan_cell
 
         traj = plan_cell(cell)
+    return _simulate_and_report(args, cell, traj)
+
+
+def _simulate_and_report(args, cell, traj) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from sewtwin.plan_checks import located
+    from sewtwin.report import write_report
+    from sewtwin.sim.simulate import simulate
+
     # one bar step per stage, then one per executed sample (1 kHz)
     n_samples = int(np.floor((traj.t[-1] - traj.t[0]) * 1000 + 1e-9)) + 1
     bar = tqdm(total=len(_STAGES) + n_samples, desc="simulate", unit="step",
@@ -64,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
         bar.update(n)
 
     try:
-        result = simulate(cell, traj, mode=args.mode, gui=args.gui, progress=progress)
+        with located(cell):  # errors about a field of the cell name its line
+            result = simulate(cell, traj, mode=args.mode, gui=args.gui, progress=progress)
     finally:
         bar.close()
     files = write_report(result, args.out)

@@ -13,7 +13,6 @@ frame (``base``) to a target link frame: ``T_base_link(q)``. Units: m, rad.
 
 from __future__ import annotations
 
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from sewtwin.errors import ConfigError
+from sewtwin.sim.urdfread import read_urdf
 
 __all__ = ["ChainJoint", "Chain", "read_chain"]
 
@@ -234,16 +234,11 @@ def read_chain(urdf_path, tip_link: str) -> Chain:
     Raises
     ------
     ConfigError
-        Unreadable or malformed URDF, or no link ``tip_link``.
+        Unreadable or malformed URDF (:func:`sewtwin.sim.urdfread.read_urdf`), or no link
+        ``tip_link``.
     """
     path = Path(urdf_path)
-    try:
-        root = ET.parse(path).getroot()
-    except (OSError, ET.ParseError) as e:
-        raise ConfigError(f"cannot read the URDF ({e.__class__.__name__}: {e})",
-                          file=path) from e
-    if root.tag != "robot":
-        raise ConfigError(f"expected a <robot> root element, got <{root.tag}>", file=path)
+    root = read_urdf(path).root  # validated: one line per problem, with the URDF's line
     links = [ln.get("name") for ln in root.findall("link")]
     if tip_link not in links:
         raise ConfigError(f"no link named {tip_link!r}; links are {', '.join(links)}",

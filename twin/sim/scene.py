@@ -42,8 +42,10 @@ def resolve_urdf(spec: str, cell_file=None) -> Path:
     Parameters
     ----------
     spec : str
-        ``builtin:NAME`` (the shipped ``urdf`` package), ``pybullet_data:NAME`` (pybullet's
-        data folder) or a path (relative paths are taken relative to the cell file).
+        ``builtin:NAME`` (a file of the shipped ``urdf`` package), ``pybullet_data:NAME``
+        (pybullet's data folder) or a path (relative paths are taken relative to the cell
+        file). ``NAME`` must stay inside its folder (``builtin:/etc/passwd`` and
+        ``builtin:../x`` are refused).
     cell_file : path-like, optional
         The cell file, for error messages and relative paths.
 
@@ -54,22 +56,51 @@ def resolve_urdf(spec: str, cell_file=None) -> Path:
     Raises
     ------
     ConfigError
-        The file does not exist.
+        The name leaves its folder, or the file does not exist, is a folder or is not a
+        regular file.
     """
-    if spec.startswith("builtin:"):
-        path = Path(str(importlib.resources.files("sewtwin.urdf"))) / spec[len("builtin:"):]
-    elif spec.startswith("pybullet_data:"):
-        import pybullet_data
+    def refuse(msg: str) -> ConfigError:
+        return ConfigError(msg, file=cell_file, field="arm.urdf")
 
-        path = Path(pybullet_data.getDataPath()) / spec[len("pybullet_data:"):]
+    for prefix in ("builtin:", "pybullet_data:"):
+        if not spec.startswith(prefix):
+            continue
+        name = spec[len(prefix):]
+        if prefix == "builtin:":
+            folder = Path(str(importlib.resources.files("sewtwin.urdf")))
+        else:
+            import pybullet_data
+
+            folder = Path(pybullet_data.getDataPath())
+        path = folder / name
+        inside = not Path(name).is_absolute() and ".." not in Path(name).parts and \
+            folder.resolve() in path.resolve().parents
+        if not inside:
+            shipped = ", ".join(sorted(p.name for p in folder.glob("*.urdf")))[:200]
+            raise refuse(f"{spec[:80]!r} leaves the {prefix[:-1]} folder; expected "
+                         f"{prefix}NAME with NAME a file in it"
+                         + (f" ({shipped})" if prefix == "builtin:" else ""))
+        break
     else:
         path = Path(spec)
         if not path.is_absolute() and cell_file is not None:
             path = Path(cell_file).parent / path
+    if path.is_dir():
+        raise refuse(f"URDF {str(path)!r} is a folder; expected a URDF file")
+    if not path.exists():
+        raise refuse(f"URDF file {str(path)!r} not found (from {spec!r})")
     if not path.is_file():
-        raise ConfigError(f"URDF file {str(path)!r} not found (from {spec!r})",
-                          file=cell_file, field="arm.urdf")
+        raise refuse(f"URDF {str(path)!r} is not a regular file (a device or a pipe)")
     return path
+
+
+def _cell_error(cell, field: str, message: str) -> ConfigError:
+    """A ConfigError about a field of the cell file, with its line where known."""
+    from sewtwin.yamlio import field_line
+
+    lines = getattr(cell, "lines", None) or {}
+    return ConfigError(message, file=getattr(cell, "path", None), field=field,
+                       line=field_line(lines, field) if lines else None)
 
 
 class Scene:
@@ -91,8 +122,9 @@ class Scene:
     """
 
     def __init__(self, cell, gui: bool = False, *, time_step: float = 1e-3) -> None:
-        import pybullet as p
+        from sewtwin.sim.quiet import captured_output, import_pybullet
 
+        p = import_pybullet()  # without its "pybullet build time" line
         self._p = p
         self.cell = cell
         self.time_step = float(time_step)
@@ -105,14 +137,27 @@ class Scene:
         self.T_world_temp = np.asarray(cell.T_world_temp, dtype=float)
 
         # ---- arm: kinematics first (clear errors before pybullet sees the file)
-        src = resolve_urdf(arm.urdf, cell_file)
+        try:
+            src = resolve_urdf(arm.urdf, cell_file)
+        except ConfigError as e:
+            raise _cell_error(cell, "arm.urdf", e.message) from None
         self.arm_urdf_source = src
         try:
             chain = read_chain(src, arm.flange_link)
         except ConfigError as e:
+            if e.field != "arm.flange_link" and e.line is not None:
+                # a malformed URDF: its own file and line say where; and which cell uses it
+                ref = _cell_error(cell, "arm.urdf", "")
+                ref = ref.file + (f":{ref.line}" if ref.line else "") if ref.file else "the cell"
+                raise ConfigError(f"{e.message} (the arm.urdf of {ref})", file=e.file,
+                                  line=e.line, field=e.field) from None
             # name the cell file and its field; the URDF goes into the message
             field = "arm.flange_link" if e.field == "arm.flange_link" else "arm.urdf"
-            raise ConfigError(f"{src}: {e.message}", file=cell_file, field=field) from e
+            raise _cell_error(cell, field, f"{src}: {e.message}") from e
+        if arm.home is not None and len(arm.home) != chain.n:
+            raise _cell_error(cell, "arm.home_rad",
+                              f"expected {chain.n} joint angles (the movable joints of "
+                              f"{src.name} up to {arm.flange_link!r}), got {len(arm.home)}")
         revolute = [j for j in chain.movable if j.kind in ("revolute", "continuous")]
         if len(revolute) < 6:
             raise ConfigError(
@@ -156,12 +201,14 @@ class Scene:
 
                 warnings.warn("no display: --gui ignored, running pybullet DIRECT", stacklevel=2)
         self.gui = mode == p.GUI
-        self.client = p.connect(mode)
-        try:
-            self._load(load_path, tmp, cell_file)
-        except BaseException:
-            self.close()
-            raise
+        # pybullet's C code prints to the terminal while connecting and loading: to the log
+        with captured_output("pybullet connect and load"):
+            self.client = p.connect(mode)
+            try:
+                self._load(load_path, tmp, cell_file)
+            except BaseException:
+                self.close()
+                raise
 
     # ------------------------------------------------------------------ loading
     def _load(self, arm_path: Path, tmp: Path, cell_file) -> None:
