@@ -12,7 +12,6 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sewtwin import yamlio
 from sewtwin.errors import ConfigError
 from sewtwin.yamlio import field_line, load_yaml, parse_yaml
 
