@@ -91,7 +91,10 @@ def main(argv: list[str] | None = None) -> int:
         Then, once the command is done, Ctrl-C is ignored for the last moments of the
         process (a SIGINT after a complete report must not turn exit 0 into a signal death).
     """
-    who = "sewtwin"
+    # Named from argv before the parser exists, so a Ctrl-C while it is built (slow on a
+    # busy machine) still names the command.
+    words = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    who = f"sewtwin {words[0]}" if words and words[0] in COMMANDS else "sewtwin"
     caught: list = []
     try:
         if _debug():
