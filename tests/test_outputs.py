@@ -283,7 +283,7 @@ def test_ctrl_c_while_building_the_parser(monkeypatch, capsys):
 
     monkeypatch.setattr(cli, "build_parser", interrupted)
     rc, lines = _run_main(["plan", "--out", "x.csv"], capsys)
-    assert rc == 130 and lines == ["sewtwin: interrupted"]
+    assert rc == 130 and lines == ["sewtwin plan: interrupted"]
 
 
 def test_ctrl_c_during_plan_is_130_one_line_nothing_written(tmp_path, monkeypatch, capsys):
