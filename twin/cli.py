@@ -114,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"{who}: interrupted", file=sys.stderr)
+        if argv is None:
+            _exit_interrupted()
         return EXIT_INTERRUPTED
     except MemoryError:
         print(f"{who}: error: out of memory (the input asks for more than this machine has)",
@@ -135,6 +137,21 @@ def main(argv: list[str] | None = None) -> int:
             with _suppress_interrupt():
                 sys.stdout.flush()
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _exit_interrupted() -> None:
+    """End the console script with exit code 130 now.
+
+    CPython remembers a KeyboardInterrupt that passed through an import (or other C-level
+    code) even when it is caught later, and then ends the process by SIGINT (returncode -2)
+    instead of the status returned; the contract is exit 130. Outputs are written
+    atomically, so nothing is left half-written by skipping the interpreter's shutdown.
+    """
+    with _suppress_interrupt():
+        sys.stdout.flush()
+    with _suppress_interrupt():
+        sys.stderr.flush()
+    os._exit(EXIT_INTERRUPTED)
 
 
 class _suppress_interrupt:
