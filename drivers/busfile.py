@@ -27,8 +27,6 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
 from sewtwin.errors import ConfigError
 
 __all__ = ["AxisConfig", "BusConfig", "HostLoss", "SdoWrite", "load_bus", "HAT_BUS",
@@ -320,63 +318,16 @@ def _angle(text: str) -> float:
         raise ValueError(text) from None
 
 
-def _line_map(node, fp: str = "", out: dict | None = None) -> dict:
-    out = {} if out is None else out
-    if node is None:
-        return out
-    out.setdefault(fp, node.start_mark.line + 1)
-    if isinstance(node, yaml.MappingNode):
-        seen = set()
-        for k, v in node.value:
-            key = str(k.value)
-            sub = f"{fp}.{key}" if fp else key
-            if sub in seen:
-                raise ConfigError(f"duplicate key '{key}'", line=k.start_mark.line + 1,
-                                  field=sub)
-            seen.add(sub)
-            out[sub] = v.start_mark.line + 1
-            out[sub + ":key"] = k.start_mark.line + 1
-            _line_map(v, sub, out)
-    elif isinstance(node, yaml.SequenceNode):
-        for i, v in enumerate(node.value):
-            sub = f"{fp}[{i}]"
-            out[sub] = v.start_mark.line + 1
-            _line_map(v, sub, out)
-    return out
-
-
 def _read_yaml(path: Path) -> tuple[dict, dict]:
-    """Parsed document and field -> line map (size-capped, no aliases, no duplicate keys)."""
-    try:
-        size = path.stat().st_size
-        if size > MAX_BUS_FILE_BYTES:
-            raise ConfigError(f"file is {size} bytes; expected a bus file under "
-                              f"{MAX_BUS_FILE_BYTES} bytes", file=path)
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"cannot read bus file ({e.__class__.__name__}: {e})",
-                          file=path) from e
-    try:
-        for tok in yaml.scan(text, Loader=yaml.SafeLoader):
-            if isinstance(tok, (yaml.AliasToken, yaml.AnchorToken)):
-                raise ConfigError("anchors and aliases are not allowed in a bus file",
-                                  file=path, line=tok.start_mark.line + 1)
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-        try:
-            lines = _line_map(node)
-        except ConfigError as e:
-            raise ConfigError(e.message, file=path, line=e.line, field=e.field) from None
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        raise ConfigError(f"not valid YAML: {getattr(e, 'problem', None) or e}", file=path,
-                          line=mark.line + 1 if mark else None) from None
-    except RecursionError:
-        raise ConfigError("nested too deeply", file=path) from None
-    if not isinstance(doc, dict):
+    """Parsed document and field -> line map, through the shared safe reader (size, nesting
+    and alias-expansion caps, duplicate keys refused)."""
+    from sewtwin.yamlio import load_yaml
+
+    doc = load_yaml(path, what="bus", max_bytes=MAX_BUS_FILE_BYTES)
+    if not isinstance(doc.data, dict):
         raise ConfigError("expected a mapping with 'nodes' (and optionally 'format', "
                           "'master', 'defaults')", file=path, line=1)
-    return doc, lines
+    return doc.data, doc.lines
 
 
 _TOP = ("format", "version", "master", "defaults", "nodes")

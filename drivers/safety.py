@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 from scipy.interpolate import PchipInterpolator
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -94,11 +93,11 @@ class JointLimits:
         ConfigError
             Unreadable file, missing or non-numeric fields (naming the field path).
         """
+        from sewtwin.yamlio import load_yaml
+
         path = Path(path)
-        try:
-            doc = yaml.safe_load(path.read_text())
-        except (OSError, yaml.YAMLError) as e:
-            raise ConfigError(f"cannot read limits file: {e}", file=path) from e
+        ydoc = load_yaml(path, what="limits")
+        doc = ydoc.data
         if not isinstance(doc, dict) or not isinstance(doc.get("joints"), list) or not doc["joints"]:
             raise ConfigError("expected a mapping with a non-empty 'joints' list", file=path,
                               field="joints")
@@ -107,13 +106,12 @@ class JointLimits:
         names = []
         for i, j in enumerate(doc["joints"]):
             if not isinstance(j, dict):
-                raise ConfigError("expected a mapping", file=path, field=f"joints[{i}]")
+                raise ydoc.error(f"joints[{i}]", "expected a mapping")
             names.append(str(j.get("name", f"q{i + 1}")))
             for key in cols:
                 v = j.get(key)
                 if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-                    raise ConfigError(f"expected a finite number, got {v!r}", file=path,
-                                      field=f"joints[{i}].{key}")
+                    raise ydoc.error(f"joints[{i}].{key}", f"expected a finite number, got {v!r}")
                 cols[key].append(float(v))
         try:
             return cls(*(np.array(cols[k]) for k in cols), names=tuple(names))

@@ -63,7 +63,7 @@ def test_malformed_bus_file_is_one_line_with_file_line_and_field(tmp_path, old, 
 
 @pytest.mark.parametrize("text, expect", [
     ("nodes: [1, 2]\n", "nodes: expected a mapping"),
-    ("a: &x 1\nnodes: {j: {role: arm, dbc_slot: 1, node_id: 1}}\n", "aliases"),
+    ("a: &a [*a]\nnodes: {j: {role: arm, dbc_slot: 1, node_id: 1}}\n", "alias"),
     ("nodes:\n  j: {role: arm, dbc_slot: 1, node_id: 1}\n  j: {role: arm, dbc_slot: 2}\n",
      "duplicate key"),
     ("nodes:\n  j: {role: arm, index: 2, dbc_slot: 1, node_id: 1}\n", "numbered 1..1"),
@@ -73,7 +73,7 @@ def test_malformed_bus_file_is_one_line_with_file_line_and_field(tmp_path, old, 
     ("nodes:\n  j: {role: arm, dbc_slot: 1, sdo: [{index: 0x6060, value: 1}]}\n",
      "written by sewtwin itself"),
     ("nodes: {j: {role: arm, dbc_slot: 1, eds: nosuch.eds}}\n", "not found"),
-    ("nodes: {j: [1, 2\n", "not valid YAML"),
+    ("nodes: {j: [1, 2\n", "bus.yaml:"),
 ])
 def test_structural_mistakes_are_refused(tmp_path, text, expect):
     with pytest.raises(ConfigError) as e:
