@@ -185,6 +185,10 @@ def _ease_lengths(interp, t0: float, t1: float, acceleration, ease: bool) -> tup
         v = np.abs(np.atleast_1d(d(tt)))[: len(amax)]
         # smoothstep's rate changes at most 1.5 / T: keep that term within a third of amax
         need = float(np.max(4.5 * v / amax)) if v.size else 0.0
+        if not need <= 600.0:
+            raise SafetyError(f"refused before the first frame: the trajectory starts or ends "
+                              f"moving so fast that easing it from or to rest would take "
+                              f"{need:.3g} s (speed {float(np.max(v)):.6g} per s)")
         out.append(0.0 if need < 1e-9 else max(0.05, need))
     return out[0], out[1]
 

@@ -254,8 +254,12 @@ def stream_values(trajectory, protocol: Protocol) -> tuple[np.ndarray, dict]:
                 d = stitch_length_of(trajectory)
             except ValueError:
                 d = 1.0
-            prof = needle_profile(trajectory.t, trajectory.sewing, trajectory.needle_rate,
-                                  trajectory.segment, penetration=pen, d=d)
+            try:
+                prof = needle_profile(trajectory.t, trajectory.sewing, trajectory.needle_rate,
+                                      trajectory.segment, penetration=pen, d=d)
+            except ValueError as e:
+                raise ConfigError(f"cannot build the needle shaft angle: {e}",
+                                  field="needle_rate") from e
             exact[j] = prof
             cols.append(prof(trajectory.t))
     if protocol.axes is None and n_arm != caps.n_values:
@@ -372,6 +376,17 @@ class Streamer:
                               f"{self.config.max_commands} (StreamConfig.max_commands); "
                               f"nothing sent", field="t")
         t0_traj = float(t[0])
+        # Samples outside the position limits are refused before resampling (PCHIP keeps
+        # every command between its two samples, so the samples bound the commands).
+        lim = self.limits
+        outside = (values < lim.lower - 1e-9) | (values > lim.upper + 1e-9)
+        for j, fn in (exact or {}).items():
+            outside[:, j] = False
+        if outside.any():
+            i, j = np.argwhere(outside)[0]
+            raise SafetyError(f"refused before the first frame: {lim.names[j]} sample {i} "
+                              f"(t={t[i]:.6g} s): position {values[i, j]:.6g} {lim.units[j]} "
+                              f"outside [{lim.lower[j]:.6g}, {lim.upper[j]:.6g}]")
         t = t[0] + (t - t[0]) * time_scale
         period = self.config.period
         speed = None
