@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import importlib.resources
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -92,6 +93,10 @@ def resolve_urdf(spec: str, cell_file=None) -> Path:
     if not path.is_file():
         raise refuse(f"URDF {str(path)!r} is not a regular file (a device or a pipe)")
     return path
+
+
+class _PybulletLoadError(ConfigError):
+    """pybullet refused a URDF that passed our checks (its reasons are in its output)."""
 
 
 def _cell_error(cell, field: str, message: str) -> ConfigError:
@@ -202,13 +207,22 @@ class Scene:
                 warnings.warn("no display: --gui ignored, running pybullet DIRECT", stacklevel=2)
         self.gui = mode == p.GUI
         # pybullet's C code prints to the terminal while connecting and loading: to the log
-        with captured_output("pybullet connect and load"):
-            self.client = p.connect(mode)
-            try:
-                self._load(load_path, tmp, cell_file)
-            except BaseException:
-                self.close()
-                raise
+        try:
+            with captured_output("pybullet connect and load"):
+                self.client = p.connect(mode)
+                try:
+                    self._load(load_path, tmp, cell_file)
+                except BaseException:
+                    self.close()
+                    raise
+        except _PybulletLoadError as e:
+            # what pybullet printed says why (its exception only says "Cannot load")
+            from sewtwin.sim.quiet import last_output
+
+            said = [m.strip() for m in re.split(r"b3\w+\[[^\]]*\]:|\n", last_output())
+                    if m.strip() and "build time" not in m]
+            why = f"; pybullet says: {' '.join(said)[:240]}" if said else ""
+            raise _cell_error(cell, "arm.urdf", f"{e.message}{why}") from None
 
     # ------------------------------------------------------------------ loading
     def _load(self, arm_path: Path, tmp: Path, cell_file) -> None:
@@ -221,8 +235,8 @@ class Scene:
                                      useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
                                      physicsClientId=c)
         except p.error as e:
-            raise ConfigError(f"pybullet cannot load the arm URDF ({e})", file=cell_file,
-                              field="arm.urdf") from e
+            raise _PybulletLoadError(f"pybullet cannot load the arm URDF {arm_path.name} "
+                                     f"({e})", file=cell_file, field="arm.urdf") from e
         self.arm_joint_indices, self.arm_link_names = self._joint_map(self.arm_id)
         names = {v: k for k, v in self.arm_link_names.items()}
         self.flange_link_index = names[self.cell.arm.flange_link]

@@ -65,6 +65,26 @@ class SimResult:
         return all(c.passed for c in self.checks)
 
 
+#: Most physics steps of one run (1 kHz: 1000 s of program), checked before the run.
+MAX_RUN_STEPS = 1_000_000
+
+
+def _check_run_length(ttraj, timing, cell) -> None:
+    """Refuse a run the time scaling stretched past :data:`MAX_RUN_STEPS` (e.g. a URDF
+    whose effort limit is 1e-9 N m slows every node a billionfold)."""
+    from sewtwin.errors import PlanningError
+
+    duration = float(ttraj.t[-1] - ttraj.t[0])
+    if not np.isfinite(duration) or duration * 1000.0 > MAX_RUN_STEPS:
+        worst = max(timing.slowdowns, key=lambda sd: sd["factor"], default=None)
+        why = "" if worst is None else (f" ({worst['joint']} {worst['reason']}, slowed "
+                                        f"x{worst['factor']:.3g})")
+        raise PlanningError(f"the arm's limits stretch the program to {duration:.4g} s"
+                            f"{why}: more than {MAX_RUN_STEPS / 1000:g} s of physics at 1 kHz; "
+                            f"check the URDF's velocity and effort limits",
+                            file=getattr(cell, "path", None), field="arm.urdf")
+
+
 def _segment_gradient(traj, values: np.ndarray) -> np.ndarray:
     """d(values)/dt per node, differenced inside each segment (schedules kink at borders)."""
     out = np.zeros_like(values)
@@ -214,6 +234,7 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
         t1 = time.perf_counter()
         timing = time_scale(sc, traj, ik.q, velocity_limits=velocity_limits)
         ttraj = timing.trajectory
+        _check_run_length(ttraj, timing, cell)
         timings["timing_s"] = time.perf_counter() - t1
         tick("timing")
         t1 = time.perf_counter()

@@ -12,9 +12,12 @@ Checked: a regular file of at most :data:`MAX_URDF_BYTES`; well-formed XML with 
 links exist; every ``<origin>`` has three finite ``xyz`` and ``rpy`` numbers; axes are
 finite and non-zero; limits are finite numbers with ``lower < upper`` (``lower == upper``
 is refused: a joint that cannot move is a ``fixed`` joint), ``velocity > 0`` and
-``effort > 0`` where given; inertial masses finite and >= 0, inertia entries finite with
-non-negative diagonal; geometry sizes finite and >= 0; dynamics damping and friction finite
-and >= 0.
+``effort > 0`` where given, and a revolute or prismatic joint has a ``<limit>``; an
+``<inertial>`` has a finite mass >= 0 and all six inertia entries, finite, with a
+non-negative diagonal; a ``<geometry>`` holds one shape with its sizes (finite, >= 0) and a
+mesh file that exists beside the URDF (``package://`` names are left to pybullet); dynamics
+damping and friction are finite and >= 0. What pybullet still refuses is reported with
+what pybullet printed.
 """
 
 from __future__ import annotations
@@ -181,25 +184,60 @@ def _check_links(doc: UrdfDoc) -> None:
         seen[name] = ln
         where = f"link '{name}'"
         for inert in ln.findall("inertial"):
-            m = inert.find("mass")
-            if m is not None:
-                _number(doc, m, "value", f"{where} inertial.mass", lo=0.0, unit="kg")
-            i = inert.find("inertia")
-            if i is not None:
-                for a in ("ixx", "iyy", "izz"):
-                    _number(doc, i, a, f"{where} inertia.{a}", lo=0.0, unit="kg m^2")
-                for a in ("ixy", "ixz", "iyz"):
-                    _number(doc, i, a, f"{where} inertia.{a}")
+            _check_inertial(doc, inert, where)
         for geo in ln.iter("geometry"):
-            for shape in geo:
-                for a in ("radius", "length"):
-                    _number(doc, shape, a, f"{where} {shape.tag}.{a}", lo=0.0, unit="m")
-                for a, n in (("size", 3), ("scale", 3)):
-                    vals = _vector(doc, shape, a, n, f"{where} {shape.tag}.{a}")
-                    if a == "size" and vals is not None and min(vals) < 0:
-                        raise doc.error(shape, f"{where} box.size",
-                                        f"expected sizes >= 0 m, got {shape.get(a)!r}")
+            _check_geometry(doc, geo, where)
     doc.link_names = set(seen)
+
+
+def _check_inertial(doc: UrdfDoc, inert, where: str) -> None:
+    m = inert.find("mass")
+    if m is None or m.get("value") is None:
+        raise doc.error(inert if m is None else m, f"{where} inertial.mass",
+                        "an <inertial> needs <mass value=...> (kg)")
+    _number(doc, m, "value", f"{where} inertial.mass", lo=0.0, unit="kg")
+    i = inert.find("inertia")
+    entries = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
+    if i is None or any(i.get(a) is None for a in entries):
+        raise doc.error(inert if i is None else i, f"{where} inertia",
+                        "an <inertial> needs <inertia ixx ixy ixz iyy iyz izz> (kg m^2)")
+    for a in entries:
+        diag = a in ("ixx", "iyy", "izz")
+        _number(doc, i, a, f"{where} inertia.{a}", lo=0.0 if diag else None,
+                unit="kg m^2" if diag else "")
+
+
+_SHAPE_ATTRS = {"box": ("size",), "cylinder": ("radius", "length"), "sphere": ("radius",),
+                "capsule": ("radius", "length"), "mesh": ("filename",)}
+
+
+def _check_geometry(doc: UrdfDoc, geo, where: str) -> None:
+    shapes = list(geo)
+    if len(shapes) != 1:
+        raise doc.error(geo, f"{where} geometry", f"expected one shape (box, cylinder, "
+                                                  f"sphere or mesh), got {len(shapes)}")
+    shape = shapes[0]
+    field = f"{where} {shape.tag}"
+    if shape.tag not in _SHAPE_ATTRS:
+        raise doc.error(shape, field, f"expected box, cylinder, sphere, capsule or mesh, "
+                                      f"got <{shape.tag}>")
+    for a in _SHAPE_ATTRS[shape.tag]:
+        if shape.get(a) is None:
+            raise doc.error(shape, f"{field}.{a}", f"a <{shape.tag}> needs {a}=...")
+    for a in ("radius", "length"):
+        _number(doc, shape, a, f"{field}.{a}", lo=0.0, unit="m")
+    for a in ("size", "scale"):
+        vals = _vector(doc, shape, a, 3, f"{field}.{a}")
+        if a == "size" and vals is not None and min(vals) < 0:
+            raise doc.error(shape, f"{field}.size", f"expected sizes >= 0 m, got "
+                                                    f"{shape.get(a)!r}")
+    if shape.tag == "mesh":
+        name = shape.get("filename")
+        if "://" not in name:  # package:// and other schemes are pybullet's to find
+            mesh = Path(name) if Path(name).is_absolute() else doc.path.parent / name
+            if not mesh.is_file():
+                raise doc.error(shape, f"{field}.filename", f"mesh file {name[:80]!r} not "
+                                                            f"found (beside the URDF)")
 
 
 _TYPES = ("revolute", "continuous", "prismatic", "fixed", "floating", "planar")
@@ -233,6 +271,9 @@ def _check_joints(doc: UrdfDoc) -> None:
             if v is not None and kind != "fixed" and not any(v):
                 raise doc.error(ax, f"{where} axis.xyz", "expected a non-zero axis")
         lim = j.find("limit")
+        if lim is None and kind in ("revolute", "prismatic"):
+            raise doc.error(j, f"{where} limit", f"a {kind} joint needs <limit lower upper "
+                                                 f"effort velocity>")
         if lim is not None:
             _check_limit(doc, lim, where, kind)
         dyn = j.find("dynamics")
