@@ -91,7 +91,10 @@ def main(argv: list[str] | None = None) -> int:
         Then, once the command is done, Ctrl-C is ignored for the last moments of the
         process (a SIGINT after a complete report must not turn exit 0 into a signal death).
     """
-    who = "sewtwin"
+    # Named from argv before the parser exists, so a Ctrl-C while it is built (slow on a
+    # busy machine) still names the command.
+    words = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    who = f"sewtwin {words[0]}" if words and words[0] in COMMANDS else "sewtwin"
     caught: list = []
     try:
         if _debug():
@@ -111,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"{who}: interrupted", file=sys.stderr)
+        if argv is None:
+            _exit_interrupted()
         return EXIT_INTERRUPTED
     except MemoryError:
         print(f"{who}: error: out of memory (the input asks for more than this machine has)",
@@ -132,6 +137,21 @@ def main(argv: list[str] | None = None) -> int:
             with _suppress_interrupt():
                 sys.stdout.flush()
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _exit_interrupted() -> None:
+    """End the console script with exit code 130 now.
+
+    CPython remembers a KeyboardInterrupt that passed through an import (or other C-level
+    code) even when it is caught later, and then ends the process by SIGINT (returncode -2)
+    instead of the status returned; the contract is exit 130. Outputs are written
+    atomically, so nothing is left half-written by skipping the interpreter's shutdown.
+    """
+    with _suppress_interrupt():
+        sys.stdout.flush()
+    with _suppress_interrupt():
+        sys.stderr.flush()
+    os._exit(EXIT_INTERRUPTED)
 
 
 class _suppress_interrupt:
