@@ -34,7 +34,8 @@ ODD_TOKENS = ["1" + "0" * 400, "1" + "0" * 5000, "1e-4", ".nan", "0x1F", "-" * 5
               "&a [*a]", "*nope", "!!python/object:os.system", "{", "]", "'", "1e-9",
               "1.0e+300", "-3.0", "~", "yes", "0o17", "<<: *x"]
 SCALES = [1e-12, 1e-3, -1.0, 0.0, 10.0, 1e6, 1e12]
-SETTINGS = settings(derandomize=True, deadline=None, max_examples=examples(90),
+SETTINGS = settings(derandomize=True, database=None, deadline=None,
+                    max_examples=examples(90),
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
@@ -147,3 +148,47 @@ def test_fuzz_plan_structure_mutants(data):
 @given(st.data())
 def test_fuzz_plan_text_mutants(data):
     _check_plan(_mutate_text(data))
+
+
+# ------------------------------------------------------- the cell as the twin reads it
+TWIN_PATHS = [p for p in ALL_PATHS if p[0] in ("arm", "template", "T_world_temp")]
+
+
+@settings(derandomize=True, database=None, deadline=None, max_examples=examples(40),
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(st.data())
+def test_fuzz_twin_fields_load_in_the_twin_or_one_line(data):
+    """Mutants of arm.*, template.* and T_world_temp, loaded as simulate does."""
+    from sewtwin.errors import ConfigError, PlanningError, ReachabilityError
+    from sewtwin.cell import load_cell
+    from sewtwin.plan import plan_cell
+    from sewtwin.plan_checks import located
+    from sewtwin.sim.ik import solve_path
+    from sewtwin.sim.scene import Scene
+
+    from _contract import time_bound
+
+    doc = _copy(HAT)
+    path = data.draw(st.sampled_from(TWIN_PATHS), label="path")
+    parent = doc
+    for k in path[:-1]:
+        parent = parent[k]
+    parent[path[-1]] = data.draw(st.one_of(st.sampled_from(ODD_VALUES),
+                                           st.floats(-5, 5), st.sampled_from(
+                                               ["builtin:nope.urdf", "tool0", "/dev/null",
+                                                "builtin:../urdf/x.urdf"])), label="value")
+    with tempfile.TemporaryDirectory() as d:
+        cell = Path(d) / "cell.yaml"
+        cell.write_text(yaml.safe_dump(doc, sort_keys=False))
+        try:
+            with time_bound(180):
+                c = load_cell(cell)
+                traj = plan_cell(c)
+                with located(c), Scene(c) as sc:
+                    solve_path(sc, traj.T_world_needle[:8], traj.segment[:8],
+                               home=c.arm.home, t=traj.t[:8])
+        except (ConfigError, PlanningError) as e:
+            line = e.one_line()
+            assert "\n" not in line and "np.float" not in line, line
+            if not isinstance(e, ReachabilityError):
+                assert line.startswith(f"{cell}:") and line[len(str(cell)) + 1].isdigit(), line

@@ -125,7 +125,7 @@ def _load_contract(cell: Path, urdf: Path, first_nodes) -> None:
             re.match(re.escape(str(cell)) + r":\d+: arm\.", line), line
 
 
-@settings(derandomize=True, deadline=None, max_examples=examples(60),
+@settings(derandomize=True, database=None, deadline=None, max_examples=examples(60),
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_fuzz_urdf_mutants_load_or_one_line(data, first_nodes):

@@ -193,7 +193,7 @@ _data = st.recursive(_scalars, lambda kids: st.one_of(
                                                 kids, max_size=5)), max_leaves=30)
 
 
-@settings(derandomize=True, max_examples=FUZZ_N, deadline=None)
+@settings(derandomize=True, database=None, max_examples=FUZZ_N, deadline=None)
 @given(_data, st.sampled_from([None, True]))
 def test_round_trip_against_pyyaml_dumper(data, flow):
     text = yaml.safe_dump({"root": data}, default_flow_style=flow)

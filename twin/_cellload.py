@@ -212,12 +212,14 @@ def _positioner(ctx: _Ctx, v) -> PositionerSpec:
     bad = np.flatnonzero(lower >= upper)
     if bad.size:
         raise ctx.err(f"positioner.upper_rad[{bad[0]}]",
-                      f"expected upper > lower ({_show(lower[bad[0]])}), got {_show(upper[bad[0]])}")
+                      f"expected upper > lower ({_show(lower[bad[0]])}), "
+                      f"got {_show(upper[bad[0]])}")
     vmax = ctx.vector(v.get("max_velocity_rad_per_s", [1.0] * m),
                       "positioner.max_velocity_rad_per_s", m, angle=True)
     for i, x in enumerate(vmax):
         if x <= 0:
-            raise ctx.err(f"positioner.max_velocity_rad_per_s[{i}]", f"expected > 0, got {_show(x)}")
+            raise ctx.err(f"positioner.max_velocity_rad_per_s[{i}]",
+                          f"expected > 0, got {_show(x)}")
     return PositionerSpec(dh=tuple(dh), T_last_pbase=pbase, lower=lower, upper=upper,
                           max_velocity=vmax)
 

@@ -54,9 +54,11 @@ def run(args: argparse.Namespace) -> int:
     plan = make_plan(cell, feed_method=args.feed_method, orientation=args.orientation)
     traj = plan.trajectory
     if args.joints:
+        from sewtwin.plan_checks import located
         from sewtwin.sim.ik import solve_trajectory  # pybullet only when asked for
 
-        traj = solve_trajectory(cell, traj)
+        with located(cell):  # errors about a field of the cell name its line
+            traj = solve_trajectory(cell, traj)
     traj.write(out)
     s = plan.summary()
     print(f"cell          {cell.name} ({cell.path})")
