@@ -232,3 +232,14 @@ def test_yaml_syntax_error_names_file_and_line(tmp_path):
     msg = _plan_error(tmp_path, cell)
     assert msg.startswith(f"{cell}:") and "YAML syntax error" in msg
     assert "<unicode string>" not in msg
+
+
+def test_plan_and_its_checks_import_no_pybullet():
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom sewtwin.cell import load_cell\nfrom sewtwin.plan import "
+            "plan_cell\nplan_cell(load_cell())\nprint('pybullet' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0 and r.stdout.strip() == "False", r.stderr

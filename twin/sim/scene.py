@@ -165,12 +165,12 @@ class Scene:
                               f"{src.name} up to {arm.flange_link!r}), got {len(arm.home)}")
         revolute = [j for j in chain.movable if j.kind in ("revolute", "continuous")]
         if len(revolute) < 6:
-            raise ConfigError(
-                f"{src.name}: {len(revolute)} revolute joint(s) between the base and "
-                f"{arm.flange_link!r}; expected 6 or more", file=cell_file, field="arm.urdf")
+            raise _cell_error(
+                cell, "arm.urdf", f"{src.name}: {len(revolute)} revolute joint(s) between the "
+                f"base and {arm.flange_link!r}; expected 6 or more")
         if len(revolute) != chain.n:
-            raise ConfigError(f"{src.name}: prismatic joints in the arm chain are not supported",
-                              file=cell_file, field="arm.urdf")
+            raise _cell_error(cell, "arm.urdf",
+                              f"{src.name}: prismatic joints in the arm chain are not supported")
         self.chain: Chain = chain
         try:
             needle_chain = read_chain(src, "needle")
@@ -181,19 +181,19 @@ class Scene:
                 load_path = urdfgen.merge_head(src, arm.flange_link, self.T_flange_needle,
                                                tmp / "arm_with_head.urdf")
             except ValueError as e:
-                raise ConfigError(str(e), file=src) from e
+                raise _cell_error(cell, "arm.urdf", f"{src.name}: {e}") from e
         else:
             q0 = np.zeros(chain.n)
             if [j.name for j in needle_chain.movable] != chain.names:
-                raise ConfigError(f"{src.name}: the needle link does not hang on "
-                                  f"{arm.flange_link!r}", file=cell_file, field="arm.flange_link")
+                raise _cell_error(cell, "arm.flange_link", f"{src.name}: the needle link does "
+                                                           f"not hang on {arm.flange_link!r}")
             T_fn = invert_transform(chain.forward(q0)) @ needle_chain.forward(q0)
             if np.abs(T_fn - self.T_flange_needle).max() > 1e-9:
-                raise ConfigError(
-                    f"{src.name} carries the sewing head with the needle at "
+                raise _cell_error(
+                    cell, "arm.tool", f"{src.name} carries the sewing head with the needle at "
                     f"{np.round(T_fn[:3, 3], 6).tolist()} in {arm.flange_link!r}, but the cell's "
                     f"tool says {np.round(self.T_flange_needle[:3, 3], 6).tolist()} (and the "
-                    f"rotations must match too)", file=cell_file, field="arm.tool")
+                    f"rotations must match too)")
             load_path = src
 
         # ---- pybullet
@@ -256,8 +256,8 @@ class Scene:
                 (tmp / name).write_text(text)
             mesh_dir = str(tmp)
         else:
-            raise ConfigError(f"template kind {tpl.kind!r} is not supported by the twin yet",
-                              file=cell_file, field="template.kind")
+            raise _cell_error(self.cell, "template.kind",
+                              f"template kind {tpl.kind!r} is not supported by the twin yet")
         ped = float(self.T_world_temp[2, 3])
         pos_urdf = tmp / "positioner.urdf"
         pos_urdf.write_text(urdfgen.positioner_urdf(
