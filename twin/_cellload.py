@@ -6,18 +6,17 @@ expected, e.g. ``cell.yaml:42: segments[0].points_m[3]: expected 3 numbers, got 
 
 from __future__ import annotations
 
-import ast
 import difflib
 import math
-import operator
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from sewtwin.cell import (ArmSpec, Cell, DHRow, KeyPose, PositionerSpec, ProcessSpec, Schedule,
                        SewSegment, TemplateSpec, TransitionSegment)
+from sewtwin._numbers import MAX_EXPR_CHARS, eval_angle, magnitude_cap
 from sewtwin.errors import ConfigError
+from sewtwin.yamlio import YamlDoc, load_yaml
 
 FIT_MODES = ("control", "interpolate", "approximate")
 PARAMETRIZATIONS = ("chord", "centripetal")
@@ -27,62 +26,20 @@ ORIENTATIONS = ("slerp", "spline")
 MIN_POINT_SPACING_M = 1e-6
 
 
-def _line_map(node, path: str = "", out: dict | None = None) -> dict:
-    """Field path -> 1-based line of its value, from a composed YAML node tree."""
-    out = {} if out is None else out
-    if node is None:
-        return out
-    out.setdefault(path, node.start_mark.line + 1)
-    if isinstance(node, yaml.MappingNode):
-        for k, v in node.value:
-            key = str(k.value)
-            sub = f"{path}.{key}" if path else key
-            out[sub] = v.start_mark.line + 1
-            out.setdefault(sub + ":key", k.start_mark.line + 1)
-            _line_map(v, sub, out)
-    elif isinstance(node, yaml.SequenceNode):
-        for i, v in enumerate(node.value):
-            sub = f"{path}[{i}]"
-            out[sub] = v.start_mark.line + 1
-            _line_map(v, sub, out)
-    return out
-
-
-_OPS = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
-        ast.Div: operator.truediv}
-
-
-def _eval_angle(text: str) -> float:
-    """Evaluate ``-pi/2``, ``50/360*pi`` and the like: numbers, ``pi``, + - * / only."""
-    def ev(n):
-        if isinstance(n, ast.Expression):
-            return ev(n.body)
-        if isinstance(n, ast.Constant) and isinstance(n.value, (int, float)) \
-                and not isinstance(n.value, bool):
-            return float(n.value)
-        if isinstance(n, ast.Name) and n.id == "pi":
-            return math.pi
-        if isinstance(n, ast.UnaryOp) and isinstance(n.op, (ast.USub, ast.UAdd)):
-            v = ev(n.operand)
-            return -v if isinstance(n.op, ast.USub) else v
-        if isinstance(n, ast.BinOp) and type(n.op) in _OPS:
-            return _OPS[type(n.op)](ev(n.left), ev(n.right))
-        raise ValueError
-    return ev(ast.parse(text.strip(), mode="eval"))
+def _show(v, limit: int = 60) -> str:
+    """repr of a value from the file, cut short (a message stays one readable line)."""
+    r = repr(float(v)) if isinstance(v, np.floating) else repr(v)
+    return r if len(r) <= limit else r[:limit] + "..."
 
 
 class _Ctx:
-    def __init__(self, file: Path, lines: dict):
-        self.file = file
-        self.lines = lines
+    def __init__(self, doc: YamlDoc):
+        self.doc = doc
+        self.file = doc.file
+        self.lines = doc.lines
 
-    def err(self, path: str, msg: str) -> ConfigError:
-        line = self.lines.get(path)
-        p = path
-        while line is None and p:  # fall back to the nearest parent that has a line
-            p = p.rsplit(".", 1)[0] if "." in p else (p.rsplit("[", 1)[0] if "[" in p else "")
-            line = self.lines.get(p)
-        return ConfigError(msg, file=self.file, line=line, field=path or None)
+    def err(self, path: str, msg: str, *, key: bool = False) -> ConfigError:
+        return self.doc.error(path, msg, key=key)
 
     # ------------------------------------------------------------- structure
     def mapping(self, v, path: str, allowed: tuple[str, ...], required: tuple[str, ...] = ()):
@@ -95,9 +52,7 @@ class _Ctx:
                 close = difflib.get_close_matches(str(k), allowed, n=1)
                 hint = f"; did you mean '{close[0]}'?" if close else \
                     f"; expected one of {', '.join(allowed)}"
-                e = self.err(sub, f"unknown key '{k}'{hint}")
-                e.line = self.lines.get(sub + ":key", e.line)
-                raise ConfigError(e.message, file=e.file, line=e.line, field=e.field)
+                raise self.err(sub, f"unknown key '{k}'{hint}", key=True)
         for k in required:
             if k not in v:
                 raise self.err(path, f"missing required key '{k}'")
@@ -112,19 +67,24 @@ class _Ctx:
     def number(self, v, path: str, *, positive: bool = False, nonneg: bool = False,
                angle: bool = False) -> float:
         if isinstance(v, bool):
-            raise self.err(path, f"expected a number, got {v!r}")
+            raise self.err(path, f"expected a number, got {_show(v)}")
         if isinstance(v, str) and angle:
             try:
-                x = _eval_angle(v)
-            except (ValueError, SyntaxError, ZeroDivisionError):
+                x = eval_angle(v)
+            except ValueError as e:
                 raise self.err(path, f"expected a number or an expression of numbers and pi "
-                                     f"such as -pi/2, got {v!r}") from None
+                                     f"such as -pi/2 (at most {MAX_EXPR_CHARS} characters), "
+                                     f"got {_show(v)}: {e}") from None
         elif isinstance(v, (int, float)):
             x = float(v)
         else:
-            raise self.err(path, f"expected a number, got {type(v).__name__} {v!r}")
+            raise self.err(path, f"expected a number, got {type(v).__name__} {_show(v)}")
         if not math.isfinite(x):
-            raise self.err(path, f"expected a finite number, got {v!r}")
+            raise self.err(path, f"expected a finite number, got {x!r}")
+        cap, unit = magnitude_cap(path)
+        if abs(x) > cap:
+            raise self.err(path, f"expected a number of magnitude at most {cap:g}"
+                                 f"{' ' + unit if unit else ''}, got {x!r}")
         if positive and x <= 0:
             raise self.err(path, f"expected a number > 0, got {x!r}")
         if nonneg and x < 0:
@@ -133,7 +93,7 @@ class _Ctx:
 
     def integer(self, v, path: str, *, lo: int | None = None, hi: int | None = None) -> int:
         if isinstance(v, bool) or not isinstance(v, int):
-            raise self.err(path, f"expected an integer, got {v!r}")
+            raise self.err(path, f"expected an integer, got {_show(v)}")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
             rng = f"{lo if lo is not None else '-inf'}..{hi if hi is not None else 'inf'}"
             raise self.err(path, f"expected an integer in {rng}, got {v}")
@@ -141,9 +101,9 @@ class _Ctx:
 
     def string(self, v, path: str, choices: tuple[str, ...] | None = None) -> str:
         if not isinstance(v, str) or not v.strip():
-            raise self.err(path, f"expected a non-empty string, got {v!r}")
+            raise self.err(path, f"expected a non-empty string, got {_show(v)}")
         if choices is not None and v not in choices:
-            raise self.err(path, f"expected one of {', '.join(choices)}, got {v!r}")
+            raise self.err(path, f"expected one of {', '.join(choices)}, got {_show(v)}")
         return v
 
     def vector(self, v, path: str, n: int | None, *, angle: bool = False) -> np.ndarray:
@@ -180,31 +140,16 @@ class _Ctx:
 
 
 def load(path: Path) -> Cell:
-    """Read, parse and validate the cell file at ``path``."""
+    """Read, parse and validate the cell file at ``path`` (one YAML parse, sewtwin.yamlio)."""
     path = Path(path)
-    try:
-        data_bytes = path.read_bytes()
-    except OSError as e:
-        raise ConfigError(f"cannot read cell file: {e.strerror or e}", file=path) from e
-    try:
-        text = data_bytes.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise ConfigError("not a text file; expected a YAML cell file (UTF-8)", file=path) from e
-    try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None) or getattr(e, "context_mark", None)
-        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
-        raise ConfigError(f"YAML syntax error: {problem}", file=path,
-                          line=None if mark is None else mark.line + 1) from e
+    doc = load_yaml(path, what="cell")
+    data = doc.data
     if not isinstance(data, dict):
         raise ConfigError(f"expected a YAML mapping (a cell with name, positioner, process, "
                           f"segments, ...) at the top level, got "
                           f"{'an empty file' if data is None else type(data).__name__}",
                           file=path, line=1)
-    ctx = _Ctx(path, _line_map(node))
-    return _build(ctx, data, path)
+    return _build(_Ctx(doc), data, path)
 
 
 def _build(ctx: _Ctx, d: dict, path: Path) -> Cell:
@@ -220,7 +165,7 @@ def _build(ctx: _Ctx, d: dict, path: Path) -> Cell:
     segments = _segments(ctx, d["segments"], positioner, process)
     return Cell(name=name, path=path, arm=arm, positioner=positioner,
                 T_world_temp=T_world_temp, template=template, process=process,
-                segments=segments, raw=d)
+                segments=segments, raw=d, lines=ctx.lines)
 
 
 def _arm(ctx: _Ctx, v, cell_path: Path) -> ArmSpec:
@@ -267,12 +212,14 @@ def _positioner(ctx: _Ctx, v) -> PositionerSpec:
     bad = np.flatnonzero(lower >= upper)
     if bad.size:
         raise ctx.err(f"positioner.upper_rad[{bad[0]}]",
-                      f"expected upper > lower ({lower[bad[0]]!r}), got {upper[bad[0]]!r}")
+                      f"expected upper > lower ({_show(lower[bad[0]])}), "
+                      f"got {_show(upper[bad[0]])}")
     vmax = ctx.vector(v.get("max_velocity_rad_per_s", [1.0] * m),
                       "positioner.max_velocity_rad_per_s", m, angle=True)
     for i, x in enumerate(vmax):
         if x <= 0:
-            raise ctx.err(f"positioner.max_velocity_rad_per_s[{i}]", f"expected > 0, got {x!r}")
+            raise ctx.err(f"positioner.max_velocity_rad_per_s[{i}]",
+                          f"expected > 0, got {_show(x)}")
     return PositionerSpec(dh=tuple(dh), T_last_pbase=pbase, lower=lower, upper=upper,
                           max_velocity=vmax)
 
@@ -305,12 +252,19 @@ def _template(ctx: _Ctx, v, cell_path: Path) -> TemplateSpec:
     axes = ctx.vector(v.get("semi_axes_m", [0.100, 0.084]), "template.semi_axes_m", 2)
     if np.any(axes <= 0):
         raise ctx.err("template.semi_axes_m", f"expected two lengths > 0, got {axes.tolist()}")
-    return TemplateSpec(kind=kind, semi_axes=axes,
+    spec = TemplateSpec(kind=kind, semi_axes=axes,
                         height=ctx.number(v.get("height_m", 0.12), "template.height_m",
                                           positive=True),
                         brim_z=ctx.number(v.get("brim_z_m", 0.03), "template.brim_z_m"),
                         band_height=ctx.number(v.get("band_height_m", 0.025),
                                                "template.band_height_m", nonneg=True))
+    if spec.band_height > spec.brim_z:
+        # the band hangs from the brim seam down to the pbase origin (the mounting plate)
+        raise ctx.err("template.brim_z_m" if "brim_z_m" in v else "template.band_height_m",
+                      f"expected brim_z_m >= band_height_m (the band below the brim seam "
+                      f"stands on the mounting plate at z = 0): brim_z_m = {spec.brim_z:g} m, "
+                      f"band_height_m = {spec.band_height:g} m")
+    return spec
 
 
 def _process(ctx: _Ctx, v) -> ProcessSpec:
@@ -410,7 +364,7 @@ def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) ->
                         ("name", "positioner"))
         name = ctx.string(s["name"], f"{p}.name")
         if name in names:
-            raise ctx.err(f"{p}.name", f"duplicate segment name {name!r}; names must be unique")
+            raise ctx.err(f"{p}.name", f"duplicate segment name {_show(name)}; names must be unique")
         names.add(name)
         sched = _schedule(ctx, s["positioner"], f"{p}.positioner", m)
         if sched.from_previous and i == 0:

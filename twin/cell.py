@@ -1,7 +1,7 @@
 """The cell: everything sewtwin knows about one sewing cell, loaded from a YAML file.
 
-:func:`load_cell` reads a cell file with ``yaml.safe_load`` and validates it into the frozen
-dataclasses below. Every number in the file carries its unit in the key name
+:func:`load_cell` reads a cell file with :func:`sewtwin.yamlio.load_yaml` and validates it into
+the frozen dataclasses below. Every number in the file carries its unit in the key name
 (``sampling_time_s``, ``position_m``, ``alpha_rad``); inside the program everything is SI.
 Frames: ``world`` (arm base), ``temp`` (positioner base), ``pbase`` (template reference frame
 after the positioner joints), ``flange`` (arm flange), ``needle`` (TCP). The needle frame is
@@ -396,6 +396,9 @@ class Cell:
     segments : tuple of SewSegment | TransitionSegment
     raw : dict
         The parsed YAML document (for tools that rewrite the file).
+    lines : dict of str to int
+        Field path -> 1-based line in ``path`` (:class:`sewtwin.yamlio.YamlDoc`), so errors
+        found after loading (planning, simulation) name the line too.
     """
 
     name: str
@@ -407,6 +410,7 @@ class Cell:
     process: ProcessSpec
     segments: tuple
     raw: dict = field(default_factory=dict)
+    lines: dict = field(default_factory=dict, repr=False, compare=False)
 
 
 def load_cell(path=None) -> Cell:

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from sewtwin import plan_checks
 from sewtwin.cell import JUMP_TOL_RAD, Cell, KeyPose, Schedule, SewSegment, \
     TransitionSegment, jump_message
 from sewtwin.errors import PlanningError
@@ -140,8 +141,17 @@ def make_plan(cell: Cell, *, feed_method: str | None = None,
     sampling, orientation: none of it depends on the positioner), then the transitions
     (they join the seams' end states), then the positioner schedules in segment order
     (``previous`` needs the previous segment's duration; a blend needs its neighbours'
-    speeds), then eq. 18 for every sample.
+    speeds), then eq. 18 for every sample. Caps and the positioner's limits are checked by
+    :mod:`sewtwin.plan_checks` (before the work where they can be); an error about a field
+    of the cell names its line.
     """
+    with plan_checks.located(cell):
+        plan_checks.precheck(cell)
+        return _make_plan(cell, feed_method=feed_method, orientation=orientation)
+
+
+def _make_plan(cell: Cell, *, feed_method: str | None = None,
+               orientation: str | None = None) -> Plan:
     proc = cell.process
     feed_method = feed_method or proc.feed_method
     orientation = orientation or proc.orientation
@@ -159,6 +169,8 @@ def make_plan(cell: Cell, *, feed_method: str | None = None,
         sp.schedule = sched
         sp.theta = sched.at(sp.t, sp.duration)
     _check_continuity(cell, segs)
+    plan_checks.check_planned(cell, segs)
+    plan_checks.check_planned(cell, segs)
 
     # Stitch the segments end to end in time. Sewing segments keep both ends; transitions
     # hold only interior samples; two seams back to back share the joining sample.
@@ -380,6 +392,7 @@ def _plan_sew(cell: Cell, i: int, seg: SewSegment, feed_method: str,
     where = f"segments[{i}]"
     fit, seam = _seam_fit(cell, i, seg, surface)
     curve = fit.curve
+    plan_checks.check_feed_samples(cell, i, curve.length)
     try:
         samples = sample_feed(curve, proc.V, proc.T, method=feed_method)
     except ValueError as e:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import importlib.resources
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -43,8 +44,10 @@ def resolve_urdf(spec: str, cell_file=None) -> Path:
     Parameters
     ----------
     spec : str
-        ``builtin:NAME`` (the shipped ``urdf`` package), ``pybullet_data:NAME`` (pybullet's
-        data folder) or a path (relative paths are taken relative to the cell file).
+        ``builtin:NAME`` (a file of the shipped ``urdf`` package), ``pybullet_data:NAME``
+        (pybullet's data folder) or a path (relative paths are taken relative to the cell
+        file). ``NAME`` must stay inside its folder (``builtin:/etc/passwd`` and
+        ``builtin:../x`` are refused).
     cell_file : path-like, optional
         The cell file, for error messages and relative paths.
 
@@ -55,21 +58,41 @@ def resolve_urdf(spec: str, cell_file=None) -> Path:
     Raises
     ------
     ConfigError
-        The file does not exist.
+        The name leaves its folder, or the file does not exist, is a folder or is not a
+        regular file.
     """
-    if spec.startswith("builtin:"):
-        path = Path(str(importlib.resources.files("sewtwin.urdf"))) / spec[len("builtin:"):]
-    elif spec.startswith("pybullet_data:"):
-        import pybullet_data
+    def refuse(msg: str) -> ConfigError:
+        return ConfigError(msg, file=cell_file, field="arm.urdf")
 
-        path = Path(pybullet_data.getDataPath()) / spec[len("pybullet_data:"):]
+    for prefix in ("builtin:", "pybullet_data:"):
+        if not spec.startswith(prefix):
+            continue
+        name = spec[len(prefix):]
+        if prefix == "builtin:":
+            folder = Path(str(importlib.resources.files("sewtwin.urdf")))
+        else:
+            import pybullet_data
+
+            folder = Path(pybullet_data.getDataPath())
+        path = folder / name
+        inside = not Path(name).is_absolute() and ".." not in Path(name).parts and \
+            folder.resolve() in path.resolve().parents
+        if not inside:
+            shipped = ", ".join(sorted(p.name for p in folder.glob("*.urdf")))[:200]
+            raise refuse(f"{spec[:80]!r} leaves the {prefix[:-1]} folder; expected "
+                         f"{prefix}NAME with NAME a file in it"
+                         + (f" ({shipped})" if prefix == "builtin:" else ""))
+        break
     else:
         path = Path(spec)
         if not path.is_absolute() and cell_file is not None:
             path = Path(cell_file).parent / path
+    if path.is_dir():
+        raise refuse(f"URDF {str(path)!r} is a folder; expected a URDF file")
+    if not path.exists():
+        raise refuse(f"URDF file {str(path)!r} not found (from {spec!r})")
     if not path.is_file():
-        raise ConfigError(f"URDF file {str(path)!r} not found (from {spec!r})",
-                          file=cell_file, field="arm.urdf")
+        raise refuse(f"URDF {str(path)!r} is not a regular file (a device or a pipe)")
     return path
 
 
@@ -113,8 +136,8 @@ def template_geometry(cell, tmp: Path, cell_file=None):
             0 <= p_last[2] <= tpl.brim_z + tpl.height
         return parts, (p_last, p_last if inside else foot)
     if tpl.kind != "mesh":
-        raise ConfigError(f"template kind {tpl.kind!r} is not supported by the twin",
-                          file=cell_file, field="template.kind")
+        raise _cell_error(cell, "template.kind",
+                          f"template kind {tpl.kind!r} is not supported by the twin")
     surf = template_surface(tpl, cell_file)
     visual = tmp / "template_mesh.obj"
     surf.mesh.export(str(visual))
@@ -141,6 +164,19 @@ def _convex_parts(mesh, visual: Path, tmp: Path) -> Path:
     return out
 
 
+class _PybulletLoadError(ConfigError):
+    """pybullet refused a URDF that passed our checks (its reasons are in its output)."""
+
+
+def _cell_error(cell, field: str, message: str) -> ConfigError:
+    """A ConfigError about a field of the cell file, with its line where known."""
+    from sewtwin.yamlio import field_line
+
+    lines = getattr(cell, "lines", None) or {}
+    return ConfigError(message, file=getattr(cell, "path", None), field=field,
+                       line=field_line(lines, field) if lines else None)
+
+
 class Scene:
     """A pybullet world holding one sewing cell.
 
@@ -160,8 +196,9 @@ class Scene:
     """
 
     def __init__(self, cell, gui: bool = False, *, time_step: float = 1e-3) -> None:
-        import pybullet as p
+        from sewtwin.sim.quiet import captured_output, import_pybullet
 
+        p = import_pybullet()  # without its "pybullet build time" line
         self._p = p
         self.cell = cell
         self.time_step = float(time_step)
@@ -174,22 +211,35 @@ class Scene:
         self.T_world_temp = np.asarray(cell.T_world_temp, dtype=float)
 
         # ---- arm: kinematics first (clear errors before pybullet sees the file)
-        src = resolve_urdf(arm.urdf, cell_file)
+        try:
+            src = resolve_urdf(arm.urdf, cell_file)
+        except ConfigError as e:
+            raise _cell_error(cell, "arm.urdf", e.message) from None
         self.arm_urdf_source = src
         try:
             chain = read_chain(src, arm.flange_link)
         except ConfigError as e:
+            if e.field != "arm.flange_link" and e.line is not None:
+                # a malformed URDF: its own file and line say where; and which cell uses it
+                ref = _cell_error(cell, "arm.urdf", "")
+                ref = ref.file + (f":{ref.line}" if ref.line else "") if ref.file else "the cell"
+                raise ConfigError(f"{e.message} (the arm.urdf of {ref})", file=e.file,
+                                  line=e.line, field=e.field) from None
             # name the cell file and its field; the URDF goes into the message
             field = "arm.flange_link" if e.field == "arm.flange_link" else "arm.urdf"
-            raise ConfigError(f"{src}: {e.message}", file=cell_file, field=field) from e
+            raise _cell_error(cell, field, f"{src}: {e.message}") from e
+        if arm.home is not None and len(arm.home) != chain.n:
+            raise _cell_error(cell, "arm.home_rad",
+                              f"expected {chain.n} joint angles (the movable joints of "
+                              f"{src.name} up to {arm.flange_link!r}), got {len(arm.home)}")
         revolute = [j for j in chain.movable if j.kind in ("revolute", "continuous")]
         if len(revolute) < 6:
-            raise ConfigError(
-                f"{src.name}: {len(revolute)} revolute joint(s) between the base and "
-                f"{arm.flange_link!r}; expected 6 or more", file=cell_file, field="arm.urdf")
+            raise _cell_error(
+                cell, "arm.urdf", f"{src.name}: {len(revolute)} revolute joint(s) between the "
+                f"base and {arm.flange_link!r}; expected 6 or more")
         if len(revolute) != chain.n:
-            raise ConfigError(f"{src.name}: prismatic joints in the arm chain are not supported",
-                              file=cell_file, field="arm.urdf")
+            raise _cell_error(cell, "arm.urdf",
+                              f"{src.name}: prismatic joints in the arm chain are not supported")
         self.chain: Chain = chain
         try:
             needle_chain = read_chain(src, "needle")
@@ -200,19 +250,19 @@ class Scene:
                 load_path = urdfgen.merge_head(src, arm.flange_link, self.T_flange_needle,
                                                tmp / "arm_with_head.urdf")
             except ValueError as e:
-                raise ConfigError(str(e), file=src) from e
+                raise _cell_error(cell, "arm.urdf", f"{src.name}: {e}") from e
         else:
             q0 = np.zeros(chain.n)
             if [j.name for j in needle_chain.movable] != chain.names:
-                raise ConfigError(f"{src.name}: the needle link does not hang on "
-                                  f"{arm.flange_link!r}", file=cell_file, field="arm.flange_link")
+                raise _cell_error(cell, "arm.flange_link", f"{src.name}: the needle link does "
+                                                           f"not hang on {arm.flange_link!r}")
             T_fn = invert_transform(chain.forward(q0)) @ needle_chain.forward(q0)
             if np.abs(T_fn - self.T_flange_needle).max() > 1e-9:
-                raise ConfigError(
-                    f"{src.name} carries the sewing head with the needle at "
+                raise _cell_error(
+                    cell, "arm.tool", f"{src.name} carries the sewing head with the needle at "
                     f"{np.round(T_fn[:3, 3], 6).tolist()} in {arm.flange_link!r}, but the cell's "
                     f"tool says {np.round(self.T_flange_needle[:3, 3], 6).tolist()} (and the "
-                    f"rotations must match too)", file=cell_file, field="arm.tool")
+                    f"rotations must match too)")
             load_path = src
 
         # ---- pybullet
@@ -225,12 +275,23 @@ class Scene:
 
                 warnings.warn("no display: --gui ignored, running pybullet DIRECT", stacklevel=2)
         self.gui = mode == p.GUI
-        self.client = p.connect(mode)
+        # pybullet's C code prints to the terminal while connecting and loading: to the log
         try:
-            self._load(load_path, tmp, cell_file)
-        except BaseException:
-            self.close()
-            raise
+            with captured_output("pybullet connect and load"):
+                self.client = p.connect(mode)
+                try:
+                    self._load(load_path, tmp, cell_file)
+                except BaseException:
+                    self.close()
+                    raise
+        except _PybulletLoadError as e:
+            # what pybullet printed says why (its exception only says "Cannot load")
+            from sewtwin.sim.quiet import last_output
+
+            said = [m.strip() for m in re.split(r"b3\w+\[[^\]]*\]:|\n", last_output())
+                    if m.strip() and "build time" not in m]
+            why = f"; pybullet says: {' '.join(said)[:240]}" if said else ""
+            raise _cell_error(cell, "arm.urdf", f"{e.message}{why}") from None
 
     # ------------------------------------------------------------------ loading
     def _load(self, arm_path: Path, tmp: Path, cell_file) -> None:
@@ -243,8 +304,8 @@ class Scene:
                                      useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
                                      physicsClientId=c)
         except p.error as e:
-            raise ConfigError(f"pybullet cannot load the arm URDF ({e})", file=cell_file,
-                              field="arm.urdf") from e
+            raise _PybulletLoadError(f"pybullet cannot load the arm URDF {arm_path.name} "
+                                     f"({e})", file=cell_file, field="arm.urdf") from e
         self.arm_joint_indices, self.arm_link_names = self._joint_map(self.arm_id)
         names = {v: k for k, v in self.arm_link_names.items()}
         self.flange_link_index = names[self.cell.arm.flange_link]
