@@ -137,10 +137,10 @@ def _ulp_seam_cell(tmp_path):
     q = Rotation.from_rotvec(rng.normal(0, 0.5, (3, 3))).as_quat()
     d["segments"] = [
         {"name": "walk", "kind": "sew", "points_m": pts.tolist(),
-         "positioner": {"velocity": {"start_rad": [0.0, 0.0], "rate_rad_per_s": [0.4, 0.0]}},
+         "positioner": {"velocity": {"start_rad": [0.0, 0.0], "rate_rad_per_s": [0.1, 0.0]}},
          "key_poses": [{"point": k, "quaternion_xyzw": qk.tolist()}
                        for k, qk in zip((0, 4, 9), q)]},
-        {"name": "hop", "kind": "transition",
+        {"name": "hop", "kind": "transition", "duration_s": 6.0,
          "positioner": {"blend_rad": {"from": "previous", "to": [0.0, 0.0]}}},
         copy.deepcopy(_hat()["segments"][0]) | {"positioner": {"hold_rad": [0.0, 0.0]}},
     ]

@@ -212,9 +212,11 @@ def test_mesh_template_in_the_twin(tmp_path):
         assert pts and min(pt[8] for pt in pts) < -0.005   # 1 cm inside the side wall
 
 
-def test_mesh_cell_simulates_with_the_shipped_arm(tmp_path):
-    """The must-show cell (cylinder, band + diagonal seam, positioner turning) passes."""
-    cell = mesh_cell(tmp_path, "cylinder", np.random.default_rng(1234))
+@pytest.mark.parametrize("shape,arm", [("cylinder", "shipped"), ("cone", "panda")])
+def test_mesh_cell_simulates(tmp_path, shape, arm):
+    """The must-show cells (band + diagonal seam on a trimesh mesh, positioner turning) pass
+    with the shipped arm and with pybullet_data's Franka Panda."""
+    cell = mesh_cell(tmp_path, shape, np.random.default_rng(1234), arm=arm)
     r = _cli("simulate", cell, "--out", tmp_path / "rep", "--quiet", "--mode", "kinematic")
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
     assert "FAIL" not in r.stdout

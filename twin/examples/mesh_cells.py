@@ -29,6 +29,8 @@ R_CONE = (0.09, 0.06)  # m, bottom and top radius
 SECTIONS = 256
 # Seam points as a person picks them: unevenly spaced (deg around the axis). A degree-5
 # curve through them alone leaves the surface by about 2 mm between them.
+#: T_world_temp of the positioner (m) for the Panda cells, per shape.
+PANDA_PLACE = {"cylinder": [0.85, -0.1, 0.35], "cone": [0.85, -0.2, 0.25]}
 PICKED_DEG = 100.0 + np.array([0.0, 4.0, 25.0, 40.0, 50.0, 75.0, 88.0, 100.0])
 
 
@@ -95,7 +97,9 @@ def mesh_cell(tmp: Path, shape: str, rng, *, ext: str = "stl", arm: str = "shipp
         cell["arm"] = {"urdf": "pybullet_data:franka_panda/panda.urdf",
                        "flange_link": "panda_link8",
                        "tool": {"position_m": [0, 0, 0.2], "quaternion_xyzw": [0, 0, 0, 1]}}
-        cell["T_world_temp"] = {"position_m": [0.85, -0.1, 0.35], "quaternion_xyzw": [0, 0, 0, 1]}
+        # where the Panda's wrist stays clear of its joint 5/7 limits and the singularity
+        # between them along both seams (found by `sewtwin check`; many places are not)
+        cell["T_world_temp"] = {"position_m": PANDA_PLACE[shape], "quaternion_xyzw": [0, 0, 0, 1]}
     cell["name"] = f"{shape}-{arm}"
     cell["template"] = {"kind": "mesh", "mesh": mesh_file.name, "unit": "m"}
     phi = PICKED_DEG
