@@ -405,7 +405,7 @@ def test_out_never_replaces_an_input(folder, tmp_path, capsys):
     e = _copy(d, tmp_path)
     before = (e / "views.yaml").read_text()
     _one_line_error(capsys, _args(e, d / "camera.yaml") + ["--out", str(e / "views.yaml")],
-                    "replace an input")
+                    "would replace the input")
     assert (e / "views.yaml").read_text() == before
 
 

@@ -205,30 +205,38 @@ def test_intrinsics_advice_and_sensitivity(world, seeds):
 
 
 def test_more_images_like_these_meet_the_advice(world, seeds, tmp_path):
-    """Take as many more hand-held images as the advice says (`like_yours`): recalibrated,
-    the implied sigma comes down to about the target."""
+    """Calibrate on the first 8 board images with a target just under what they imply; take
+    as many more images (from the same hand-held set) as the advice's `like_yours` count says:
+    recalibrated, the implied sigma meets the target."""
     cell, layout, cam, board = world
     pos = cell.positioner
     s = seeds[0]
-    intr = load_intrinsics(s["dir"] / "cam.yaml")
-    text = s["advice"]
-    m = re.search(r"add (\d+) images: more images like these", text)
-    if m is None:
-        pytest.skip("these intrinsics already meet the target")
-    n = int(m.group(1))
-    assert 0 < n < 200
-    mm0, _ = implied_pose_sigma(CameraModel(intr.K, intr.dist, intr.size, intr.cov), layout,
-                                pos.dh, pos.T_last_pbase, 0.56)
-    d = tmp_path / "more"
-    shutil.copytree(s["dir"] / "boards", d)
-    rng = np.random.default_rng(99)
-    for k, T in enumerate(W.board_poses(cam, board, rng, n)):
-        cv2.imwrite(str(d / f"more{k:03d}.png"),
-                    W.render_boards(cam, [(board, T)], rng, supersample=SS))
-    rc, _ = _cli(["calibrate", "intrinsics", "--images", str(d), "--out",
-                  str(tmp_path / "cam2.yaml")])
+    files = sorted((s["dir"] / "boards").glob("*.png"))
+    d8 = tmp_path / "b8"
+    d8.mkdir()
+    for f in files[:8]:
+        shutil.copy(f, d8 / f.name)
+    rc, _ = _cli(["calibrate", "intrinsics", "--images", str(d8), "--out",
+                  str(tmp_path / "c8.yaml")])
     assert rc == 0
-    i2 = load_intrinsics(tmp_path / "cam2.yaml")
+    i8 = load_intrinsics(tmp_path / "c8.yaml")
+    mm8, deg8 = implied_pose_sigma(CameraModel(i8.K, i8.dist, i8.size, i8.cov), layout,
+                                   pos.dh, pos.T_last_pbase, 0.6)
+    t_mm, t_deg = max(mm8) / 1.05, max(deg8) / 1.05
+    rc, text = _cli(["calibrate", "intrinsics", "--images", str(d8), "--out",
+                     str(tmp_path / "c8.yaml"), "--target-sigma-mm", f"{t_mm:.6f}",
+                     "--target-sigma-deg", f"{t_deg:.6f}"])
+    assert rc == 0 and "ABOVE the target" in text
+    n = int(re.search(r"add (\d+) images: more images like these", text).group(1))
+    assert 1 <= n <= len(files) - 8, text
+    dn = tmp_path / "bn"
+    shutil.copytree(d8, dn)
+    for f in files[8:8 + n]:
+        shutil.copy(f, dn / f.name)
+    rc, _ = _cli(["calibrate", "intrinsics", "--images", str(dn), "--out",
+                  str(tmp_path / "cn.yaml")])
+    assert rc == 0
+    i2 = load_intrinsics(tmp_path / "cn.yaml")
     mm2, deg2 = implied_pose_sigma(CameraModel(i2.K, i2.dist, i2.size, i2.cov), layout,
-                                   pos.dh, pos.T_last_pbase, 0.56)
-    assert max(mm2) < max(mm0) and max(mm2) <= 0.11 and max(deg2) <= 0.022, (mm0, mm2, deg2)
+                                   pos.dh, pos.T_last_pbase, 0.6)
+    assert max(mm2) <= t_mm and max(deg2) <= t_deg, (mm8, mm2, t_mm, deg2, t_deg)

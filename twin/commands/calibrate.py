@@ -208,28 +208,16 @@ def _result_yaml(res, note: str) -> str:
 
 
 def _write_text(path, text: str, inputs=()) -> None:
-    """Write an output file whole, or fail with one line (and nothing written)."""
-    import os
-    from pathlib import Path
+    """Write an output file whole (sewtwin.fileio), or fail with one line, nothing written."""
+    from sewtwin.errors import OutputError
+    from sewtwin.fileio import atomic_write, check_output
 
-    from sewtwin.errors import ConfigError
-    from sewtwin.fileio import atomic_write
-
-    out = Path(path)
-    real = os.path.realpath(out)
-    for f in inputs:
-        if f is not None and os.path.exists(f) and os.path.realpath(f) == real:
-            raise ConfigError("the output would replace an input of this command; choose "
-                              "another file", file=out, field="--out")
-    if out.is_dir():
-        raise ConfigError("expected a file name, got a folder", file=out, field="--out")
-    if not out.parent.is_dir():
-        raise ConfigError("the output folder does not exist", file=out, field="--out")
+    out = check_output(path, inputs=inputs)
     try:
         with atomic_write(out) as f:
             f.write(text)
     except OSError as e:
-        raise ConfigError(f"cannot write: {e.strerror or e}; nothing was written",
+        raise OutputError(f"cannot write: {e.strerror or e}; nothing was written",
                           file=out, field="--out") from None
 
 
@@ -309,21 +297,10 @@ def _run_solve(args) -> int:
 
 
 def _write_text_check(out, inputs) -> None:
-    """--out checks before the work: not an input, not a folder, its folder exists."""
-    import os
-    from pathlib import Path
+    """--out checks before the work: not an input, not a folder, its folder writable."""
+    from sewtwin.fileio import check_output
 
-    from sewtwin.errors import ConfigError
-
-    o = Path(out)
-    for f in inputs:
-        if f is not None and os.path.exists(f) and os.path.realpath(f) == os.path.realpath(o):
-            raise ConfigError("the output would replace an input of this command; choose "
-                              "another file", file=o, field="--out")
-    if o.is_dir():
-        raise ConfigError("expected a file name, got a folder", file=o, field="--out")
-    if not o.parent.is_dir():
-        raise ConfigError("the output folder does not exist", file=o, field="--out")
+    check_output(out, inputs=inputs)
 
 
 def _image_files(folder):
