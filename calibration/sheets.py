@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from sewtwin.calibration.layout import BoardSpec, MarkerLayout, aruco_dictionary
+from sewtwin.errors import OutputError
+from sewtwin.fileio import atomic_write
 
 __all__ = ["item_image", "write_sheets", "A4_M"]
 
@@ -86,7 +88,11 @@ def write_sheets(layout: MarkerLayout, out_dir, *, dpi: float = 300.0,
     from matplotlib.backends.backend_pdf import PdfPages
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"cannot create the folder: {e.strerror or e}", file=out,
+                          field="--out") from None
     items = list(layout.boards) + list(layout.markers) + list(extra)
     margin, gap, label_h = 0.012, 0.010, 0.006
     pw, ph = A4_M
@@ -110,33 +116,52 @@ def write_sheets(layout: MarkerLayout, out_dir, *, dpi: float = 300.0,
         pages[-1].append((it, img, w_m, h_m, x, y))
         x += w_m + gap
         row_h = max(row_h, label_h + h_m)
-    written = []
+    # Every file is written whole (temporary sibling, then renamed): all pages are drawn
+    # into the PDF and PNG buffers first, so a failure leaves no partial sheet behind.
+    import io
+
+    written, pngs = [], []
     pdf_path = out / "markers.pdf"
-    with PdfPages(pdf_path) as pdf:
+    pdf_buf = io.BytesIO()
+    with PdfPages(pdf_buf) as pdf:
         for n, page in enumerate(pages, start=1):
-            fig = plt.figure(figsize=(pw / INCH, ph / INCH))
-            for it, img, w_m, h_m, x, y in page:
-                top = y + label_h
-                ax = fig.add_axes([x / pw, 1 - (top + h_m) / ph, w_m / pw, h_m / ph])
-                ax.imshow(img, cmap="gray", vmin=0, vmax=255, interpolation="nearest",
-                          aspect="auto")
-                ax.set_axis_off()
-                fig.text(x / pw, 1 - (y + label_h * 0.8) / ph, _label(it), fontsize=5,
-                         wrap=True)
-            # 100 mm scale bar with 10 mm ticks, bottom left of the page.
-            bar = fig.add_axes([margin / pw, margin / ph, 0.100 / pw, 0.004 / ph])
-            bar.set_xlim(0, 100)
-            bar.set_ylim(0, 1)
-            for k in range(10):
-                bar.axvspan(10 * k, 10 * k + 10, color="k" if k % 2 == 0 else "w")
-            bar.set_axis_off()
-            fig.text(margin / pw + 0.105 / pw, margin / ph,
-                     f"100 mm: print at 100 % (no fit-to-page); page {n}/{len(pages)}, "
-                     f"{layout.name}", fontsize=7)
+            fig = _page_figure(plt, page, n, len(pages), layout.name)
             pdf.savefig(fig)
-            png = out / f"markers_p{n}.png"
-            fig.savefig(png, dpi=dpi)
-            written.append(png)
+            buf = io.BytesIO()
+            fig.savefig(buf, format="png", dpi=dpi)
+            pngs.append((out / f"markers_p{n}.png", buf.getvalue()))
             plt.close(fig)
-    written.insert(0, pdf_path)
+    for path, data in [(pdf_path, pdf_buf.getvalue())] + pngs:
+        try:
+            with atomic_write(path, "wb") as f:
+                f.write(data)
+        except OSError as e:
+            raise OutputError(f"cannot write: {e.strerror or e}", file=path,
+                              field="--out") from None
+        written.append(path)
     return written
+
+
+def _page_figure(plt, page, n, n_pages, name):
+    """One A4 page: the items at true size with labels and the 100 mm scale bar."""
+    pw, ph = A4_M
+    margin, label_h = 0.012, 0.006
+    fig = plt.figure(figsize=(pw / INCH, ph / INCH))
+    for it, img, w_m, h_m, x, y in page:
+        top = y + label_h
+        ax = fig.add_axes([x / pw, 1 - (top + h_m) / ph, w_m / pw, h_m / ph])
+        ax.imshow(img, cmap="gray", vmin=0, vmax=255, interpolation="nearest",
+                  aspect="auto")
+        ax.set_axis_off()
+        fig.text(x / pw, 1 - (y + label_h * 0.8) / ph, _label(it), fontsize=5, wrap=True)
+    # 100 mm scale bar with 10 mm ticks, bottom left of the page.
+    bar = fig.add_axes([margin / pw, margin / ph, 0.100 / pw, 0.004 / ph])
+    bar.set_xlim(0, 100)
+    bar.set_ylim(0, 1)
+    for k in range(10):
+        bar.axvspan(10 * k, 10 * k + 10, color="k" if k % 2 == 0 else "w")
+    bar.set_axis_off()
+    fig.text(margin / pw + 0.105 / pw, margin / ph,
+             f"100 mm: print at 100 % (no fit-to-page); page {n}/{n_pages}, {name}",
+             fontsize=7)
+    return fig

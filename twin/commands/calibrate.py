@@ -423,9 +423,18 @@ def _run_markers(args) -> int:
     from sewtwin.calibration.layout import load_layout
     from sewtwin.calibration.sheets import write_sheets
 
+    from sewtwin.errors import ConfigError
+
+    if not (10 <= args.dpi <= 2400):
+        raise ConfigError(f"expected a resolution of 10-2400 dpi, got {args.dpi:g}",
+                          field="--dpi")
     layout = load_layout(args.layout)
     extra = [default_intrinsics_board()] if args.with_intrinsics_board else []
-    for f in write_sheets(layout, args.out, dpi=args.dpi, extra=extra):
+    try:
+        files = write_sheets(layout, args.out, dpi=args.dpi, extra=extra)
+    except ValueError as e:
+        raise ConfigError(str(e), file=args.layout, field="boards") from None
+    for f in files:
         print(f"wrote {f}")
     return 0
 
@@ -479,15 +488,21 @@ def _write_rehearsal(out, sess) -> None:
     from sewtwin.calibration.intrinsics import CameraIntrinsics, save_intrinsics
     from sewtwin.calibration.viewsfile import write_views_yaml
 
+    from sewtwin.errors import OutputError
+    from sewtwin.fileio import atomic_write
+
     d = Path(out)
-    d.mkdir(parents=True, exist_ok=True)
     files = []
-    for v, img in zip(sess.views, sess.images):
-        f = f"{v.name}.png"
-        if not cv2.imwrite(str(d / f), img):
-            from sewtwin.errors import CalibrationError
-            raise CalibrationError("could not write image", file=d / f)
-        files.append(f)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        for v, img in zip(sess.views, sess.images):
+            f = f"{v.name}.png"
+            ok, buf = cv2.imencode(".png", img)
+            with atomic_write(d / f, "wb") as fh:
+                fh.write(buf.tobytes())
+            files.append(f)
+    except OSError as e:
+        raise OutputError(f"cannot write: {e.strerror or e}", file=d, field="--out") from None
     write_views_yaml(d, files, sess.thetas, T_world_cam=sess.T_world_cam_told,
                      comment="synthetic session from `sewtwin calibrate rehearse`")
     save_intrinsics(d / "camera.yaml", CameraIntrinsics(sess.camera.K, sess.camera.dist,
