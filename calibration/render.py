@@ -19,7 +19,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from sewtwin.calibration.layout import BoardSpec, MarkerLayout, MarkerSpec, aruco_dictionary
+from sewtwin.calibration.layout import BoardSpec, MarkerLayout, aruco_dictionary
 
 __all__ = ["PinholeCamera", "render_view", "project_points", "WHITE", "BLACK", "BACKGROUND"]
 
@@ -79,8 +79,6 @@ class _Texture:
 @lru_cache(maxsize=64)
 def _board_texture(dictionary: str, squares: tuple, square_m: float, marker_m: float,
                    first_id: int, margin_m: float) -> _Texture:
-    import cv2
-
     bits = aruco_dictionary(dictionary).markerSize + 2  # +2: the marker's black border
     module = marker_m / bits
     # Edges fall on texel boundaries whatever r is (nearest sampling keeps them exact); r > 1

@@ -5,14 +5,13 @@ import os
 import shutil
 import stat
 import struct
-import zlib
 
 import cv2
 import numpy as np
 import pytest
 import yaml
 
-from sewtwin.calibration.intrinsics import (CameraIntrinsics, calibrate_intrinsics,
+from sewtwin.calibration.intrinsics import (CameraIntrinsics,
                                     default_intrinsics_board, load_intrinsics, save_intrinsics)
 from sewtwin.calibration.layout import build_layout, load_layout
 from sewtwin.calibration.render import PinholeCamera, render_view
@@ -21,7 +20,6 @@ from sewtwin.calibration.synthetic import look_at, make_session
 from sewtwin.calibration.viewsfile import write_views_yaml
 from sewtwin.cell import load_cell
 from sewtwin.cli import main
-from sewtwin.positioner import paper_table1
 from sewtwin.transforms import invert_transform
 from scipy.spatial.transform import Rotation
 

@@ -3,7 +3,6 @@
 import cv2
 import numpy as np
 import pytest
-from scipy import stats
 
 from sewtwin.calibration.detect import Detector
 from sewtwin.calibration.layout import BoardSpec, build_layout, layout_to_yaml, load_layout

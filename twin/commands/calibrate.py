@@ -319,8 +319,7 @@ def _image_files(folder):
 
 
 def _run_intrinsics(args) -> int:
-    from sewtwin.calibration.guidance import images_needed, implied_pose_sigma
-    from sewtwin.calibration.intrinsics import calibrate_intrinsics, save_intrinsics
+    from sewtwin.calibration.intrinsics import calibrate_intrinsics
     from sewtwin.calibration.layout import BoardSpec, build_layout, load_layout
     from sewtwin.calibration.solve import CameraModel
     from sewtwin.cell import load_cell
