@@ -143,7 +143,7 @@ def test_fixed_camera_sigma_includes_the_intrinsics(world, seeds, tmp_path):
 
 def test_flange_recipe_meets_the_accuracy_with_15_board_images(seeds, tmp_path):
     """The capture recipe (camera on the flange, views going round the template) reaches
-    <= 0.1 mm and <= 0.02 deg with intrinsics from 15 images (40 seeds: max 0.013 mm)."""
+    <= 0.1 mm and <= 0.02 deg with intrinsics from 15 images (40 seeds of the bench: max 0.009 mm)."""
     for s in seeds:
         T, C, doc, _ = _solve(s["dir"], "flange", "cam.yaml", tmp_path)
         dp, da = pose_error(T, s["flange"]["T_world_temp"])
