@@ -224,3 +224,22 @@ def test_trajectory_carries_the_needle_quaternion_in_pbase(tmp_path):
     X = Rotation.from_quat(back.q_pbase[0]).apply([1, 0, 0])
     motion = back.p_pbase[1] - back.p_pbase[0]
     assert np.dot(X, motion / np.linalg.norm(motion)) < -0.99
+
+
+def test_one_needle_frame_in_the_docs():
+    """Fix 3: README and sewtwin.cell point at the one definition; none says Z is parallel to
+    the fabric."""
+    from pathlib import Path
+
+    import sewtwin.cell
+
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    cell_doc = sewtwin.cell.__doc__
+    for text in (readme, cell_doc):
+        assert "docs/orientation.md" in text
+        assert "Z along the head" not in text and "parallel to the fabric, Y" not in text
+    orient = (root / "docs" / "orientation.md").read_text()
+    assert "**Z = -n**" in orient and "img/needle_frame.png" in orient
+    assert (root / "docs" / "img" / "needle_frame.png").is_file()
+    assert "../shared" not in readme
