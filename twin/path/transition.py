@@ -94,7 +94,7 @@ def plan_transition(p_a, v_a, q_a, p_b, v_b, q_b, *, lift: float, via=None,
         Needle velocity relative to the fabric there (feed V along the seam tangent).
     q_a, q_b : (4,) array_like
         Needle orientations there (pbase, scalar-last). The fabric normal is the needle
-        frame's -Z axis (the paper's tool frame: Z along the head, pointing at the fabric).
+        frame's -Z axis (the needle frame of docs/orientation.md: Z = -fabric normal).
     lift : float, m
         Clearance along the fabric normal at both ends.
     via : (k, 3) array_like or None, m
