@@ -243,3 +243,13 @@ def test_mesh_keys_refused_for_the_analytic_template(tmp_path):
     with pytest.raises(ConfigError) as ei:
         load_cell(path)
     assert ei.value.field == "template.unit" and ei.value.line is not None
+
+
+def test_plan_cli_with_plots_on_a_mesh_cell(tmp_path):
+    """plan --compare --plot on a cell with every_m keys and a refitted seam."""
+    cell = mesh_cell(tmp_path, "cone", np.random.default_rng(1234))
+    figs = tmp_path / "figs"
+    r = _cli("plan", cell, "--out", tmp_path / "p.json", "--compare", "--plot", figs)
+    assert r.returncode == 0, r.stderr
+    for f in ("plan_pbase.png", "orientation_methods.png", "feed_methods.png"):
+        assert (figs / f).stat().st_size > 10_000

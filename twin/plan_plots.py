@@ -121,6 +121,8 @@ def plot_plan(plan, out_dir) -> Path:
     """
     from scipy.spatial.transform import Rotation
 
+    from sewtwin.path.feed import parameters_at_arc_length
+
     plt = _plt()
     fig = plt.figure(figsize=(8, 7))
     ax = fig.add_subplot(projection="3d")
@@ -130,12 +132,14 @@ def plot_plan(plan, out_dir) -> Path:
         if sp.kind != "sew":
             continue
         ax.scatter(*seg.points.T, s=10, color="k")
-        q = sp.interp(np.asarray(sp.stats["key_s_m"]))
-        pk = sp.curve.evaluate(sp.fit.u_points[[k.point for k in seg.key_poses]])
+        s_keys = np.asarray(sp.stats["key_s_m"])
+        q = sp.interp(s_keys)
+        # keys by arc length: the same for key points, every_m keys and refitted seams
+        pk = sp.curve.evaluate(parameters_at_arc_length(sp.curve, s_keys))
         R = Rotation.from_quat(q).as_matrix()
         for c, color in enumerate("rgb"):
             ax.quiver(*pk.T, *R[:, :, c].T, length=0.02, color=color, linewidth=0.8)
-        for lab, x in zip(seg.key_labels, pk):
+        for lab, x in zip(sp.stats["key_labels"], pk):
             ax.text(*x, lab, fontsize=8)
     ax.set_xlabel("x pbase (m)")
     ax.set_ylabel("y pbase (m)")
