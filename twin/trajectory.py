@@ -113,12 +113,15 @@ class Trajectory:
         object.__setattr__(self, "theta", theta)
         if self.joints is not None:
             object.__setattr__(self, "joints", np.asarray(self.joints, dtype=float))
+        n = len(self.t)
         if self.q_pbase is not None:
             qp = np.asarray(self.q_pbase, dtype=float)
             if qp.ndim != 2 or qp.shape[1] != 4:
                 raise ValueError(f"Trajectory.q_pbase: expected shape (-1, 4), got {qp.shape}")
-            object.__setattr__(self, "q_pbase", qp)
-        n = len(self.t)
+            # An optional, derived column (R_pbase_needle follows from q_world and theta): a
+            # copy made with dataclasses.replace that re-slices the other columns and not
+            # this one drops it instead of failing.
+            object.__setattr__(self, "q_pbase", qp if len(qp) == n else None)
         for name in ("u", "segment", "sewing", "p_pbase", "p_world", "q_world", "theta",
                      "feed", "needle_rate") + (("joints",) if self.joints is not None else ()) \
                 + (("q_pbase",) if self.q_pbase is not None else ()):
