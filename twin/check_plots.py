@@ -25,6 +25,7 @@ def _equal_axes(ax, pts: np.ndarray) -> None:
     ax.set_xlim(c[0] - r, c[0] + r)
     ax.set_ylim(c[1] - r, c[1] + r)
     ax.set_zlim(c[2] - r, c[2] + r)
+    ax.set_box_aspect((1, 1, 1))
 
 
 def _key_frames(plan):
