@@ -49,7 +49,7 @@ def test_check_names_segment_node_and_distance_out_of_reach(tmp_path):
     reach = [ln for ln in lines if "out of reach" in ln]
     assert reach, lines
     for ln in reach:
-        m = re.search(r"node (\d+) \(segment '(crown|crown-to-brim|brim)', t [\d.]+ s\): out "
+        m = re.search(r"node (\d+) \((crown|crown-to-brim|brim), t [\d.]+ s\): out "
                       r"of reach: the needle stops ([\d.]+) mm short", ln)
         assert m, ln
         assert float(m.group(3)) > 0
@@ -76,7 +76,7 @@ def test_reach_distance_is_the_true_gap():
         pr = diagnose_node(ch, T_far, q, sc.T_flange_needle, node=7, segment="x")
     assert pr.kind == "reach"
     assert 0.0 < pr.amount < 0.5
-    assert pr.message.startswith("node 7 (segment 'x'): out of reach")
+    assert pr.message.startswith("node 7 (x): out of reach")
 
 
 def test_joint_limit_problem_names_joint_and_amount(tmp_path):

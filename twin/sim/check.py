@@ -153,12 +153,11 @@ def _positioner_problems(cell, traj) -> list:
     past = np.maximum(pos.lower - traj.theta, traj.theta - pos.upper)
     for i in np.flatnonzero(np.any(past > 1e-12, axis=1)):
         j = int(np.argmax(past[i]))
-        side, lim = ("lower", pos.lower[j]) if traj.theta[i, j] < pos.lower[j] else \
-            ("upper", pos.upper[j])
+        side = "lower" if traj.theta[i, j] < pos.lower[j] else "upper"
         out.append(NodeProblem(
             int(i), str(traj.segment[i]), "joint_limit", float(past[i, j]),
             f"positioner joint {j + 1}", math.nan, math.nan,
-            f"node {i} (segment '{traj.segment[i]}', t {traj.t[i]:.3f} s): joint limit: "
-            f"positioner joint {j + 1} at {traj.theta[i, j]:.4f} rad, {past[i, j]:.4f} rad "
-            f"past its {side} limit {lim:.4f} rad"))
+            f"node {i} ({traj.segment[i]}, t {traj.t[i]:.3f} s): joint limit: positioner "
+            f"joint {j + 1} at {traj.theta[i, j]:.4f} rad outside [{pos.lower[j]:.4f}, "
+            f"{pos.upper[j]:.4f}], {past[i, j]:.4f} rad past its {side} limit"))
     return out

@@ -280,7 +280,7 @@ class NodeProblem:
     singular_distance : float, rad
         First-order joint distance to the nearest singularity, sigma_min / |d sigma_min / dq|.
     message : str
-        The whole line (``node 12 (segment 'band', t 1.200 s): ...``).
+        The whole line (``node 12 (band, t 1.200 s): ...``).
     q_closest : (k,) ndarray or None, rad
         The closest configuration found (the next node's diagnosis starts there).
     """
@@ -411,13 +411,13 @@ def diagnose_node(chain, T_base_target, q_near, T_tip_tool=None, *, node: int = 
         past = np.maximum(chain.lower - q, q - chain.upper)
         j = int(np.argmax(past))
         if past[j] > 1e-12:
-            side, lim = ("lower", chain.lower[j]) if q[j] < chain.lower[j] else \
-                ("upper", chain.upper[j])
+            side = "lower" if q[j] < chain.lower[j] else "upper"
             s, d = singularity_measure(chain, q, T_tip_tool)
             return NodeProblem(node, segment, "joint_limit", float(past[j]), chain.names[j],
                                s, d, f"{where}: joint limit: {chain.names[j]} would need "
-                               f"{q[j]:.4f} rad, {past[j]:.4f} rad past its {side} limit "
-                               f"{lim:.4f} rad", np.clip(q, lo, hi))
+                               f"{q[j]:.4f} rad outside [{chain.lower[j]:.4f}, "
+                               f"{chain.upper[j]:.4f}], {past[j]:.4f} rad past its {side} "
+                               f"limit", np.clip(q, lo, hi))
     s, d = singularity_measure(chain, q, T_tip_tool)
     return NodeProblem(node, segment, "orientation", float(er), None, s, d,
                        f"{where}: orientation not reachable: {np.degrees(er):.2f} deg left "
@@ -539,14 +539,14 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
             bad = np.flatnonzero((q < chain.lower - 1e-12) | (q > chain.upper + 1e-12))
             for j in bad:
                 past = max(chain.lower[j] - q[j], q[j] - chain.upper[j])
-                side, lim = ("lower", chain.lower[j]) if q[j] < chain.lower[j] else \
-                    ("upper", chain.upper[j])
+                side = "lower" if q[j] < chain.lower[j] else "upper"
                 sm, sd = singularity_measure(chain, q, scene.T_flange_needle)
                 info = at(i)
                 problems.append(NodeProblem(
                     info["node"], info["segment"], "joint_limit", float(past), chain.names[j],
-                    sm, sd, f"{_where(**info)}: joint limit: {chain.names[j]} at {q[j]:.4f} rad,"
-                    f" {past:.4f} rad past its {side} limit {lim:.4f} rad"))
+                    sm, sd, f"{_where(**info)}: joint limit: {chain.names[j]} at {q[j]:.4f} rad "
+                    f"outside [{chain.lower[j]:.4f}, {chain.upper[j]:.4f}], {past:.4f} rad past "
+                    f"its {side} limit"))
             if i > 0 and good[i - 1]:
                 step = np.abs(q - Q[i - 1])
                 if step.max() > max_step:
@@ -590,7 +590,7 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
 
 
 def _where(node: int, segment: str, t: float | None) -> str:
-    return f"node {node} (segment '{segment}'" + (f", t {t:.3f} s)" if t is not None else ")")
+    return f"node {node} ({segment}" + (f", t {t:.3f} s)" if t is not None else ")")
 
 
 def problems_summary(problems, limit: int = MAX_REPORTED) -> str:
