@@ -104,8 +104,9 @@ def main(argv: list[str] | None = None) -> int:
         parser = build_parser()
         args = parser.parse_args(argv)
         who = f"sewtwin {args.command}"
+        # recorded under the filters in force (library deprecations stay hidden) and
+        # printed one line each once the command is done
         with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("default")
             rc = int(args.func(args) or 0)
         _print_warnings(who, caught)
         return rc
