@@ -34,9 +34,11 @@ EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0,
 # Subcommand name -> module implementing it (in the order shown in --help).
 COMMANDS = {
     "plan": "sewtwin.commands.plan",
+    "check": "sewtwin.commands.check",
     "simulate": "sewtwin.commands.simulate",
     "calibrate": "sewtwin.commands.calibrate",
     "stream": "sewtwin.commands.stream",
+    "replay": "sewtwin.commands.replay",
 }
 
 
