@@ -237,3 +237,18 @@ def test_subprocess_valid_mutant_runs_to_a_report(tmp_path, plan_csv):
     assert r.returncode in (0, 1), r.stderr
     assert "Traceback" not in r.stderr and "pybullet build time" not in r.stdout + r.stderr
     assert (tmp_path / "rep" / "metrics.json").is_file()
+
+
+def test_ik_failing_at_every_node_fails_fast_not_a_hang(tmp_path, plan_csv):
+    # a joint that can hardly move: IK fails at every node (it used to re-seed at each one;
+    # lower == upper and NaN origins, which hung for minutes, are now refused at load)
+    import time
+
+    cell = _cell_for(tmp_path, ARM_TEXT.replace('lower="-2.967" upper="2.967"',
+                                                'lower="0.5" upper="0.500001"', 1))
+    t0 = time.process_time()
+    rc, err, _ = run_cli(["simulate", cell, "--trajectory", plan_csv, "--out",
+                          tmp_path / "rep", "--quiet", "--mode", "kinematic"], seconds=600)
+    assert time.process_time() - t0 < 120.0  # 8.6 s wall at load average 9.6
+    line = assert_contract(rc, err, command="simulate", files=[cell], need_line=False)
+    assert "joint_1" in line and "past its lower limit" in line, line
