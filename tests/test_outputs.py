@@ -336,17 +336,23 @@ def test_sigint_after_a_complete_run_does_not_kill(tmp_path):
 
 # ----------------------------------------------------------------------- pybullet's prints
 def test_simulate_error_after_pybullet_is_one_line(tmp_path):
-    text = BUILTIN_HAT.read_text().replace("position_m: [0.70, -0.30, 0.25]",
-                                          "position_m: [3.0, 0.0, 0.25]")
-    cell = tmp_path / "far.yaml"
+    # with --trajectory nothing is planned: the Scene imports pybullet, then refuses the
+    # cell's home_rad (6 joints, 2 given); pybullet's build-time line must not show
+    from sewtwin.plan import plan_cell
+
+    plan_cell(load_cell()).write(tmp_path / "t.csv")
+    text = BUILTIN_HAT.read_text().replace("home_rad: [-0.4, 0.7, -0.5, 0.0, 1.4, 2.7]",
+                                          "home_rad: [-0.4, 0.7]")
+    cell = tmp_path / "short.yaml"
     cell.write_text(text)
-    r = subprocess.run([sys.executable, "-m", "sewtwin.cli", "simulate", str(cell), "--out",
-                        str(tmp_path / "rep"), "--quiet", "--mode", "kinematic"],
+    r = subprocess.run([sys.executable, "-m", "sewtwin.cli", "simulate", str(cell),
+                        "--trajectory", str(tmp_path / "t.csv"), "--out", str(tmp_path / "rep"),
+                        "--quiet", "--mode", "kinematic"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
-    _one_error_line(lines, "sewtwin simulate: error:", str(cell))
-    assert "pybullet build time" not in r.stderr + r.stdout
+    _one_error_line(lines, "sewtwin simulate: error:", f"{cell}:17: arm.home_rad")
+    assert "pybullet build time" not in r.stderr + r.stdout and r.stdout == ""
     assert not (tmp_path / "rep").exists()
 
 
