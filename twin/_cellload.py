@@ -15,8 +15,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from sewtwin.cell import (ArmSpec, Cell, DHRow, KeyPose, PositionerSpec, ProcessSpec, Schedule,
-                       SewSegment, TemplateSpec, TransitionSegment)
+from sewtwin.cell import (AUTO_WEIGHTS, DEFAULT_POSITIONER_ACCELERATION, ArmSpec, AutoSpec,
+                          Cell, DHRow, KeyPose, PositionerSpec, ProcessSpec, Schedule,
+                          SewSegment, TemplateSpec, TransitionSegment)
 from sewtwin.errors import ConfigError
 
 FIT_MODES = ("control", "interpolate", "approximate")
@@ -226,7 +227,8 @@ def _build(ctx: _Ctx, d: dict, path: Path) -> Cell:
 def _arm(ctx: _Ctx, v, cell_path: Path) -> ArmSpec:
     from sewtwin.transforms import transform_from_pose
 
-    v = ctx.mapping(v, "arm", ("urdf", "base", "flange_link", "tool", "home_rad"))
+    v = ctx.mapping(v, "arm", ("urdf", "base", "flange_link", "tool", "home_rad",
+                               "max_acceleration_rad_per_s2"))
     urdf = ctx.string(v.get("urdf", "builtin:sewtwin_arm.urdf"), "arm.urdf")
     if not (urdf.startswith("builtin:") or urdf.startswith("pybullet_data:")):
         p = Path(urdf)
@@ -236,16 +238,31 @@ def _arm(ctx: _Ctx, v, cell_path: Path) -> ArmSpec:
     tool = ctx.pose(v["tool"], "arm.tool") if "tool" in v else ident
     home = ctx.vector(v["home_rad"], "arm.home_rad", None, angle=True) if "home_rad" in v \
         else None
+    acc = None
+    if "max_acceleration_rad_per_s2" in v:
+        key = "arm.max_acceleration_rad_per_s2"
+        raw = v["max_acceleration_rad_per_s2"]
+        if isinstance(raw, list):
+            acc = ctx.vector(raw, key, None)
+            if not acc.size:
+                raise ctx.err(key, "expected a number > 0 (every joint) or a list of them, one "
+                                   "per joint; got an empty list")
+            for i, x in enumerate(acc):
+                if x <= 0:
+                    raise ctx.err(f"{key}[{i}]", f"expected > 0, got {x!r}")
+        else:
+            acc = np.array([ctx.number(raw, key, positive=True)])
     return ArmSpec(urdf=urdf, T_world_base=base,
                    flange_link=ctx.string(v.get("flange_link", "flange"), "arm.flange_link"),
-                   T_flange_needle=tool, home=home)
+                   T_flange_needle=tool, home=home, max_acceleration=acc)
 
 
 def _positioner(ctx: _Ctx, v) -> PositionerSpec:
     from sewtwin.transforms import transform_from_pose
 
     v = ctx.mapping(v, "positioner", ("dh", "pbase", "lower_rad", "upper_rad",
-                                      "max_velocity_rad_per_s"), ("dh",))
+                                      "max_velocity_rad_per_s", "max_acceleration_rad_per_s2"),
+                    ("dh",))
     rows = ctx.seq(v["dh"], "positioner.dh", "DH rows")
     if not rows:
         raise ctx.err("positioner.dh", "expected at least one DH row")
@@ -273,8 +290,14 @@ def _positioner(ctx: _Ctx, v) -> PositionerSpec:
     for i, x in enumerate(vmax):
         if x <= 0:
             raise ctx.err(f"positioner.max_velocity_rad_per_s[{i}]", f"expected > 0, got {x!r}")
+    amax = ctx.vector(v.get("max_acceleration_rad_per_s2", [DEFAULT_POSITIONER_ACCELERATION] * m),
+                      "positioner.max_acceleration_rad_per_s2", m, angle=True)
+    for i, x in enumerate(amax):
+        if x <= 0:
+            raise ctx.err(f"positioner.max_acceleration_rad_per_s2[{i}]",
+                          f"expected > 0, got {x!r}")
     return PositionerSpec(dh=tuple(dh), T_last_pbase=pbase, lower=lower, upper=upper,
-                          max_velocity=vmax)
+                          max_velocity=vmax, max_acceleration=amax)
 
 
 def _template(ctx: _Ctx, v) -> TemplateSpec:
@@ -338,10 +361,14 @@ def _process(ctx: _Ctx, v) -> ProcessSpec:
 
 
 def _schedule(ctx: _Ctx, v, path: str, m: int) -> Schedule:
-    v = ctx.mapping(v, path, ("hold_rad", "linear_rad", "blend_rad", "velocity"))
+    if v == "auto":
+        v = {"auto": None}
+    v = ctx.mapping(v, path, ("hold_rad", "linear_rad", "blend_rad", "velocity", "auto"))
     if len(v) != 1:
-        raise ctx.err(path, "expected exactly one of hold_rad, linear_rad, blend_rad, velocity; "
-                            f"got {len(v)}: {', '.join(v) or 'none'}")
+        raise ctx.err(path, "expected exactly one of hold_rad, linear_rad, blend_rad, velocity, "
+                            f"auto; got {len(v)}: {', '.join(v) or 'none'}")
+    if "auto" in v:
+        return Schedule("auto", None, auto=_auto(ctx, v["auto"], f"{path}.auto"))
     if "hold_rad" in v:
         return Schedule("hold", ctx.vector(v["hold_rad"], f"{path}.hold_rad", m, angle=True))
     for key, kind in (("linear_rad", "linear"), ("blend_rad", "blend")):
@@ -355,6 +382,30 @@ def _schedule(ctx: _Ctx, v, path: str, m: int) -> Schedule:
                                            angle=True),
                     rate=ctx.vector(vv["rate_rad_per_s"], f"{path}.velocity.rate_rad_per_s", m,
                                     angle=True))
+
+
+def _auto(ctx: _Ctx, v, path: str) -> AutoSpec:
+    """``positioner: {auto: {...}}`` options (docs/positioner.md)."""
+    v = {} if v is None else v
+    v = ctx.mapping(v, path, ("prefer_normal", "cone_deg", "margin_rad", "weights"))
+    normal = None
+    if "prefer_normal" in v:
+        normal = ctx.vector(v["prefer_normal"], f"{path}.prefer_normal", 3)
+        nn = float(np.linalg.norm(normal))
+        if nn < 1e-9:
+            raise ctx.err(f"{path}.prefer_normal", "expected a non-zero direction [x, y, z]")
+        normal = normal / nn
+    cone = ctx.number(v.get("cone_deg", 30.0), f"{path}.cone_deg", nonneg=True)
+    if cone >= 180.0:
+        raise ctx.err(f"{path}.cone_deg", f"expected an angle under 180 deg, got {cone!r}")
+    weights = dict(AUTO_WEIGHTS)
+    w = ctx.mapping(v.get("weights", {}), f"{path}.weights", tuple(AUTO_WEIGHTS))
+    for k, x in w.items():
+        weights[k] = ctx.number(x, f"{path}.weights.{k}", nonneg=True)
+    return AutoSpec(prefer_normal=normal, cone_deg=cone,
+                    margin_rad=ctx.number(v.get("margin_rad", 0.5), f"{path}.margin_rad",
+                                          positive=True, angle=True),
+                    weights=weights)
 
 
 def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) -> tuple:
@@ -383,14 +434,17 @@ def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) ->
         if kind == "transition":
             if i == 0 or i == len(v) - 1:
                 raise ctx.err(p, "a transition must stand between two sewing segments")
-            dur = None
-            if "duration_s" in s:
+            dur, dur_auto = None, s.get("duration_s") == "auto"
+            if isinstance(s.get("duration_s"), str) and not dur_auto:
+                raise ctx.err(f"{p}.duration_s", f"expected a duration in s (> 0) or auto, "
+                                                 f"got {s['duration_s']!r}")
+            if "duration_s" in s and not dur_auto:
                 dur = ctx.number(s["duration_s"], f"{p}.duration_s", positive=True)
             via = ctx.points(s.get("via_m", []), f"{p}.via_m")
             out.append(TransitionSegment(
                 name=name, schedule=sched,
                 lift=ctx.number(s.get("lift_m", 0.015), f"{p}.lift_m", nonneg=True),
-                via=via, duration=dur))
+                via=via, duration=dur, duration_auto=dur_auto))
             continue
         pts = ctx.points(s["points_m"], f"{p}.points_m")
         need = process.degree + 1  # a degree-p NURBS needs p + 1 control points
@@ -445,7 +499,8 @@ def _check_schedule_continuity(ctx: _Ctx, segs: list) -> None:
         prev, cur = segs[i - 1].schedule, segs[i].schedule
         end = prev.theta_a if prev.kind == "hold" else prev.theta_b \
             if prev.kind in ("linear", "blend") else None
-        if end is not None and np.abs(cur.theta_a - end).max() > 1e-9:
+        # an auto schedule is chosen to join its neighbours
+        if end is not None and cur.kind != "auto" and np.abs(cur.theta_a - end).max() > 1e-9:
             raise ctx.err(f"segments[{i}].positioner",
                           f"positioner jump: this segment starts at {np.round(cur.theta_a, 6).tolist()}"
                           f" rad but the previous one ends at {np.round(end, 6).tolist()} rad")

@@ -16,11 +16,16 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
-    "ArmSpec", "DHRow", "PositionerSpec", "TemplateSpec", "Schedule", "KeyPose",
+    "ArmSpec", "DHRow", "PositionerSpec", "TemplateSpec", "Schedule", "AutoSpec", "KeyPose",
     "SewSegment", "TransitionSegment", "ProcessSpec", "Cell", "load_cell", "BUILTIN_HAT",
 ]
 
 BUILTIN_HAT = Path(__file__).with_name("examples") / "hat.yaml"
+
+#: Positioner joint acceleration limit (rad/s^2) when the cell gives none
+#: (``positioner.max_acceleration_rad_per_s2``): a two-axis positioner with a light
+#: template reaches 1 rad/s in half a second.
+DEFAULT_POSITIONER_ACCELERATION = 2.0
 
 
 @dataclass(frozen=True)
@@ -41,6 +46,9 @@ class ArmSpec:
         Needle (TCP) frame in the flange frame (m).
     home : (k,) ndarray or None, rad
         Joint angles to start IK from.
+    max_acceleration : (1,) or (k,) ndarray or None, rad/s^2
+        Joint acceleration limits (URDFs carry none); one value for every joint or one per
+        joint. None: :data:`sewtwin.sim.coordinate.DEFAULT_ARM_ACCELERATION` where used.
     """
 
     urdf: str
@@ -48,6 +56,7 @@ class ArmSpec:
     flange_link: str
     T_flange_needle: np.ndarray
     home: np.ndarray | None = None
+    max_acceleration: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -77,6 +86,9 @@ class PositionerSpec:
         Joint position limits.
     max_velocity : (m,) ndarray, rad/s
         Joint speed limits.
+    max_acceleration : (m,) ndarray or None, rad/s^2
+        Joint acceleration limits; None: :data:`DEFAULT_POSITIONER_ACCELERATION` each (see
+        :attr:`acceleration_limits`).
     """
 
     dh: tuple[DHRow, ...]
@@ -84,6 +96,14 @@ class PositionerSpec:
     lower: np.ndarray
     upper: np.ndarray
     max_velocity: np.ndarray
+    max_acceleration: np.ndarray | None = None
+
+    @property
+    def acceleration_limits(self) -> np.ndarray:
+        """Joint acceleration limits (m,) in rad/s^2, the default where the cell gives none."""
+        if self.max_acceleration is None:
+            return np.full(len(self.dh), DEFAULT_POSITIONER_ACCELERATION)
+        return np.asarray(self.max_acceleration, dtype=float)
 
     @property
     def n_joints(self) -> int:
@@ -125,42 +145,94 @@ class TemplateSpec:
 
 
 @dataclass(frozen=True)
+class AutoSpec:
+    """Options of an automatic positioner schedule (``positioner: {auto: {...}}``).
+
+    sewtwin chooses theta(t) to keep the arm in a good posture (docs/positioner.md);
+    :mod:`sewtwin.sim.coordinate` resolves it into a ``spline`` schedule.
+
+    Attributes
+    ----------
+    prefer_normal : (3,) ndarray or None
+        Preferred world direction (unit) of the outward fabric normal at the needle.
+    cone_deg : float, deg
+        With ``prefer_normal``: the normal may lean this far from it at no cost (default 30).
+    margin_rad : float, rad
+        Joint-limit margin beyond which the limit term costs nothing (default 0.5).
+    weights : dict
+        Weights of the cost terms ``limits``, ``singularity``, ``speed``, ``acceleration``,
+        ``normal`` (defaults in :data:`AUTO_WEIGHTS`).
+    """
+
+    prefer_normal: np.ndarray | None = None
+    cone_deg: float = 30.0
+    margin_rad: float = 0.5
+    weights: dict = field(default_factory=lambda: dict(AUTO_WEIGHTS))
+
+
+#: Default weights of the coordinated-motion cost terms (docs/positioner.md).
+AUTO_WEIGHTS = {"limits": 1.0, "singularity": 1.0, "speed": 1.0, "acceleration": 1.0,
+                "normal": 1.0}
+
+
+@dataclass(frozen=True)
 class Schedule:
     """Positioner joint schedule over one segment (local time t from the segment start).
 
     kind ``"hold"``: theta(t) = theta_a. ``"linear"``: theta_a -> theta_b over the segment's
     duration (the paper's transition). ``"velocity"``: theta(t) = theta_a + rate * t.
     ``"blend"``: theta_a -> theta_b by the quintic Hermite polynomial whose joint speeds at the
-    ends are ``v_start`` and ``v_end`` (the neighbouring segments' speeds, set by the planner)
-    and whose accelerations there are zero, so the positioner's speed never steps.
+    ends are ``v_start`` and ``v_end`` and accelerations ``a_start`` and ``a_end`` (the
+    neighbouring segments', set by the planner; zero by default), so the positioner's speed
+    never steps. ``"auto"``: chosen by :mod:`sewtwin.sim.coordinate` (options in ``auto``),
+    which replaces it by a ``"spline"``: theta(t) = ``spline(t)``, a C2 scipy spline of the
+    segment's local time.
 
     Attributes
     ----------
-    kind : {"hold", "linear", "velocity", "blend"}
-    theta_a : (m,) ndarray, rad
+    kind : {"hold", "linear", "velocity", "blend", "auto", "spline"}
+    theta_a : (m,) ndarray or None, rad
+        Start (None for ``auto``).
     theta_b : (m,) ndarray or None, rad
     rate : (m,) ndarray or None, rad/s
     v_start, v_end : (m,) ndarray or None, rad/s
         End speeds of a blend (None: zero).
+    a_start, a_end : (m,) ndarray or None, rad/s^2
+        End accelerations of a blend (None: zero).
+    auto : AutoSpec or None
+    spline : callable or None
+        ``spline(t)`` -> (n, m) rad, ``spline.derivative(k)`` its k-th derivative
+        (scipy ``BSpline``/``PPoly``), for kind ``"spline"``.
     """
 
     kind: str
-    theta_a: np.ndarray
+    theta_a: np.ndarray | None
     theta_b: np.ndarray | None = None
     rate: np.ndarray | None = None
     v_start: np.ndarray | None = None
     v_end: np.ndarray | None = None
+    a_start: np.ndarray | None = None
+    a_end: np.ndarray | None = None
+    auto: AutoSpec | None = None
+    spline: object = None
 
     def _blend(self, duration: float):
         from scipy.interpolate import BPoly
 
         m = len(self.theta_a)
-        va = np.zeros(m) if self.v_start is None else self.v_start
-        vb = np.zeros(m) if self.v_end is None else self.v_end
-        y = np.stack([np.stack([self.theta_a, va, np.zeros(m)], axis=1),
-                      np.stack([self.theta_b, vb, np.zeros(m)], axis=1)], axis=1)
-        # y[j, end, order]: one quintic per joint through value, speed and zero acceleration
+        z = np.zeros(m)
+        va = z if self.v_start is None else self.v_start
+        vb = z if self.v_end is None else self.v_end
+        aa = z if self.a_start is None else self.a_start
+        ab = z if self.a_end is None else self.a_end
+        y = np.stack([np.stack([self.theta_a, va, aa], axis=1),
+                      np.stack([self.theta_b, vb, ab], axis=1)], axis=1)
+        # y[j, end, order]: one quintic per joint through value, speed and acceleration
         return [BPoly.from_derivatives([0.0, duration], y[j]) for j in range(m)]
+
+    def _unresolved(self):
+        return ValueError("an auto positioner schedule must be resolved first "
+                          "(sewtwin.sim.coordinate.coordinate_cell)")
 
     def at(self, t, duration: float) -> np.ndarray:
         """Joint angles (n, m) in rad at local times ``t`` (n,) in s; ``duration`` in s."""
@@ -175,21 +247,47 @@ class Schedule:
         if self.kind == "blend":
             tc = np.clip(t, 0.0, duration)
             return np.column_stack([p(tc) for p in self._blend(duration)])
+        if self.kind == "spline":
+            return np.asarray(self.spline(np.clip(t, 0.0, duration)), dtype=float)
+        if self.kind == "auto":
+            raise self._unresolved()
         raise ValueError(f"unknown schedule kind {self.kind!r}")
 
     def velocity(self, t, duration: float) -> np.ndarray:
         """Joint velocities (n, m) in rad/s at local times ``t`` (n,) in s."""
+        return self.derivative(t, duration, 1)
+
+    def acceleration(self, t, duration: float) -> np.ndarray:
+        """Joint accelerations (n, m) in rad/s^2 at local times ``t`` (n,) in s.
+
+        ``linear`` and ``velocity`` are 0 inside the segment (their speed steps at its ends).
+        """
+        return self.derivative(t, duration, 2)
+
+    def derivative(self, t, duration: float, order: int) -> np.ndarray:
+        """``order``-th time derivative (n, m) (rad/s^order) at local times ``t`` (n,) s."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
+        if self.kind == "auto":
+            raise self._unresolved()
+        if order == 0:
+            return self.at(t, duration)
         m = len(self.theta_a)
+        zero = np.zeros((len(t), m))
         if self.kind == "hold":
-            return np.zeros((len(t), m))
+            return zero
         if self.kind == "linear":
+            if order > 1:
+                return zero
             v = (self.theta_b - self.theta_a) / duration if duration > 0 else np.zeros(m)
             return np.broadcast_to(v, (len(t), m)).copy()
+        if self.kind == "velocity":
+            return np.broadcast_to(self.rate, (len(t), m)).copy() if order == 1 else zero
+        tc = np.clip(t, 0.0, duration)
         if self.kind == "blend":
-            tc = np.clip(t, 0.0, duration)
-            return np.column_stack([p.derivative()(tc) for p in self._blend(duration)])
-        return np.broadcast_to(self.rate, (len(t), m)).copy()
+            return np.column_stack([p.derivative(order)(tc) for p in self._blend(duration)])
+        if self.kind == "spline":
+            return np.asarray(self.spline.derivative(order)(tc), dtype=float)
+        raise ValueError(f"unknown schedule kind {self.kind!r}")
 
 
 @dataclass(frozen=True)
@@ -252,7 +350,15 @@ class TransitionSegment:
     via : (k, 3) ndarray, m
         Extra waypoints in pbase that keep the lifted needle clear of the template.
     duration : float or None, s
-        Duration; None: from the path length and ``ProcessSpec.transition_speed``.
+        Duration; None: from the path length and ``ProcessSpec.transition_speed``. With a
+        ``time_law`` it is the duration of the reference transition that the law retimes.
+    duration_auto : bool
+        ``duration_s: auto``: the shortest duration the limits allow (resolved by
+        :mod:`sewtwin.sim.coordinate` into a ``time_law``).
+    time_law : callable or None
+        ``tau = time_law(t, nu=0)``: the reference transition's local time (s) at local time
+        t (s) and its derivatives (``nu`` 1, 2); ``time_law.duration`` the retimed duration
+        (s). tau' = 1 at both ends, so the speeds join the seams'.
     """
 
     name: str
@@ -261,6 +367,8 @@ class TransitionSegment:
     via: np.ndarray
     duration: float | None = None
     kind: str = "transition"
+    duration_auto: bool = False
+    time_law: object = None
 
 
 @dataclass(frozen=True)

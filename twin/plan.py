@@ -231,7 +231,7 @@ def _plan_sew(cell: Cell, i: int, seg: SewSegment, feed_method: str,
     interp = KeyPoseInterpolator(s_keys, np.asarray(q_keys), method=orientation)
     q = interp(samples.s)
     p = curve.evaluate(samples.u)
-    theta = seg.schedule.at(samples.t, samples.t[-1])
+    theta = _schedule_at(cell, seg.schedule, samples.t, samples.t[-1], f"{where}.positioner")
     # Feed at each sample: the exact arc length of the step that ends there over its time
     # (the first sample takes its outgoing step): honest for the Taylor methods too.
     ds, dt = np.diff(samples.s), np.diff(samples.t)
@@ -263,6 +263,12 @@ def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPl
         raise PlanningError("a transition must stand between two sewing segments",
                             file=cell.path, field=f"segments[{i}]")
     V = proc.V
+    law = seg.time_law
+    if seg.duration_auto and law is None:
+        raise PlanningError("duration_s: auto needs the arm's and the positioner's limits: "
+                            "resolve the cell with sewtwin.sim.coordinate.coordinate_cell "
+                            "(sewtwin plan and simulate do)", file=cell.path,
+                            field=f"segments[{i}].duration_s")
     t_a = _unit(prev.curve.derivatives([1.0], order=1)[1][0])
     t_b = _unit(nxt.curve.derivatives([0.0], order=1)[1][0])
     # The needle's angular velocity where the seams stop and start (pbase, rad/s).
@@ -275,33 +281,66 @@ def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPl
                                w_a=w_a, w_b=w_b)
     except ValueError as e:
         raise PlanningError(str(e), file=cell.path, field=f"segments[{i}].duration_s") from e
-    t = transition_times(path.duration, proc.T)
-    p = path.position(t)
-    v = path.position(t, 1)
-    q = path.orientation(t)
-    sched = seg.schedule
-    if sched.kind == "blend":
-        # the positioner leaves and joins at the neighbouring segments' joint speeds
-        prev_cfg, next_cfg = cell.segments[i - 1], cell.segments[i + 1]
-        sched = replace(sched, v_start=prev_cfg.schedule.velocity([prev.duration],
-                                                                   prev.duration)[0],
-                        v_end=next_cfg.schedule.velocity([0.0], nxt.duration)[0])
-    theta = sched.at(t, path.duration)
+    # A time law retimes the planned (reference) transition: tau(t) is the reference's own
+    # time, with tau' = 1 at both ends so every speed still joins the seams'.
+    duration = path.duration if law is None else float(law.duration)
+    t = transition_times(duration, proc.T)
+    tau = t if law is None else law(t)
+    rate = np.ones_like(t) if law is None else law(t, 1)
+    p = path.position(tau)
+    v = path.position(tau, 1) * rate[:, None]
+    q = path.orientation(tau)
+    sched = _transition_schedule(cell, i, prev, nxt)
+    theta = _schedule_at(cell, sched, tau, path.duration, f"segments[{i}].positioner")
     length = path.length
+    speed = path.max_speed if law is None else float(np.max(np.linalg.norm(
+        path.position(law(np.linspace(0.0, duration, 2001)), 1), axis=1)
+        * law(np.linspace(0.0, duration, 2001), 1)))
     stats = {"name": seg.name, "kind": "transition", "samples": int(len(t)),
-             "duration_s": path.duration, "length_m": length,
-             "max_speed_m_per_s": path.max_speed}
-    return SegmentPlan(name=seg.name, kind="transition", t=t, u=t / path.duration, p_pbase=p,
+             "duration_s": duration, "length_m": length, "max_speed_m_per_s": speed}
+    if law is not None:
+        stats["reference_duration_s"] = path.duration
+    return SegmentPlan(name=seg.name, kind="transition", t=t, u=tau / path.duration, p_pbase=p,
                        q_pbase=q, theta=theta, feed=np.linalg.norm(v, axis=1),
-                       duration=path.duration, path=path, stats=stats)
+                       duration=duration, path=path, stats=stats)
+
+
+def _transition_schedule(cell: Cell, i: int, prev: SegmentPlan, nxt: SegmentPlan):
+    """The transition's schedule; a blend leaves and joins at the neighbours' joint speeds
+    and accelerations (in the reference transition's time)."""
+    sched = cell.segments[i].schedule
+    if sched.kind != "blend":
+        return sched
+    a, b = cell.segments[i - 1].schedule, cell.segments[i + 1].schedule
+    return replace(sched, v_start=a.velocity([prev.duration], prev.duration)[0],
+                   v_end=b.velocity([0.0], nxt.duration)[0],
+                   a_start=a.acceleration([prev.duration], prev.duration)[0],
+                   a_end=b.acceleration([0.0], nxt.duration)[0])
+
+
+def _schedule_at(cell: Cell, sched, t, duration: float, field: str) -> np.ndarray:
+    if sched.kind == "auto":
+        raise PlanningError("positioner: auto must be resolved with the arm's kinematics: "
+                            "sewtwin.sim.coordinate.coordinate_cell (sewtwin plan and simulate "
+                            "do)", file=cell.path, field=field)
+    return sched.at(t, duration)
+
+
+def _schedule_duration(sp: SegmentPlan) -> float:
+    """The duration a segment's schedule runs over (a retimed transition's reference)."""
+    return sp.path.duration if sp.kind == "transition" else sp.duration
 
 
 def _check_continuity(cell: Cell, segs: list) -> None:
     for i in range(1, len(segs)):
         a, b = segs[i - 1], segs[i]
         seg_b = cell.segments[i]
-        th_end = cell.segments[i - 1].schedule.at([a.duration], a.duration)[0]
-        th_start = seg_b.schedule.at([0.0], b.duration)[0]
+        th_end, th_start = a.theta[-1], b.theta[0]
+        if a.kind == "transition":
+            th_end = cell.segments[i - 1].schedule.at([_schedule_duration(a)],
+                                                      _schedule_duration(a))[0]
+        if b.kind == "transition":
+            th_start = seg_b.schedule.at([0.0], _schedule_duration(b))[0]
         if np.abs(th_end - th_start).max() > 1e-9:
             raise PlanningError(
                 f"positioner jump: starts at {np.round(th_start, 6).tolist()} rad but segment "

@@ -1,0 +1,246 @@
+"""Arm kinematics vectorised over many joint vectors: forward kinematics, Jacobian, its
+derivative, singular values and a batched Newton IK.
+
+The coordinated-motion optimiser (:mod:`sewtwin.sim.coordinate`) evaluates the arm at every
+node of a program for every candidate positioner motion: hundreds of poses per cost
+evaluation and thousands per grid search. :class:`sewtwin.sim.chain.Chain` evaluates one
+joint vector per call; here the same URDF numbers (the chain's joints, origins and axes) are
+evaluated for N joint vectors at once in float64, so one numpy call serves a whole batch.
+
+Frames: ``T_world_needle`` is the needle (tool) frame in the world; the chain's base sits at
+``T_world_base`` and the tool at ``T_tip_tool`` on the chain's tip (flange). Jacobians are
+geometric, expressed in the world frame: rows 0-2 the needle point's linear velocity (m/rad),
+rows 3-5 the angular velocity (rad/rad).
+
+The Jacobian's derivative uses the closed form for revolute joints (column i, joint j):
+``dJ_i/dq_j = [z_j x Jv_i; z_j x z_i]`` for j < i and ``[z_i x Jv_j; 0]`` for j >= i
+(z the joint axes in world), so the gradient of the smallest singular value is exact:
+``d sigma/dq_j = u^T (dJ/dq_j) v``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+__all__ = ["BatchArm"]
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis of broadcastable (..., 3) arrays."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+def _rotations(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) about one unit ``axis`` (3,) by ``angle`` (N,) rad."""
+    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]],
+                  [-axis[1], axis[0], 0.0]])
+    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    return np.eye(3) + s * K + (1.0 - c) * (K @ K)   # Rodrigues
+
+
+class BatchArm:
+    """A serial arm (revolute joints) evaluated on batches of joint vectors.
+
+    Parameters
+    ----------
+    chain : sewtwin.sim.chain.Chain
+        Read from the arm's URDF (base link to flange).
+    T_world_base : (4, 4) array_like
+        The chain's base link in the world (m).
+    T_tip_tool : (4, 4) array_like
+        The needle frame on the chain's tip link (m).
+
+    Raises
+    ------
+    ValueError
+        A prismatic joint on the chain (the closed-form Jacobian derivative assumes
+        revolute joints).
+    """
+
+    def __init__(self, chain, T_world_base, T_tip_tool) -> None:
+        self.chain = chain
+        self.n = chain.n
+        self.names = list(chain.names)
+        self.lower = np.asarray(chain.lower, float)
+        self.upper = np.asarray(chain.upper, float)
+        self.velocity = np.asarray(chain.velocity, float)
+        if any(j.kind == "prismatic" for j in chain.movable):
+            raise ValueError("BatchArm supports revolute and continuous joints only")
+        self.T_world_base = np.asarray(T_world_base, float)
+        self.T_tip_tool = np.asarray(T_tip_tool, float)
+        # fixed origins pre-multiplied: origin[i] takes the previous moving frame to joint i
+        self._origins, self._axes = [], []
+        acc = self.T_world_base.copy()
+        for j in chain.joints:
+            acc = acc @ j.T_parent_joint
+            if j.kind == "fixed":
+                continue
+            self._origins.append(acc)
+            self._axes.append(np.asarray(j.axis, float))
+            acc = np.eye(4)
+        self._tail = acc @ self.T_tip_tool
+
+    # ------------------------------------------------------------------ kinematics
+    def frames(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Joint axes, joint origins and the needle pose, all in world.
+
+        Parameters
+        ----------
+        q : (N, k) array_like, rad
+
+        Returns
+        -------
+        z : (N, k, 3) ndarray
+            Unit joint axes.
+        o : (N, k, 3) ndarray, m
+            A point on each joint axis (the joint frame's origin).
+        T_world_needle : (N, 4, 4) ndarray
+        """
+        q = np.asarray(q, float)
+        if q.ndim != 2 or q.shape[1] != self.n:
+            raise ValueError(f"Expected joints with shape (N, {self.n}), got {q.shape}")
+        N = len(q)
+        T = np.broadcast_to(np.eye(4), (N, 4, 4)).copy()
+        z = np.empty((N, self.n, 3))
+        o = np.empty((N, self.n, 3))
+        M = np.broadcast_to(np.eye(4), (N, 4, 4)).copy()
+        for i, (origin, axis) in enumerate(zip(self._origins, self._axes)):
+            T = T @ origin
+            z[:, i] = T[:, :3, :3] @ axis
+            o[:, i] = T[:, :3, 3]
+            M[:, :3, :3] = _rotations(axis, q[:, i])
+            T = T @ M
+        return z, o, T @ self._tail
+
+    def forward(self, q) -> np.ndarray:
+        """Needle poses ``T_world_needle`` (N, 4, 4) at joints ``q`` (N, k) rad."""
+        return self.frames(q)[2]
+
+    def jacobian(self, q) -> tuple[np.ndarray, np.ndarray, tuple]:
+        """Geometric Jacobians (N, 6, k) in world and the needle poses (N, 4, 4).
+
+        The third value ``(z, o)`` are the joint axes and origins (for :meth:`hessian`).
+        """
+        z, o, T = self.frames(q)
+        J = np.empty((len(T), 6, self.n))
+        J[:, :3, :] = np.swapaxes(_cross(z, T[:, None, :3, 3] - o), 1, 2)
+        J[:, 3:, :] = np.swapaxes(z, 1, 2)
+        return J, T, (z, o)
+
+    def hessian(self, J: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Derivative of the Jacobian: ``H[:, j] = dJ/dq_j``, shape (N, k, 6, k).
+
+        Parameters
+        ----------
+        J : (N, 6, k) ndarray
+            From :meth:`jacobian`.
+        z : (N, k, 3) ndarray
+            The joint axes from :meth:`jacobian`.
+        """
+        N, k = J.shape[0], self.n
+        Jv = np.swapaxes(J[:, :3, :], 1, 2)                 # (N, k, 3) column i
+        zj = z[:, :, None, :]                                # joint j (axis 1)
+        zi = z[:, None, :, :]                                # column i (axis 2)
+        lower = np.arange(k)[:, None] < np.arange(k)[None, :]      # j < i
+        dv = np.where(lower[None, :, :, None], _cross(zj, Jv[:, None, :, :]),
+                      _cross(zi, Jv[:, :, None, :]))         # (N, j, i, 3)
+        dw = np.where(lower[None, :, :, None], _cross(zj, zi), 0.0)
+        H = np.empty((N, k, 6, k))
+        H[:, :, :3, :] = np.swapaxes(dv, 2, 3)
+        H[:, :, 3:, :] = np.swapaxes(dw, 2, 3)
+        return H
+
+    def sigma_min(self, q, *, gradient: bool = False):
+        """Smallest singular value of the Jacobian (and its gradient in q).
+
+        Parameters
+        ----------
+        q : (N, k) array_like, rad
+        gradient : bool
+
+        Returns
+        -------
+        sigma : (N,) ndarray
+            Smallest singular value of J (linear rows m/rad, angular rows rad/rad: a
+            characteristic length of 1 m).
+        dsigma : (N, k) ndarray
+            ``d sigma / dq`` (only with ``gradient=True``).
+        """
+        J, _, (z, _) = self.jacobian(q)
+        U, S, Vt = np.linalg.svd(J)
+        sigma = S[:, -1]
+        if not gradient:
+            return sigma
+        u, v = U[:, :, 5], Vt[:, 5, :]
+        H = self.hessian(J, z)
+        return sigma, np.einsum("nr,njrb,nb->nj", u, H, v)
+
+    # ------------------------------------------------------------------ inverse kinematics
+    def solve(self, T_world_target, q0, *, tol_pos: float = 1e-11, tol_rot: float = 1e-11,
+              max_iter: int = 30, max_dq: float = 0.3, damping: float = 0.0):
+        """Newton (or damped least squares) IK on a batch, each started at its own ``q0``.
+
+        Parameters
+        ----------
+        T_world_target : (N, 4, 4) array_like
+            Needle poses in world (m).
+        q0 : (N, k) array_like, rad
+            Starts (warm starts keep each node on its branch).
+        tol_pos, tol_rot : float, m and rad
+        max_iter : int
+        max_dq : float, rad
+            Largest joint change per iteration (each row scaled on its own).
+        damping : float
+            Levenberg-Marquardt damping; 0 is Newton (least norm for k > 6).
+
+        Returns
+        -------
+        q : (N, k) ndarray, rad
+        ok : (N,) bool ndarray
+            Converged to the tolerances.
+        err : (N, 2) ndarray
+            Position (m) and rotation (rad) error left.
+        """
+        Tt = np.asarray(T_world_target, float)
+        q = np.array(q0, float)
+        N = len(q)
+        ok = np.zeros(N, bool)
+        err = np.full((N, 2), np.inf)
+        active = np.arange(N)
+        for it in range(max_iter + 1):
+            J, T, _ = self.jacobian(q[active])
+            e_p = Tt[active, :3, 3] - T[:, :3, 3]
+            R_err = np.einsum("nij,nkj->nik", Tt[active, :3, :3], T[:, :3, :3])
+            e_r = Rotation.from_matrix(R_err, assume_valid=True).as_rotvec()
+            ep, er = np.linalg.norm(e_p, axis=1), np.linalg.norm(e_r, axis=1)
+            err[active] = np.column_stack([ep, er])
+            done = (ep <= tol_pos) & (er <= tol_rot)
+            ok[active[done]] = True
+            keep = ~done
+            active, J, e = active[keep], J[keep], np.concatenate([e_p, e_r], axis=1)[keep]
+            if not len(active) or it == max_iter:
+                break
+            if self.n == 6 and damping == 0.0:
+                try:
+                    dq = np.linalg.solve(J, e[:, :, None])[:, :, 0]
+                except np.linalg.LinAlgError:
+                    dq = self._dls(J, e, 1e-3)
+            else:
+                dq = self._dls(J, e, damping)
+            big = np.abs(dq).max(axis=1)
+            dq *= np.minimum(1.0, max_dq / np.maximum(big, 1e-300))[:, None]
+            q[active] += dq
+        return q, ok, err
+
+    @staticmethod
+    def _dls(J: np.ndarray, e: np.ndarray, damping: float) -> np.ndarray:
+        A = J @ np.swapaxes(J, 1, 2) + (damping ** 2 + 1e-14) * np.eye(6)
+        return np.einsum("nji,nj->ni", J, np.linalg.solve(A, e[:, :, None])[:, :, 0])
+
+    def margins(self, q) -> np.ndarray:
+        """Distance (N, k) of each joint to its nearer limit (rad; inf for continuous)."""
+        q = np.asarray(q, float)
+        return np.minimum(q - self.lower, self.upper - q)
