@@ -161,7 +161,7 @@ class AutoSpec:
         Joint-limit margin beyond which the limit term costs nothing (default 0.5).
     weights : dict
         Weights of the cost terms ``limits``, ``singularity``, ``speed``, ``acceleration``,
-        ``normal`` (defaults in :data:`AUTO_WEIGHTS`).
+        ``normal``, ``cycle`` (defaults in :data:`AUTO_WEIGHTS`).
     """
 
     prefer_normal: np.ndarray | None = None
@@ -172,7 +172,7 @@ class AutoSpec:
 
 #: Default weights of the coordinated-motion cost terms (docs/positioner.md).
 AUTO_WEIGHTS = {"limits": 1.0, "singularity": 1.0, "speed": 1.0, "acceleration": 1.0,
-                "normal": 1.0}
+                "normal": 1.0, "cycle": 1.0}
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,11 @@ def register(sub) -> None:
                    help="write PNG figures (feed methods, orientation methods, path) to DIR")
     p.add_argument("--joints", action="store_true",
                    help="solve IK in the twin and add q1..qN (rad) to the file")
+    p.add_argument("--positioner", choices=("cell", "auto"), default="cell",
+                   help="cell: the cell's positioner schedules (segments marked auto are "
+                        "chosen by sewtwin); auto: sewtwin chooses the positioner's motion "
+                        "everywhere and times every transition as fast as the limits allow "
+                        "(docs/positioner.md)")
     p.set_defaults(func=run)
 
 
@@ -46,6 +51,9 @@ def run(args: argparse.Namespace) -> int:
     if not out.parent.exists():
         raise ConfigError("the output folder does not exist", file=out, field="--out")
     cell = load_cell(args.cell)
+    from sewtwin.sim.coordinate import apply_positioner_option, summary_lines
+
+    cell, report = apply_positioner_option(cell, args.positioner)
     plan = make_plan(cell, feed_method=args.feed_method, orientation=args.orientation)
     traj = plan.trajectory
     if args.joints:
@@ -63,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"max feed err  {s['max_feed_error']:.3e}  (max |dS - V T| / (V T), sewing)")
     print(f"max drift     {s['max_drift_m']:.3e} m")
     print(f"fit residual  {s['max_fit_residual_m']:.3e} m  (max at the calibrated points)")
+    for line in summary_lines(report):
+        print(line)
     for seg in s["segments"]:
         if seg["kind"] == "sew":
             print(f"  {seg['name']:<14} sew         {seg['samples']:4d} samples "

@@ -29,6 +29,11 @@ def register(sub) -> None:
                         "kinematic replay")
     p.add_argument("--trajectory", type=Path, metavar="FILE",
                    help="use this planned trajectory (.csv/.json) instead of planning")
+    p.add_argument("--positioner", choices=("cell", "auto"), default="cell",
+                   help="cell: the cell's positioner schedules (segments marked auto are "
+                        "chosen by sewtwin); auto: sewtwin chooses the positioner's motion "
+                        "everywhere and times every transition as fast as the limits allow "
+                        "(docs/positioner.md)")
     p.add_argument("--gui", action="store_true", help="open the pybullet GUI (needs a display)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -44,7 +49,11 @@ def run(args: argparse.Namespace) -> int:
     from sewtwin.sim.simulate import simulate
 
     cell = load_cell(args.cell)
-    traj = None
+    traj, report = None, None
+    if args.trajectory is None:
+        from sewtwin.sim.coordinate import apply_positioner_option
+
+        cell, report = apply_positioner_option(cell, args.positioner)
     if args.trajectory is not None:
         from sewtwin.trajectory import read_trajectory
 
@@ -67,12 +76,18 @@ def run(args: argparse.Namespace) -> int:
         result = simulate(cell, traj, mode=args.mode, gui=args.gui, progress=progress)
     finally:
         bar.close()
+    if report:
+        result.metrics["coordination"] = _json_ready(report)
     files = write_report(result, args.out)
     m = result.metrics
     print(f"cell        {cell.name} ({cell.path})")
     print(f"arm         {cell.arm.urdf}, {len(m['arm']['joints'])} joints; mode {args.mode}")
     print(f"nodes       {m['nodes']}, duration {m['duration_s']:.2f} s "
           f"(planned {m['planned_duration_s']:.2f} s)")
+    from sewtwin.sim.coordinate import summary_lines
+
+    for line in summary_lines(report):
+        print(line)
     for sd in m["timing"]["slowdowns"]:
         print(f"slow-down   {sd['segment']} t={sd['t_start']:.2f}-{sd['t_end']:.2f} s x"
               f"{sd['factor']:.2f}: {sd['joint']} {sd['reason']}")
@@ -85,3 +100,18 @@ def run(args: argparse.Namespace) -> int:
         print(f"sewtwin simulate: checks failed: {failed}", file=sys.stderr)
         return 1
     return 0
+
+
+def _json_ready(x):
+    """numpy scalars and arrays in a nested report -> plain floats and lists."""
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {str(k): _json_ready(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_ready(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x

@@ -28,17 +28,12 @@ __all__ = ["BatchArm"]
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product over the last axis of broadcastable (..., 3) arrays."""
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
-
-
-def _rotations(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) about one unit ``axis`` (3,) by ``angle`` (N,) rad."""
-    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]],
-                  [-axis[1], axis[0], 0.0]])
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    return np.eye(3) + s * K + (1.0 - c) * (K @ K)   # Rodrigues
+    a, b = np.broadcast_arrays(a, b)
+    out = np.empty(a.shape)
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
 
 
 class BatchArm:
@@ -72,14 +67,19 @@ class BatchArm:
         self.T_world_base = np.asarray(T_world_base, float)
         self.T_tip_tool = np.asarray(T_tip_tool, float)
         # fixed origins pre-multiplied: origin[i] takes the previous moving frame to joint i
-        self._origins, self._axes = [], []
+        self._oR, self._op, self._axes, self._K, self._K2 = [], [], [], [], []
         acc = self.T_world_base.copy()
         for j in chain.joints:
             acc = acc @ j.T_parent_joint
             if j.kind == "fixed":
                 continue
-            self._origins.append(acc)
-            self._axes.append(np.asarray(j.axis, float))
+            a = np.asarray(j.axis, float)
+            K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+            self._oR.append(acc[:3, :3].copy())
+            self._op.append(acc[:3, 3].copy())
+            self._axes.append(a)
+            self._K.append(K)
+            self._K2.append(K @ K)
             acc = np.eye(4)
         self._tail = acc @ self.T_tip_tool
 
@@ -103,17 +103,24 @@ class BatchArm:
         if q.ndim != 2 or q.shape[1] != self.n:
             raise ValueError(f"Expected joints with shape (N, {self.n}), got {q.shape}")
         N = len(q)
-        T = np.broadcast_to(np.eye(4), (N, 4, 4)).copy()
+        # R is kept as (3N, 3) rows so that every product with a fixed 3x3 is one BLAS call
+        R = np.tile(np.eye(3), (N, 1))
+        p = np.zeros((N, 3))
         z = np.empty((N, self.n, 3))
         o = np.empty((N, self.n, 3))
-        M = np.broadcast_to(np.eye(4), (N, 4, 4)).copy()
-        for i, (origin, axis) in enumerate(zip(self._origins, self._axes)):
-            T = T @ origin
-            z[:, i] = T[:, :3, :3] @ axis
-            o[:, i] = T[:, :3, 3]
-            M[:, :3, :3] = _rotations(axis, q[:, i])
-            T = T @ M
-        return z, o, T @ self._tail
+        s, c = np.repeat(np.sin(q), 3, axis=0), np.repeat(1.0 - np.cos(q), 3, axis=0)
+        for i in range(self.n):
+            p = p + (R @ self._op[i]).reshape(N, 3)
+            R = R @ self._oR[i]
+            z[:, i] = (R @ self._axes[i]).reshape(N, 3)
+            o[:, i] = p
+            # R Rot(axis, q) by Rodrigues: R + sin q (R K) + (1 - cos q) (R K^2)
+            R = R + s[:, i, None] * (R @ self._K[i]) + c[:, i, None] * (R @ self._K2[i])
+        T = np.empty((N, 4, 4))
+        T[:, :3, :3] = (R @ self._tail[:3, :3]).reshape(N, 3, 3)
+        T[:, :3, 3] = p + (R @ self._tail[:3, 3]).reshape(N, 3)
+        T[:, 3] = (0.0, 0.0, 0.0, 1.0)
+        return z, o, T
 
     def forward(self, q) -> np.ndarray:
         """Needle poses ``T_world_needle`` (N, 4, 4) at joints ``q`` (N, k) rad."""
@@ -170,17 +177,48 @@ class BatchArm:
             ``d sigma / dq`` (only with ``gradient=True``).
         """
         J, _, (z, _) = self.jacobian(q)
-        U, S, Vt = np.linalg.svd(J)
-        sigma = S[:, -1]
         if not gradient:
-            return sigma
-        u, v = U[:, :, 5], Vt[:, 5, :]
+            # the eigenvalues of J J^T are sigma^2: half the time of a batched SVD
+            lam = np.linalg.eigvalsh(J @ np.swapaxes(J, 1, 2))[:, 0]
+            return np.sqrt(np.maximum(lam, 0.0))
+        # eigenvectors of J J^T give u; v = J^T u / sigma (a third of a batched SVD's time)
+        lam, W = np.linalg.eigh(J @ np.swapaxes(J, 1, 2))
+        sigma = np.sqrt(np.maximum(lam[:, 0], 0.0))
+        u = W[:, :, 0]
+        v = np.einsum("nri,nr->ni", J, u) / np.maximum(sigma, 1e-300)[:, None]
         H = self.hessian(J, z)
         return sigma, np.einsum("nr,njrb,nb->nj", u, H, v)
 
+    def best_sigma(self, samples: int = 2000, climbs: int = 8, steps: int = 40) -> float:
+        """The largest smallest singular value the arm reaches anywhere in its joint ranges.
+
+        Found once per arm (cached): ``samples`` seeded uniform joint vectors, then gradient
+        ascent from the best ``climbs`` of them (steps of at most 0.05 rad, kept inside the
+        limits). The coordinated-motion cost measures a posture's sigma against it.
+
+        Returns
+        -------
+        float
+            sigma_best (linear rows m/rad, angular rad/rad, as :meth:`sigma_min`).
+        """
+        if getattr(self, "_best_sigma", None) is not None:
+            return self._best_sigma
+        lo = np.where(np.isfinite(self.lower), self.lower, -np.pi)
+        hi = np.where(np.isfinite(self.upper), self.upper, np.pi)
+        rng = np.random.default_rng(0)       # fixed: one arm, one figure
+        q = rng.uniform(lo, hi, (samples, self.n))
+        q = q[np.argsort(self.sigma_min(q))[-climbs:]]
+        for _ in range(steps):
+            _, g = self.sigma_min(q, gradient=True)
+            step = 0.05 * g / np.maximum(np.abs(g).max(axis=1, keepdims=True), 1e-12)
+            q = np.clip(q + step, lo, hi)
+        self._best_sigma = float(self.sigma_min(q).max())
+        return self._best_sigma
+
     # ------------------------------------------------------------------ inverse kinematics
     def solve(self, T_world_target, q0, *, tol_pos: float = 1e-11, tol_rot: float = 1e-11,
-              max_iter: int = 30, max_dq: float = 0.3, damping: float = 0.0):
+              max_iter: int = 30, max_dq: float = 0.3, damping: float = 0.0,
+              patience: int | None = 6):
         """Newton (or damped least squares) IK on a batch, each started at its own ``q0``.
 
         Parameters
@@ -195,6 +233,10 @@ class BatchArm:
             Largest joint change per iteration (each row scaled on its own).
         damping : float
             Levenberg-Marquardt damping; 0 is Newton (least norm for k > 6).
+        patience : int or None
+            Newton from a warm start is quadratic: a row still more than 1e-3 (m + rad) off
+            after this many iterations is out of reach (or past a singularity) and is given
+            up (ok False) instead of iterating on. None: never.
 
         Returns
         -------
@@ -220,6 +262,8 @@ class BatchArm:
             done = (ep <= tol_pos) & (er <= tol_rot)
             ok[active[done]] = True
             keep = ~done
+            if patience is not None and damping == 0.0 and it >= patience:
+                keep &= ep + er < 1e-3
             active, J, e = active[keep], J[keep], np.concatenate([e_p, e_r], axis=1)[keep]
             if not len(active) or it == max_iter:
                 break

@@ -72,7 +72,9 @@ def _segment_gradient(traj, values: np.ndarray) -> np.ndarray:
         sl = traj.segment_slice(name)
         t = traj.t[sl]
         if len(t) >= 2:
-            out[sl] = np.gradient(values[sl], t, axis=0)
+            # second-order at the ends too: a positioner that accelerates where a seam
+            # starts (a chosen theta(t)) would read one-sided first-order speeds there
+            out[sl] = np.gradient(values[sl], t, axis=0, edge_order=2 if len(t) >= 3 else 1)
     return out
 
 
@@ -238,6 +240,9 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
         except Exception as e:  # a renderer problem must not hide the run's results
             snapshot = f"snapshot failed: {e.__class__.__name__}: {e}"
         chain = sc.chain
+        from sewtwin.sim.posture import posture_metrics
+
+        posture = posture_metrics(chain, sc.T_flange_needle, ik.q, traj.sewing)
         joint_names = list(chain.names)
         lower, upper = chain.lower.copy(), chain.upper.copy()
 
@@ -356,6 +361,7 @@ def simulate(cell, traj=None, *, mode: str = "physics", gui: bool = False,
             feed_from_jacobian_rel_error_max=mx(jac_err, sew),
             stitch_rel_error_max=mx(stitch_err, iv)),
         seams=seams,
+        posture=posture,
         tcp_speed_world_m_per_s=dict(
             min=float(v_tcp.min()), max=float(v_tcp.max()),
             by_segment={n: [float(v_tcp[ttraj.segment_slice(n)].min()),

@@ -1,0 +1,775 @@
+"""Coordinated motion: sewtwin chooses the positioner's motion and the transitions' timing.
+
+A cell's ``positioner: {auto: {...}}`` (or ``--positioner auto``) leaves theta(t) to sewtwin;
+``duration_s: auto`` leaves a transition's timing to it. :func:`coordinate_cell` resolves
+both and returns an ordinary cell (``spline`` schedules, transition time laws, the arm's IK
+start) that :func:`sewtwin.plan.plan_cell` plans like any other. docs/positioner.md has the
+cost, the method and the figures that chose it.
+
+Order of work, and why:
+
+1. **Plan the needle on the fabric.** The feed is planned in pbase, so each node's time and
+   needle pose ``T_pbase_needle`` do not depend on theta: one plan with every schedule held
+   fixes them (and the transitions' lifted paths, timed by their reference durations).
+   Whatever theta does, the needle moves at V relative to the fabric, exactly as planned.
+2. **Search a grid** of positioner angles per node (dynamic programming, :mod:`._coordgrid`)
+   for the start: the arm's cost is far from convex in theta (joint limits, reach, wrist
+   flips), so a local optimiser needs a start in the right basin. Skipped when the cell's
+   own schedule is a feasible start.
+3. **Optimise a spline.** theta(t) of each auto seam is a clamped cubic B-spline in the
+   seam's time (C2); transitions blend between their neighbours' states (a quintic through
+   theta, theta' and theta'' at both ends: C2 across). The cost (:class:`_Cost`) is
+   integrated over the program's nodes; its gradient comes from the arm's Jacobian
+   (``dq/dtheta = J^-1 xi_theta``, xi the needle's twist per unit positioner angle) and the
+   Jacobian's derivative (for the smallest singular value). Positioner position, speed and
+   acceleration limits are linear constraints on the spline's control polygon (its convex
+   hull bounds the curve and its derivatives). scipy's SLSQP.
+4. **Retime the transitions** whose duration is ``auto``: the arm's and the positioner's
+   joint path along the planned transition is fixed, only its timing is free; the shortest
+   smooth timing within every joint's speed and acceleration limit comes from
+   :func:`sewtwin.sim.timeopt.time_optimal_law`, joining the seams' speeds.
+5. **Return the resolved cell**, its report (cost terms, margins, singular values, timings)
+   and the arm's start (the optimiser's first node: the twin follows the same IK branch).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy import sparse
+from scipy.interpolate import CubicSpline
+from scipy.optimize import minimize
+
+from sewtwin.cell import AutoSpec, Cell, Schedule, SewSegment, TransitionSegment
+from sewtwin.errors import PlanningError, ReachabilityError
+from sewtwin.positioner import forward_kinematics, joint_frames
+from sewtwin.sim._coordmodel import KNOT_SPACING_S, ThetaModel
+from sewtwin.transforms import invert_transform
+
+__all__ = ["coordinate_cell", "Coordination", "make_auto", "needs_coordination",
+           "apply_positioner_option", "summary_lines",
+           "DEFAULT_ARM_ACCELERATION", "KNOT_SPACING_S", "SPEED_REF", "ACCEL_REF",
+           "NORMAL_REF_RAD", "singularity_cost"]
+
+#: Arm joint acceleration limit (rad/s^2) when the cell gives none
+#: (``arm.max_acceleration_rad_per_s2``): half the streamer's default check (10 rad/s^2),
+#: leaving room for the resampling spline at the controller's rate.
+DEFAULT_ARM_ACCELERATION = 5.0
+#: Cost scales (docs/positioner.md): a joint speed of SPEED_REF costs 1 per second, and so
+#: do an acceleration of ACCEL_REF and the fabric normal NORMAL_REF_RAD outside its cone.
+SPEED_REF = 1.0
+ACCEL_REF = 1.0
+NORMAL_REF_RAD = 0.1
+#: An IK step this large (rad) between two cost evaluations at one node is a branch change.
+_BRANCH_JUMP = 1.0
+
+
+def singularity_cost(sigma, sigma_best):
+    """The singularity term per second and its derivative in sigma.
+
+    ``(sigma_best / sigma - 1)^2``: zero in the arm's best posture, about the relative
+    shortfall squared near it, and growing as ``1/sigma^2`` towards a singularity, so the
+    worst nodes weigh most.
+
+    Parameters
+    ----------
+    sigma : (N,) array_like
+        Smallest singular values of the arm's Jacobian.
+    sigma_best : float
+        The largest the arm reaches anywhere (:meth:`BatchArm.best_sigma`).
+
+    Returns
+    -------
+    cost, dcost_dsigma : (N,) ndarray
+    """
+    sigma = np.maximum(np.asarray(sigma, float), 1e-12)
+    r = sigma_best / sigma
+    return (r - 1.0) ** 2, -2.0 * (r - 1.0) * r / sigma
+
+
+@dataclass
+class Coordination:
+    """A resolved cell and what the optimiser did.
+
+    Attributes
+    ----------
+    cell : Cell
+        Every ``auto`` schedule replaced by a ``spline`` (seams) or ``blend`` (transitions),
+        every ``duration_s: auto`` by a time law, ``arm.home`` by the optimiser's first node.
+    report : dict
+        JSON-ready: per segment what was chosen, the cost before and after, the smallest
+        joint-limit margin and singular value over the program, timings (s).
+    """
+
+    cell: Cell
+    report: dict = field(default_factory=dict)
+
+
+def needs_coordination(cell: Cell) -> bool:
+    """True when a segment's positioner is ``auto`` or a transition's duration is."""
+    return any(s.schedule.kind == "auto" or getattr(s, "duration_auto", False)
+               for s in cell.segments)
+
+
+def make_auto(cell: Cell) -> Cell:
+    """``--positioner auto``: every segment's positioner ``auto``, every transition timed
+    ``auto``; a segment's own auto options are kept.
+
+    Parameters
+    ----------
+    cell : Cell
+
+    Returns
+    -------
+    Cell
+    """
+    segs = []
+    for s in cell.segments:
+        sched = s.schedule if s.schedule.kind == "auto" else Schedule("auto", None,
+                                                                      auto=AutoSpec())
+        s = replace(s, schedule=sched)
+        if isinstance(s, TransitionSegment):
+            s = replace(s, duration_auto=True, time_law=None)
+        segs.append(s)
+    return replace(cell, segments=tuple(segs))
+
+
+def apply_positioner_option(cell: Cell, option: str | None, progress=None):
+    """What ``--positioner`` does in the commands: resolve the cell's auto parts.
+
+    Parameters
+    ----------
+    cell : Cell
+    option : {"cell", "auto"} or None
+        ``auto``: choose the positioner everywhere (:func:`make_auto`); ``cell`` or None:
+        only what the cell file marks ``auto``.
+    progress : callable(str), optional
+
+    Returns
+    -------
+    cell : Cell
+        Resolved (unchanged when nothing is auto).
+    report : dict or None
+        :attr:`Coordination.report`, None when nothing was resolved.
+    """
+    every = option == "auto"
+    if not every and not needs_coordination(cell):
+        return cell, None
+    co = coordinate_cell(cell, every_segment=every, progress=progress)
+    return co.cell, co.report
+
+
+def summary_lines(report: dict) -> list[str]:
+    """Human-readable lines of a coordination report (the commands print them)."""
+    if not report:
+        return []
+    out = []
+    before, after = report.get("cost_before"), report.get("cost_after")
+    opt = report.get("optimiser", {})
+    if after:
+        out.append(f"positioner  auto: cost {before['total']:.3f} -> {after['total']:.3f} "
+                   f"(start: {report.get('start')}; SLSQP {opt.get('iterations')} iterations, "
+                   f"{report['timings_s']['total']:.2f} s)")
+        out.append(f"            limit margin {before['margin']:.3f} -> {after['margin']:.3f} rad, "
+                   f"sigma_min sewing {before['sigma_min_sewing']:.3f} -> "
+                   f"{after['sigma_min_sewing']:.3f}")
+    for tr in report.get("transitions", []):
+        out.append(f"transition  {tr['name']}: {tr['reference_duration_s']:.3f} s -> "
+                   f"{tr['duration_s']:.3f} s (shortest within the limits; bound by "
+                   f"{tr['binding']})")
+    return out
+
+
+# --------------------------------------------------------------------------- program
+@dataclass
+class _Program:
+    """The program's nodes with the needle on the fabric fixed (step 1)."""
+
+    t: np.ndarray                   # (N,) s, global (transitions at reference timing)
+    seg: np.ndarray                 # (N,) segment index
+    local: np.ndarray               # (N,) s, local time in the segment (reference)
+    T_pbase_needle: np.ndarray      # (N, 4, 4)
+    n_pbase: np.ndarray             # (N, 3) outward fabric normal at the needle
+    sewing: np.ndarray              # (N,) bool
+    durations: list                 # per segment (reference for transitions), s
+    plan: object                    # the placeholder Plan
+    weights: np.ndarray             # (N,) s, trapezoid weights of the time integral
+
+
+def _placeholder(cell: Cell) -> Cell:
+    """The cell with every schedule held at zero and auto durations at their reference."""
+    zero = np.zeros(cell.positioner.n_joints)
+    segs = []
+    for s in cell.segments:
+        s = replace(s, schedule=Schedule("hold", zero))
+        if isinstance(s, TransitionSegment):
+            s = replace(s, duration_auto=False, time_law=None)
+        segs.append(s)
+    return replace(cell, segments=tuple(segs))
+
+
+def _program(cell: Cell) -> _Program:
+    from sewtwin.plan import make_plan
+
+    plan = make_plan(_placeholder(cell))
+    traj = plan.trajectory
+    pos = cell.positioner
+    zero = np.zeros((1, pos.n_joints))
+    T_world_pbase0 = cell.T_world_temp @ forward_kinematics(pos.dh, zero, pos.T_last_pbase)[0]
+    T_pn = invert_transform(T_world_pbase0) @ traj.T_world_needle
+    index = {s.name: i for i, s in enumerate(cell.segments)}
+    seg = np.array([index[str(n)] for n in traj.segment])
+    durations = [sp.duration for sp in plan.segments]
+    starts = np.concatenate([[0.0], np.cumsum(durations)[:-1]])
+    local = traj.t - starts[seg]
+    w = np.zeros(len(traj.t))
+    dt = np.diff(traj.t)
+    w[:-1] += dt / 2
+    w[1:] += dt / 2
+    return _Program(t=traj.t, seg=seg, local=local, T_pbase_needle=T_pn,
+                    n_pbase=-T_pn[:, :3, 2], sewing=traj.sewing, durations=durations,
+                    plan=plan, weights=w)
+
+
+# --------------------------------------------------------------------------- cost
+@dataclass
+class _Terms:
+    total: float
+    limits: float
+    singularity: float
+    speed: float
+    acceleration: float
+    normal: float
+    cycle: float
+    margin: float
+    sigma_min_sewing: float
+    normal_max_deg: float
+    transition_estimate_s: list
+
+
+class _Cost:
+    """The posture cost of a positioner motion and its gradient (docs/positioner.md)."""
+
+    def __init__(self, cell: Cell, prog: _Program, model: ThetaModel, arm) -> None:
+        self.cell, self.prog, self.model, self.arm = cell, prog, model, arm
+        N = len(prog.t)
+        self.w = prog.weights
+        specs = []
+        for i in prog.seg:
+            s = cell.segments[i].schedule
+            specs.append(s.auto if s.kind == "auto" and s.auto is not None else AutoSpec())
+        self.margin0 = np.array([sp.margin_rad for sp in specs])
+        keys = ("limits", "singularity", "speed", "acceleration", "normal", "cycle")
+        self.wt = {k: np.array([sp.weights[k] for sp in specs]) for k in keys}
+        prefer = np.array([sp.prefer_normal if sp.prefer_normal is not None else np.zeros(3)
+                           for sp in specs])
+        self.prefer = np.where(prog.sewing[:, None], prefer, 0.0)
+        self.has_prefer = np.linalg.norm(self.prefer, axis=1) > 0
+        self.cone = np.radians([sp.cone_deg for sp in specs])
+        self.D1, self.D2 = _difference_matrices(prog.t)
+        self.q: np.ndarray | None = None     # IK warm starts (the last good evaluation)
+        self.evaluations = 0
+        self.failures = 0
+        self.finite_lo = np.isfinite(arm.lower)
+        self.finite_hi = np.isfinite(arm.upper)
+        self.sigma_best = arm.best_sigma()
+        # retimed transitions: their estimated duration is a cost (the cycle time)
+        pos = cell.positioner
+        self.v_all = np.concatenate([arm.velocity, pos.max_velocity])
+        self.retimed = []
+        for i, s in enumerate(cell.segments):
+            if isinstance(s, TransitionSegment) and s.duration_auto:
+                idx = np.flatnonzero(prog.seg == i)
+                idx = np.concatenate([idx[:1] - 1, idx, idx[-1:] + 1])   # the seam ends too
+                w_c = s.schedule.auto.weights["cycle"] if s.schedule.kind == "auto" and \
+                    s.schedule.auto is not None else AutoSpec().weights["cycle"]
+                self.retimed.append((idx, w_c))
+
+    # -------------------------------------------------------------- kinematics
+    def targets(self, theta: np.ndarray) -> np.ndarray:
+        pos = self.cell.positioner
+        T_wp = self.cell.T_world_temp @ forward_kinematics(pos.dh, theta, pos.T_last_pbase)
+        return T_wp @ self.prog.T_pbase_needle
+
+    def twists(self, theta: np.ndarray, p_needle: np.ndarray) -> np.ndarray:
+        """Needle twist per unit positioner angle, world, (N, 6, m)."""
+        pos = self.cell.positioner
+        m = pos.n_joints
+        F = joint_frames(pos.dh, theta, pos.T_last_pbase)
+        R_wt, p_wt = self.cell.T_world_temp[:3, :3], self.cell.T_world_temp[:3, 3]
+        z = F[:, :m, :3, 2] @ R_wt.T
+        o = F[:, :m, :3, 3] @ R_wt.T + p_wt
+        X = np.empty((len(theta), 6, m))
+        X[:, :3, :] = np.swapaxes(np.cross(z, p_needle[:, None, :] - o), 1, 2)
+        X[:, 3:, :] = np.swapaxes(z, 1, 2)
+        return X
+
+    def solve(self, theta: np.ndarray) -> tuple[np.ndarray, bool]:
+        T = self.targets(theta)
+        q, ok, _ = self.arm.solve(T, self.q, max_iter=25, tol_pos=1e-10, tol_rot=1e-10)
+        good = bool(ok.all()) and float(np.abs(q - self.q).max()) < _BRANCH_JUMP
+        return q, good
+
+    # -------------------------------------------------------------- the cost
+    def terms(self, q: np.ndarray, theta: np.ndarray, *, gradient: bool):
+        arm, w = self.arm, self.w
+        N, k = q.shape
+        gq = np.zeros((N, k))
+        gth = np.zeros_like(theta)
+        # joint limits: a hinge, zero beyond the margin, quadratic inside it
+        m0 = self.margin0[:, None]
+        lo = np.where(self.finite_lo, q - arm.lower, np.inf)
+        hi = np.where(self.finite_hi, arm.upper - q, np.inf)
+        h_lo, h_hi = np.maximum(0.0, 1.0 - lo / m0), np.maximum(0.0, 1.0 - hi / m0)
+        wl = (w * self.wt["limits"])[:, None]
+        c_lim = float(np.sum(wl * (h_lo ** 2 + h_hi ** 2)))
+        gq += wl * (-2.0 * h_lo / m0 + 2.0 * h_hi / m0)
+        # singularity: against the arm's best smallest singular value
+        if gradient:
+            sigma, dsig = arm.sigma_min(q, gradient=True)
+        else:
+            sigma = arm.sigma_min(q)
+        self._sigma, self._dsig = sigma, (dsig if gradient else None)
+        ws = w * self.wt["singularity"]
+        f, df = singularity_cost(sigma, self.sigma_best)
+        c_sing = float(np.sum(ws * f))
+        if gradient:
+            gq += (ws * df)[:, None] * dsig
+        # joint speeds and accelerations (finite differences over the node times)
+        qd, qdd = self.D1 @ q, self.D2 @ q
+        wv = (w * self.wt["speed"])[:, None] / SPEED_REF ** 2
+        wa = (w * self.wt["acceleration"])[:, None] / ACCEL_REF ** 2
+        c_v = float(np.sum(wv * qd ** 2))
+        c_a = float(np.sum(wa * qdd ** 2))
+        gq += self.D1.T @ (2.0 * wv * qd) + self.D2.T @ (2.0 * wa * qdd)
+        # fabric normal within a cone of the preferred direction
+        c_n, n_max = 0.0, 0.0
+        if self.has_prefer.any():
+            c_n, n_max, g = self._normal(theta, gradient)
+            gth += g
+        c_t, t_est = self._cycle(q, theta, gq, gth)
+        total = c_lim + c_sing + c_v + c_a + c_n + c_t
+        margin = float(np.min(np.minimum(lo, hi)))
+        sew = self.prog.sewing
+        terms = _Terms(total, c_lim, c_sing, c_v, c_a, c_n, c_t, margin,
+                       float(sigma[sew].min()) if sew.any() else float(sigma.min()), n_max,
+                       t_est)
+        return terms, gq, gth
+
+    def _cycle(self, q, theta, gq, gth, p: float = 8.0, eps: float = 1e-4):
+        """Estimated duration of each retimed transition: the p-norm over the joints of
+        their path length over their speed limit (a smooth lower bound of the time at full
+        speed); adds its gradient to gq, gth in place."""
+        total, times = 0.0, []
+        k = q.shape[1]
+        for idx, w_c in self.retimed:
+            X = np.column_stack([q[idx], theta[idx]])
+            d = np.diff(X, axis=0)
+            a = np.sqrt(d ** 2 + eps ** 2)                   # smooth |d|
+            L = a.sum(axis=0) / self.v_all                   # (k + m,) s at full speed
+            T = float(np.sum(L ** p) ** (1.0 / p))
+            total += w_c * T
+            times.append(T)
+            dT_dL = (L / T) ** (p - 1) / self.v_all
+            g = dT_dL[None, :] * d / a                       # d T / d (X[i+1] - X[i])
+            gX = np.zeros_like(X)
+            gX[1:] += g
+            gX[:-1] -= g
+            gq[idx] += w_c * gX[:, :k]
+            gth[idx] += w_c * gX[:, k:]
+        return total, times
+
+    def _normal(self, theta, gradient):
+        pos = self.cell.positioner
+        idx = np.flatnonzero(self.has_prefer)
+        T_wp = self.cell.T_world_temp @ forward_kinematics(pos.dh, theta[idx], pos.T_last_pbase)
+        n = np.einsum("nij,nj->ni", T_wp[:, :3, :3], self.prog.n_pbase[idx])
+        p = self.prefer[idx]
+        cosa = np.clip(np.sum(n * p, axis=1), -1.0, 1.0)
+        alpha = np.arccos(cosa)
+        over = np.maximum(0.0, alpha - self.cone[idx]) / NORMAL_REF_RAD
+        wn = self.w[idx] * self.wt["normal"][idx]
+        cost = float(np.sum(wn * over ** 2))
+        g = np.zeros_like(theta)
+        if gradient and np.any(over > 0):
+            X = self.twists(theta[idx], T_wp[:, :3, 3])      # axes in rows 3-5
+            z = np.swapaxes(X[:, 3:, :], 1, 2)               # (n, m, 3)
+            dn = np.cross(z, n[:, None, :])                  # dn/dtheta_j = z_j x n
+            sin_a = np.maximum(np.sin(alpha), 1e-9)
+            dalpha = -np.einsum("nmk,nk->nm", dn, p) / sin_a[:, None]
+            g[idx] = (wn * 2.0 * over / NORMAL_REF_RAD)[:, None] * dalpha
+        return cost, float(np.degrees(alpha.max())), g
+
+    def __call__(self, c: np.ndarray):
+        """Cost and gradient at coefficients c (the function SLSQP minimises)."""
+        out = self.evaluate(c)
+        return out[0], out[1]
+
+    def sigma_constraint(self, c: np.ndarray, floor: float):
+        """``sigma_i - floor`` at the sewing nodes (n_sew,) and its Jacobian (n_sew, n_c)."""
+        _, _, sig, dsig = self.evaluate(c)
+        return sig - floor, dsig
+
+    def evaluate(self, c: np.ndarray):
+        """(cost, gradient, sigma at sewing nodes, its Jacobian), cached for the last c."""
+        key = c.tobytes()
+        if getattr(self, "_key", None) == key:
+            return self._out
+        self.evaluations += 1
+        theta = self.model.theta(c)
+        q, good = self.solve(theta)
+        sew = self.prog.sewing
+        if not good:
+            self.failures += 1
+            # out of reach or a branch change: steer the line search back
+            d = c - self._c_last
+            out = (1e6 + 1e3 * float(d @ d), 2e3 * d, np.full(int(sew.sum()), -1.0),
+                   np.zeros((int(sew.sum()), len(c))))
+        else:
+            terms, gq, gth = self.terms(q, theta, gradient=True)
+            self.q, self._c_last, self.last = q, c.copy(), terms
+            J, T, _ = self.arm.jacobian(q)
+            X = self.twists(theta, T[:, :3, 3])
+            G = np.linalg.solve(J, X) if J.shape[2] == 6 else np.linalg.pinv(J) @ X
+            gth = gth + np.einsum("nkm,nk->nm", G, gq)
+            grad = np.einsum("nmc,nm->c", self.model.M, gth)
+            dsig = np.einsum("nk,nkm,nmc->nc", self._dsig[sew], G[sew], self.model.M[sew])
+            out = (terms.total, grad, self._sigma[sew], dsig)
+        self._key, self._out = key, out
+        return out
+
+    def start(self, c: np.ndarray, q: np.ndarray) -> _Terms:
+        """Set the warm start (joints (N, k) at coefficients c) and return its terms."""
+        self.q, self._c_last = q.copy(), c.copy()
+        theta = self.model.theta(c)
+        self.last = self.terms(q, theta, gradient=False)[0]
+        return self.last
+
+
+def _difference_matrices(t: np.ndarray) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
+    """First and second derivative (N, N) by three-point differences on uneven times."""
+    N = len(t)
+    D1 = sparse.lil_matrix((N, N))
+    D2 = sparse.lil_matrix((N, N))
+    for i in range(N):
+        a, b = (i - 1, i + 1) if 0 < i < N - 1 else ((0, 1) if i == 0 else (N - 2, N - 1))
+        c = i if 0 < i < N - 1 else (1 if i == 0 else N - 2)
+        h1, h2 = t[c] - t[c - 1], t[c + 1] - t[c]
+        if 0 < i < N - 1:
+            D1[i, c - 1] = -h2 / (h1 * (h1 + h2))
+            D1[i, c] = (h2 - h1) / (h1 * h2)
+            D1[i, c + 1] = h1 / (h2 * (h1 + h2))
+        else:
+            D1[i, a] = -1.0 / (t[b] - t[a])
+            D1[i, b] = 1.0 / (t[b] - t[a])
+        D2[i, c - 1] = 2.0 / (h1 * (h1 + h2))
+        D2[i, c] = -2.0 / (h1 * h2)
+        D2[i, c + 1] = 2.0 / (h2 * (h1 + h2))
+    return D1.tocsr(), D2.tocsr()
+
+
+# --------------------------------------------------------------------------- IK helpers
+def _arm(cell: Cell):
+    from sewtwin.sim.batchkin import BatchArm
+    from sewtwin.sim.chain import read_chain
+    from sewtwin.sim.scene import resolve_urdf
+
+    chain = read_chain(resolve_urdf(cell.arm.urdf, cell.path), cell.arm.flange_link)
+    return BatchArm(chain, cell.arm.T_world_base, cell.arm.T_flange_needle)
+
+
+def _follow(arm, T_world_needle: np.ndarray, q_first: np.ndarray) -> tuple[np.ndarray, int]:
+    """IK node by node from q_first, each node warm-started by the previous two.
+
+    Returns the joints (N, k) and the number of nodes solved before the first failure.
+    """
+    N = len(T_world_needle)
+    Q = np.empty((N, arm.n))
+    prev = np.asarray(q_first, float)
+    for i in range(N):
+        q0 = prev if i < 2 else 2 * Q[i - 1] - Q[i - 2]
+        q, ok, _ = arm.solve(T_world_needle[i:i + 1], q0[None], tol_pos=1e-10, tol_rot=1e-10)
+        if not ok[0] or (i and np.abs(q[0] - Q[i - 1]).max() > 0.5):
+            q, ok, _ = arm.solve(T_world_needle[i:i + 1], prev[None], max_iter=200,
+                                 max_dq=0.05, damping=1e-4)
+            q, ok, _ = arm.solve(T_world_needle[i:i + 1], q, tol_pos=1e-10, tol_rot=1e-10)
+            if not ok[0] or (i and np.abs(q[0] - Q[i - 1]).max() > 0.5):
+                Q[i:] = Q[i - 1] if i else prev
+                return Q, i
+        Q[i] = q[0]
+        prev = q[0]
+    return Q, N
+
+
+def _first_solution(arm, cell: Cell, T: np.ndarray) -> np.ndarray:
+    """IK of one pose from the cell's home (or from spread starts without one)."""
+    home = cell.arm.home
+    starts = [np.asarray(home, float)] if home is not None else []
+    lo = np.where(np.isfinite(arm.lower), arm.lower, -np.pi)
+    hi = np.where(np.isfinite(arm.upper), arm.upper, np.pi)
+    rng = np.random.default_rng(0)                 # fixed: the same cell, the same branch
+    starts += [(lo + hi) / 2] + [rng.uniform(lo, hi) for _ in range(31)]
+    S = np.array(starts)
+    q, ok, _ = arm.solve(np.repeat(T[None], len(S), 0), S, max_iter=300, max_dq=0.1,
+                         damping=1e-3, tol_pos=1e-6, tol_rot=1e-6)
+    q, ok, _ = arm.solve(np.repeat(T[None], len(S), 0), q, tol_pos=1e-10, tol_rot=1e-10)
+    inside = ok & np.all((q >= arm.lower) & (q <= arm.upper), axis=1)
+    if not inside.any():
+        raise ReachabilityError("the first node of the program is out of the arm's reach "
+                                "for the chosen positioner start", file=cell.path,
+                                field="arm")
+    # the home's branch when it works, else the solution with the widest margin
+    if home is not None and inside[0]:
+        return q[0]
+    cand = np.flatnonzero(inside)
+    return q[cand[np.argmax(arm.margins(q[cand]).min(axis=1))]]
+
+
+# --------------------------------------------------------------------------- main
+def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
+                    start: str = "auto") -> Coordination:
+    """Resolve a cell's ``auto`` positioner schedules and ``auto`` transition durations.
+
+    Parameters
+    ----------
+    cell : Cell
+    every_segment : bool
+        ``--positioner auto``: choose the positioner everywhere and time every transition
+        (:func:`make_auto`).
+    progress : callable(str), optional
+        Called with the name of each finished step.
+    start : {"auto", "grid", "own"}
+        The optimiser's start: ``auto`` the cell's own schedules where they give a feasible
+        start, else the grid search; ``grid`` always the grid search; ``own`` only the
+        cell's schedules (for comparisons).
+
+    Returns
+    -------
+    Coordination
+
+    Raises
+    ------
+    ReachabilityError
+        No positioner motion on the grid keeps the arm within reach and limits.
+    PlanningError, ConfigError
+        From planning the needle's path or reading the arm's URDF.
+    """
+    t0 = time.perf_counter()
+    original = cell
+    if every_segment:
+        cell = make_auto(cell)
+    report: dict = {"segments": [], "timings_s": {}}
+    if not needs_coordination(cell):
+        return Coordination(cell=cell, report=report)
+    tick = (lambda s: None) if progress is None else progress
+    prog = _program(cell)
+    arm = _arm(cell)
+    model = ThetaModel(cell, prog)
+    report["timings_s"]["program"] = time.perf_counter() - t0
+    tick("program")
+    if start not in ("auto", "grid", "own"):
+        raise ValueError(f"Expected start 'auto', 'grid' or 'own', got {start!r}")
+    c, q, floor = _start(cell, original, prog, model, arm, report, start)
+    report["timings_s"]["start"] = time.perf_counter() - t0
+    tick("start")
+    c, q = _optimise(cell, prog, model, arm, c, q, report, floor)
+    report["timings_s"]["optimise"] = time.perf_counter() - t0
+    tick("optimise")
+    resolved = _resolve(cell, prog, model, c, q)
+    resolved = _retime(resolved, arm, q, prog, report)
+    report["timings_s"]["retime"] = time.perf_counter() - t0
+    report["timings_s"]["total"] = time.perf_counter() - t0
+    tick("retime")
+    return Coordination(cell=resolved, report=report)
+
+
+def _start(cell, original, prog, model, arm, report, start="auto"):
+    """A feasible start: the cell's own schedules where they are feasible, else the grid."""
+    from sewtwin.sim import _coordgrid
+
+    theta_own = _own_theta(original, prog) if start != "grid" else None
+    if theta_own is not None:
+        c = model.fit(theta_own)
+        T = _Cost(cell, prog, model, arm).targets(model.theta(c))
+        try:
+            q0 = _first_solution(arm, cell, T[0])
+            Q, solved = _follow(arm, T, q0)
+        except ReachabilityError:
+            solved = 0
+        if solved == len(T) and np.all((Q >= arm.lower) & (Q <= arm.upper)):
+            report["start"] = "the cell's own schedule"
+            return c, Q, None
+    if start == "own":
+        raise PlanningError("the cell's own positioner schedule gives no feasible start",
+                            file=cell.path, field="segments")
+    grid = _coordgrid.grid_search(cell, prog, model, arm)
+    report["grid"] = {"bottleneck_sigma": grid.bottleneck, "sigma_floor": grid.sigma_floor}
+    c = model.fit(grid.theta)
+    T = _Cost(cell, prog, model, arm).targets(model.theta(c))
+    Q2, solved = _follow(arm, T, grid.q_first)
+    if solved < len(T):
+        raise ReachabilityError(
+            f"no positioner motion found that keeps the arm on its path: after the grid "
+            f"search the spline loses the arm at node {solved} (segment "
+            f"'{cell.segments[prog.seg[solved]].name}')", file=cell.path, field="segments")
+    report["start"] = "grid search"
+    return c, Q2, grid.sigma_floor
+
+
+def _own_theta(cell: Cell, prog: _Program) -> np.ndarray | None:
+    """theta (N, m) at every node from the cell's hand-written schedules (None when a
+    segment has none)."""
+    from sewtwin.plan import make_plan
+
+    if any(s.schedule.kind == "auto" for s in cell.segments):
+        return None
+    fixed = replace(cell, segments=tuple(
+        replace(s, duration_auto=False, time_law=None) if isinstance(s, TransitionSegment)
+        else s for s in cell.segments))
+    try:
+        theta = make_plan(fixed).trajectory.theta
+    except PlanningError:
+        return None
+    return theta if theta.shape == (len(prog.t), cell.positioner.n_joints) else None
+
+
+def _optimise(cell, prog, model, arm, c0, q0, report, sigma_floor=None):
+    cost = _Cost(cell, prog, model, arm)
+    before = cost.start(c0, q0)
+    retimed = {i for i, s in enumerate(cell.segments)
+               if isinstance(s, TransitionSegment) and s.duration_auto}
+    (A, a), (E, e), bounds = model.linear_constraints(retimed)
+    cons = []
+    if len(A):
+        cons.append({"type": "ineq", "fun": lambda x: A @ x + a, "jac": lambda x: A})
+    if len(E):
+        cons.append({"type": "eq", "fun": lambda x: E @ x + e, "jac": lambda x: E})
+    if sigma_floor is not None:
+        # keep every sewing node as far from a singularity as the grid's worst case allows
+        cons.append({"type": "ineq",
+                     "fun": lambda x: cost.sigma_constraint(x, sigma_floor)[0],
+                     "jac": lambda x: cost.sigma_constraint(x, sigma_floor)[1]})
+    lo = np.array([b[0] if b[0] is not None else -np.inf for b in bounds])
+    hi = np.array([b[1] if b[1] is not None else np.inf for b in bounds])
+    x0 = np.clip(c0, lo, hi)
+    best = {"f": np.inf, "x": x0, "q": q0}
+
+    def fun(x):
+        f, g = cost(x)
+        if f < 1e5 and f < best["f"] and _feasible(x):
+            best.update(f=f, x=x.copy(), q=cost.q.copy())
+        return f, g
+
+    def _feasible(x):
+        ok = sigma_floor is None or bool(np.min(cost.sigma_constraint(x, sigma_floor)[0])
+                                         >= -1e-7)
+        if len(A):
+            ok &= bool(np.min(A @ x + a) >= -1e-7)
+        if len(E):
+            ok &= bool(np.max(np.abs(E @ x + e)) <= 1e-7)
+        return ok and bool(np.all(x >= lo - 1e-9) and np.all(x <= hi + 1e-9))
+
+    res = minimize(fun, x0, jac=True, method="SLSQP", bounds=bounds, constraints=cons,
+                   options={"maxiter": 200, "ftol": 1e-9})
+    c, q = best["x"], best["q"]
+    if not np.isfinite(best["f"]):
+        raise PlanningError(f"the coordinated-motion optimiser found no feasible motion "
+                            f"({res.message})", file=cell.path, field="segments")
+    after = cost.start(c, q)
+    report["optimiser"] = {"method": "SLSQP", "iterations": int(res.nit),
+                           "sigma_floor": sigma_floor,
+                           "evaluations": cost.evaluations, "ik_failures": cost.failures,
+                           "message": str(res.message), "variables": int(model.n_c)}
+    report["cost_before"] = before.__dict__
+    report["cost_after"] = after.__dict__
+    return c, q
+
+
+def _resolve(cell, prog, model, c, q) -> Cell:
+    """The cell with the chosen curves as schedules and the optimiser's first node as the
+    arm's IK start."""
+    curves = model.curves(c)
+    segs = list(cell.segments)
+    for i, s in enumerate(segs):
+        if i in curves:
+            s = replace(s, schedule=Schedule("spline", np.asarray(curves[i](0.0))[0],
+                                             spline=curves[i]))
+        if isinstance(s, TransitionSegment):
+            s = replace(s, duration=prog.durations[i])
+        segs[i] = s
+    arm = replace(cell.arm, home=q[0].copy())
+    return replace(cell, segments=tuple(segs), arm=arm)
+
+
+def _retime(cell, arm, q, prog, report) -> Cell:
+    """Time-optimal laws for the transitions whose duration is auto."""
+    from sewtwin.plan import make_plan
+    from sewtwin.sim.timeopt import time_optimal_law
+
+    if not any(isinstance(s, TransitionSegment) and s.duration_auto for s in cell.segments):
+        return cell
+    plan = make_plan(replace(cell, segments=tuple(
+        replace(s, duration_auto=False) if isinstance(s, TransitionSegment) else s
+        for s in cell.segments)))
+    segs = list(cell.segments)
+    pos = cell.positioner
+    a_arm = cell.arm.max_acceleration
+    a_arm = np.full(arm.n, DEFAULT_ARM_ACCELERATION) if a_arm is None else \
+        np.broadcast_to(np.asarray(a_arm, float), (arm.n,)) if len(a_arm) in (1, arm.n) \
+        else None
+    if a_arm is None:
+        raise PlanningError(f"expected 1 or {arm.n} arm acceleration limits, got "
+                            f"{len(cell.arm.max_acceleration)}", file=cell.path,
+                            field="arm.max_acceleration_rad_per_s2")
+    vmax = np.concatenate([arm.velocity, pos.max_velocity])
+    amax = np.concatenate([a_arm, pos.acceleration_limits])
+    report["transitions"] = []
+    for i, s in enumerate(segs):
+        if not (isinstance(s, TransitionSegment) and s.duration_auto):
+            continue
+        sp = plan.segments[i]
+        D = sp.path.duration
+        near = np.flatnonzero((prog.seg >= i - 1) & (prog.seg <= i + 1))
+        path = _joint_path(cell, arm, plan, i, prog, q, near)
+        sol = time_optimal_law(path, D, vmax, amax)
+        segs[i] = replace(s, time_law=sol.law)
+        names = list(arm.names) + [f"positioner {j + 1}" for j in range(pos.n_joints)]
+        kind, col = sol.binding.split()
+        report["transitions"].append({"name": s.name, "reference_duration_s": D,
+                                      "duration_s": sol.duration,
+                                      "binding": f"{names[int(col)]} {kind}",
+                                      "limit_ratio": sol.ratio})
+    return replace(cell, segments=tuple(segs))
+
+
+def _joint_path(cell, arm, plan, i, prog, q, near, per_second: int = 50):
+    """The arm's and positioner's joints along transition i in its reference time: a
+    CubicSpline s -> (k + m,) joints.
+
+    Each dense point is solved in one batch, warm-started by interpolating the optimiser's
+    joints at the nodes around it (the same branch)."""
+    from sewtwin.plan import _transition_schedule   # the planner's own blend
+    from sewtwin.transforms import transforms_from_poses
+
+    sp = plan.segments[i]
+    D = sp.path.duration
+    n = max(20, int(math.ceil(D * per_second)))
+    tau = np.linspace(0.0, D, n + 1)
+    sched = _transition_schedule(cell, i, plan.segments[i - 1], plan.segments[i + 1])
+    theta = sched.at(tau, D)
+    pos = cell.positioner
+    T_pn = transforms_from_poses(sp.path.position(tau), sp.path.orientation(tau))
+    T = cell.T_world_temp @ forward_kinematics(pos.dh, theta, pos.T_last_pbase) @ T_pn
+    t0 = prog.t[prog.seg == i - 1][-1]          # the transition's start on the program clock
+    q0 = CubicSpline(prog.t[near], q[near], axis=0)(t0 + tau)
+    Q, ok, _ = arm.solve(T, q0, tol_pos=1e-10, tol_rot=1e-10)
+    if not ok.all() or np.abs(np.diff(Q, axis=0)).max() > 0.5:
+        Q, solved = _follow(arm, T, q0[0])
+        if solved < len(T):
+            raise ReachabilityError(f"the arm loses the transition '{cell.segments[i].name}' "
+                                    f"at tau = {tau[solved]:.3f} s", file=cell.path,
+                                    field=f"segments[{i}]")
+    return CubicSpline(tau, np.column_stack([Q, theta]), axis=0)
