@@ -230,6 +230,26 @@ class Schedule:
         # y[j, end, order]: one quintic per joint through value, speed and acceleration
         return [BPoly.from_derivatives([0.0, duration], y[j]) for j in range(m)]
 
+    def retimed(self, law, duration: float) -> "Schedule":
+        """This schedule (over a reference ``duration``, s) on the clock of a time law.
+
+        Parameters
+        ----------
+        law : callable
+            ``tau = law(t, nu)``: reference time (s) at time t (s), its rate and its
+            acceleration (nu = 1, 2), with ``law.duration`` (s).
+        duration : float, s
+            The reference duration this schedule runs over.
+
+        Returns
+        -------
+        Schedule
+            A ``spline`` schedule: theta(tau(t)) with theta' tau' and
+            theta'' tau'^2 + theta' tau'' as its derivatives.
+        """
+        curve = _RetimedCurve(self, duration, law)
+        return Schedule("spline", curve(np.array([0.0]))[0], spline=curve)
+
     def _unresolved(self):
         return ValueError("an auto positioner schedule must be resolved first "
                           "(sewtwin.sim.coordinate.coordinate_cell)")
@@ -288,6 +308,29 @@ class Schedule:
         if self.kind == "spline":
             return np.asarray(self.spline.derivative(order)(tc), dtype=float)
         raise ValueError(f"unknown schedule kind {self.kind!r}")
+
+
+class _RetimedCurve:
+    """theta(tau(t)) of a schedule run on a time law, with its first two derivatives."""
+
+    def __init__(self, sched: Schedule, duration: float, law, order: int = 0) -> None:
+        self.sched, self.duration, self.law, self.order = sched, duration, law, order
+
+    def __call__(self, t) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        tau = self.law(t)
+        d = [self.sched.derivative(tau, self.duration, k) for k in range(self.order + 1)]
+        if self.order == 0:
+            return d[0]
+        r1 = self.law(t, 1)[:, None]
+        if self.order == 1:
+            return d[1] * r1
+        if self.order == 2:
+            return d[2] * r1 ** 2 + d[1] * self.law(t, 2)[:, None]
+        raise ValueError(f"Expected a derivative order up to 2, got {self.order}")
+
+    def derivative(self, k: int = 1) -> "_RetimedCurve":
+        return _RetimedCurve(self.sched, self.duration, self.law, self.order + k)
 
 
 @dataclass(frozen=True)

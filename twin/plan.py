@@ -60,6 +60,9 @@ class SegmentPlan:
         the transition path (transition).
     stats : dict
         JSON-ready figures: length, fit residual, feed error, ...
+    schedule : sewtwin.cell.Schedule or None
+        The positioner schedule as run, on this segment's own clock (a transition's blend
+        with its neighbours' end speeds; a retimed transition's schedule on its time law).
     """
 
     name: str
@@ -77,6 +80,7 @@ class SegmentPlan:
     interp: object = None
     path: object = None
     stats: dict = field(default_factory=dict)
+    schedule: object = None
 
 
 @dataclass
@@ -267,7 +271,8 @@ def _plan_sew(cell: Cell, i: int, seg: SewSegment, feed_method: str,
     }
     return SegmentPlan(name=seg.name, kind="sew", t=samples.t, u=samples.u, p_pbase=p,
                        q_pbase=q, theta=theta, feed=feed, duration=float(samples.t[-1]),
-                       fit=fit, curve=curve, samples=samples, interp=interp, stats=stats)
+                       fit=fit, curve=curve, samples=samples, interp=interp, stats=stats,
+                       schedule=seg.schedule)
 
 
 def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPlan,
@@ -316,7 +321,8 @@ def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPl
         stats["reference_duration_s"] = path.duration
     return SegmentPlan(name=seg.name, kind="transition", t=t, u=tau / path.duration, p_pbase=p,
                        q_pbase=q, theta=theta, feed=np.linalg.norm(v, axis=1),
-                       duration=duration, path=path, stats=stats)
+                       duration=duration, path=path, stats=stats,
+                       schedule=sched if law is None else sched.retimed(law, path.duration))
 
 
 def _transition_schedule(cell: Cell, i: int, prev: SegmentPlan, nxt: SegmentPlan):
@@ -340,21 +346,16 @@ def _schedule_at(cell: Cell, sched, t, duration: float, field: str) -> np.ndarra
     return sched.at(t, duration)
 
 
-def _schedule_duration(sp: SegmentPlan) -> float:
-    """The duration a segment's schedule runs over (a retimed transition's reference)."""
-    return sp.path.duration if sp.kind == "transition" else sp.duration
+
 
 
 def _check_continuity(cell: Cell, segs: list) -> None:
     for i in range(1, len(segs)):
         a, b = segs[i - 1], segs[i]
         seg_b = cell.segments[i]
-        th_end, th_start = a.theta[-1], b.theta[0]
-        if a.kind == "transition":
-            th_end = cell.segments[i - 1].schedule.at([_schedule_duration(a)],
-                                                      _schedule_duration(a))[0]
-        if b.kind == "transition":
-            th_start = seg_b.schedule.at([0.0], _schedule_duration(b))[0]
+        # each segment's schedule as run, on its own clock
+        th_end = a.schedule.at([a.duration], a.duration)[0]
+        th_start = b.schedule.at([0.0], b.duration)[0]
         if np.abs(th_end - th_start).max() > 1e-9:
             raise PlanningError(
                 f"positioner jump: starts at {np.round(th_start, 6).tolist()} rad but segment "

@@ -150,7 +150,7 @@ def check_feed_samples(cell: Cell, i: int, curve_length: float) -> None:
 def _schedule_fields(sched, where: str) -> dict:
     """Field path of the theta_a / theta_b / rate vector of a schedule in the cell file."""
     key = {"hold": "hold_rad", "linear": "linear_rad", "blend": "blend_rad",
-           "velocity": "velocity"}.get(sched.kind, sched.kind)
+           "velocity": "velocity", "spline": "auto"}.get(sched.kind, sched.kind)
     base = f"{where}.positioner.{key}"
     if sched.kind == "hold":
         return {"a": base, "b": base, "rate": base, "any": base}
@@ -252,7 +252,7 @@ class _PositionerCheck:
                 raise self.refuse(fld, f"joint {j + 1} turns at {abs(vel[k, j]):.6g} rad/s at "
                                        f"t = {tt[k]:.3f} s; its limit is {self.vmax[j]:.6g} "
                                        f"rad/s (positioner.max_velocity_rad_per_s[{j}])")
-        if self.amax is not None and self.sched.kind in ("linear", "blend"):
+        if self.amax is not None and self.sched.kind in ("linear", "blend", "spline"):
             acc = np.gradient(vel, tt, axis=0)
             for j in range(acc.shape[1]):
                 k = int(np.argmax(np.abs(acc[1:-1, j]))) + 1

@@ -695,8 +695,8 @@ def _resolve(cell, prog, model, c, q) -> Cell:
     segs = list(cell.segments)
     for i, s in enumerate(segs):
         if i in curves:
-            s = replace(s, schedule=Schedule("spline", np.asarray(curves[i](0.0))[0],
-                                             spline=curves[i]))
+            start = np.atleast_2d(curves[i](np.array([0.0])))[0]
+            s = replace(s, schedule=Schedule("spline", start, spline=curves[i]))
         if isinstance(s, TransitionSegment):
             s = replace(s, duration=prog.durations[i])
         segs[i] = s
