@@ -63,10 +63,10 @@ def run(args: argparse.Namespace) -> int:
         from sewtwin.plan import plan_cell
 
         traj = plan_cell(cell)
-    return _simulate_and_report(args, cell, traj)
+    return _simulate_and_report(args, cell, traj, report)
 
 
-def _simulate_and_report(args, cell, traj) -> int:
+def _simulate_and_report(args, cell, traj, report=None) -> int:
     import numpy as np
     from tqdm import tqdm
 

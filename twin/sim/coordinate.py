@@ -579,7 +579,7 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     report["timings_s"]["optimise"] = time.perf_counter() - t0
     tick("optimise")
     resolved = _resolve(cell, prog, model, c, q)
-    resolved = _retime(resolved, arm, q, prog, report)
+    resolved = _retime(resolved, arm, q, model.theta(c), prog, report)
     report["timings_s"]["retime"] = time.perf_counter() - t0
     report["timings_s"]["total"] = time.perf_counter() - t0
     tick("retime")
@@ -704,8 +704,14 @@ def _resolve(cell, prog, model, c, q) -> Cell:
     return replace(cell, segments=tuple(segs), arm=arm)
 
 
-def _retime(cell, arm, q, prog, report) -> Cell:
-    """Time-optimal laws for the transitions whose duration is auto."""
+def _retime(cell, arm, q, theta, prog, report) -> Cell:
+    """Time-optimal laws for the transitions whose duration is auto.
+
+    The law keeps every joint within its limits along the continuous path; what the twin
+    and a controller execute is a spline through the samples every T, which can pass a
+    limit between them (measured on the hat: 6.2 rad/s^2 against 5). So the samples' spline
+    (:func:`sewtwin.sim.feasibility.joint_spline`, with the seams' nodes on both sides) is
+    checked too, and the limits tightened by what it passes, until it holds."""
     from sewtwin.plan import make_plan
     from sewtwin.sim.timeopt import time_optimal_law
 
@@ -734,7 +740,18 @@ def _retime(cell, arm, q, prog, report) -> Cell:
         D = sp.path.duration
         near = np.flatnonzero((prog.seg >= i - 1) & (prog.seg <= i + 1))
         path = _joint_path(cell, arm, plan, i, prog, q, near)
-        sol = time_optimal_law(path, D, vmax, amax)
+        v_eff, a_eff = vmax.copy(), amax.copy()
+        for _ in range(5):
+            sol = time_optimal_law(path, D, v_eff, a_eff)
+            rv, ra = _sampled_ratios(cell, prog, i, path, sol.law, q, theta, vmax, amax)
+            if max(rv.max(), ra.max()) <= 1.0 + 1e-9:
+                break
+            v_eff = v_eff / np.maximum(rv, 1.0) ** 1.05
+            a_eff = a_eff / np.maximum(ra, 1.0) ** 1.05
+        else:
+            raise PlanningError(f"transition '{s.name}': its sampled spline keeps passing the "
+                                f"joint limits ({max(rv.max(), ra.max()):.3g} of a limit)",
+                                file=cell.path, field=f"segments[{i}].duration_s")
         segs[i] = replace(s, time_law=sol.law)
         names = list(arm.names) + [f"positioner {j + 1}" for j in range(pos.n_joints)]
         kind, col = sol.binding.split()
@@ -743,6 +760,30 @@ def _retime(cell, arm, q, prog, report) -> Cell:
                                       "binding": f"{names[int(col)]} {kind}",
                                       "limit_ratio": sol.ratio})
     return replace(cell, segments=tuple(segs))
+
+
+def _sampled_ratios(cell, prog, i, path, law, q, theta, vmax, amax):
+    """Per joint column: largest speed and acceleration over the limit of the spline the
+    twin builds through the retimed transition's samples and three seam nodes each side."""
+    from sewtwin.path.transition import transition_times
+    from sewtwin.sim.feasibility import joint_spline
+
+    k = q.shape[1]
+    tk = transition_times(law.duration, cell.process.T)
+    Xt = path(law(tk))
+    prev = np.flatnonzero(prog.seg == i - 1)[-3:]
+    nxt = np.flatnonzero(prog.seg == i + 1)[:3]
+    t0 = prog.t[prev[-1]]
+    t_all = np.concatenate([prog.t[prev] - t0, tk, law.duration + prog.local[nxt]])
+    X_all = np.concatenate([np.column_stack([q[prev], theta[prev]]), Xt,
+                            np.column_stack([q[nxt], theta[nxt]])])
+    sew = np.concatenate([np.ones(len(prev), bool), np.zeros(len(tk), bool),
+                          np.ones(len(nxt), bool)])
+    sp = joint_spline(t_all, X_all[:, :k], sew)
+    tt = np.linspace(0.0, law.duration, 2001)
+    rv = np.concatenate([np.abs(sp(tt, 1)).max(axis=0) / vmax[:k], np.zeros(len(vmax) - k)])
+    ra = np.concatenate([np.abs(sp(tt, 2)).max(axis=0) / amax[:k], np.zeros(len(amax) - k)])
+    return rv, ra
 
 
 def _joint_path(cell, arm, plan, i, prog, q, near, per_second: int = 50):
