@@ -205,7 +205,8 @@ class _PositionerCheck:
         pos = cell.positioner
         self.cell, self.sp = cell, sp
         self.sched = getattr(sp, "schedule", None) or cell.segments[i].schedule
-        self.fields = _schedule_fields(self.sched, f"segments[{i}]")
+        # the fields as the file names them (a retimed blend still is its blend_rad)
+        self.fields = _schedule_fields(cell.segments[i].schedule, f"segments[{i}]")
         self.lo = np.asarray(pos.lower, float)
         self.hi = np.asarray(pos.upper, float)
         self.vmax = np.asarray(pos.max_velocity, float)

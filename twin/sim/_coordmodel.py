@@ -296,11 +296,18 @@ class ThetaModel:
         return np.vstack(rows), np.concatenate(rhs)
 
     def fit(self, theta_nodes: np.ndarray) -> np.ndarray:
-        """Least-squares coefficients whose auto segments pass near ``theta_nodes`` (N, m)."""
+        """Least-squares coefficients whose auto segments pass near ``theta_nodes`` (N, m),
+        meeting the joins exactly (:meth:`linear_constraints`' equalities)."""
         rows = np.isin(self.prog.seg, list(self.blocks))
         A = self.M[rows].reshape(-1, self.n_c)
         y = (theta_nodes[rows] - self.b[rows]).ravel()
         # a whisper of ridge keeps bumps that no node sees at zero
         A = np.vstack([A, 1e-6 * np.eye(self.n_c)])
         y = np.concatenate([y, np.zeros(self.n_c)])
-        return np.linalg.lstsq(A, y, rcond=None)[0]
+        E, e = self._joins()
+        if not len(E):
+            return np.linalg.lstsq(A, y, rcond=None)[0]
+        # equality-constrained least squares through its KKT system
+        K = np.block([[A.T @ A, E.T], [E, np.zeros((len(E), len(E)))]])
+        rhs = np.concatenate([A.T @ y, -e])
+        return np.linalg.lstsq(K, rhs, rcond=None)[0][:self.n_c]

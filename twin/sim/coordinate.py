@@ -637,6 +637,28 @@ def _own_theta(cell: Cell, prog: _Program) -> np.ndarray | None:
 
 
 def _optimise(cell, prog, model, arm, c0, q0, report, sigma_floor=None):
+    """SLSQP from a feasible start; with a singular-value floor that it cannot keep, again
+    without it."""
+    floors = [] if sigma_floor is None else [sigma_floor]
+    for floor in floors + [None]:
+        out = _slsqp(cell, prog, model, arm, c0, q0, floor)
+        if out is not None:
+            break
+    else:
+        raise PlanningError("the coordinated-motion optimiser found no feasible motion",
+                            file=cell.path, field="segments")
+    c, q, res, cost, before, after = out
+    report["optimiser"] = {"method": "SLSQP", "iterations": int(res.nit),
+                           "sigma_floor": floor, "evaluations": cost.evaluations,
+                           "ik_failures": cost.failures, "message": str(res.message),
+                           "variables": int(model.n_c)}
+    report["cost_before"] = before.__dict__
+    report["cost_after"] = after.__dict__
+    return c, q
+
+
+def _slsqp(cell, prog, model, arm, c0, q0, sigma_floor):
+    """One SLSQP run; None when no evaluated point met every constraint."""
     cost = _Cost(cell, prog, model, arm)
     before = cost.start(c0, q0)
     retimed = {i for i, s in enumerate(cell.segments)
@@ -655,37 +677,33 @@ def _optimise(cell, prog, model, arm, c0, q0, report, sigma_floor=None):
     lo = np.array([b[0] if b[0] is not None else -np.inf for b in bounds])
     hi = np.array([b[1] if b[1] is not None else np.inf for b in bounds])
     x0 = np.clip(c0, lo, hi)
-    best = {"f": np.inf, "x": x0, "q": q0}
+    best = {"f": np.inf, "x": None, "q": None}
+    tol = 1e-6
+
+    def feasible(x):
+        ok = bool(np.all(x >= lo - tol) and np.all(x <= hi + tol))
+        if len(A):
+            ok &= bool(np.min(A @ x + a) >= -tol)
+        if len(E):
+            ok &= bool(np.max(np.abs(E @ x + e)) <= tol)
+        if sigma_floor is not None:
+            ok &= bool(np.min(cost.sigma_constraint(x, sigma_floor)[0]) >= -tol)
+        return ok
 
     def fun(x):
         f, g = cost(x)
-        if f < 1e5 and f < best["f"] and _feasible(x):
+        if f < 1e5 and f < best["f"] and feasible(x):
             best.update(f=f, x=x.copy(), q=cost.q.copy())
         return f, g
 
-    def _feasible(x):
-        ok = sigma_floor is None or bool(np.min(cost.sigma_constraint(x, sigma_floor)[0])
-                                         >= -1e-7)
-        if len(A):
-            ok &= bool(np.min(A @ x + a) >= -1e-7)
-        if len(E):
-            ok &= bool(np.max(np.abs(E @ x + e)) <= 1e-7)
-        return ok and bool(np.all(x >= lo - 1e-9) and np.all(x <= hi + 1e-9))
-
+    fun(x0)
     res = minimize(fun, x0, jac=True, method="SLSQP", bounds=bounds, constraints=cons,
                    options={"maxiter": 200, "ftol": 1e-9})
+    if best["x"] is None:
+        return None
     c, q = best["x"], best["q"]
-    if not np.isfinite(best["f"]):
-        raise PlanningError(f"the coordinated-motion optimiser found no feasible motion "
-                            f"({res.message})", file=cell.path, field="segments")
     after = cost.start(c, q)
-    report["optimiser"] = {"method": "SLSQP", "iterations": int(res.nit),
-                           "sigma_floor": sigma_floor,
-                           "evaluations": cost.evaluations, "ik_failures": cost.failures,
-                           "message": str(res.message), "variables": int(model.n_c)}
-    report["cost_before"] = before.__dict__
-    report["cost_after"] = after.__dict__
-    return c, q
+    return c, q, res, cost, before, after
 
 
 def _resolve(cell, prog, model, c, q) -> Cell:
@@ -741,13 +759,14 @@ def _retime(cell, arm, q, theta, prog, report) -> Cell:
         near = np.flatnonzero((prog.seg >= i - 1) & (prog.seg <= i + 1))
         path = _joint_path(cell, arm, plan, i, prog, q, near)
         v_eff, a_eff = vmax.copy(), amax.copy()
-        for _ in range(5):
+        for _ in range(8):
             sol = time_optimal_law(path, D, v_eff, a_eff)
             rv, ra = _sampled_ratios(cell, prog, i, path, sol.law, q, theta, vmax, amax)
-            if max(rv.max(), ra.max()) <= 1.0 + 1e-9:
+            if max(rv.max(), ra.max()) <= 1.0 + 1e-6:
                 break
-            v_eff = v_eff / np.maximum(rv, 1.0) ** 1.05
-            a_eff = a_eff / np.maximum(ra, 1.0) ** 1.05
+            # tighten what the samples' spline passes, by a little more than it passes
+            v_eff = v_eff / np.where(rv > 1.0, rv * 1.002, 1.0)
+            a_eff = a_eff / np.where(ra > 1.0, ra * 1.002, 1.0)
         else:
             raise PlanningError(f"transition '{s.name}': its sampled spline keeps passing the "
                                 f"joint limits ({max(rv.max(), ra.max()):.3g} of a limit)",

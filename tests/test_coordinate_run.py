@@ -1,0 +1,111 @@
+"""Coordinated motion end to end: the chosen positioner motion proved in the twin.
+
+The hat and the second example cell with ``--positioner auto`` pass every check of the twin
+and beat the hand-written schedule where the issue asks; a cell the hand-written schedule
+cannot sew (the arm leaves its joint limits and loses the path) is sewn with ``auto``.
+Kinematic execution keeps these tests short; the physics run is the bench's.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sewtwin.cell import BUILTIN_HAT, load_cell
+from sewtwin.errors import ReachabilityError
+from sewtwin.plan import make_plan, plan_cell
+from sewtwin.sim.coordinate import coordinate_cell
+from sewtwin.sim.simulate import simulate
+
+TILT_ROTATE = BUILTIN_HAT.with_name("tilt_rotate.yaml")
+
+
+def _sewing_peaks(traj):
+    """Largest joint speed and acceleration while sewing, from the twin's joint spline."""
+    from sewtwin.sim.feasibility import joint_spline
+
+    sp = joint_spline(traj.t, traj.joints, traj.sewing)
+    tt = np.linspace(traj.t[0], traj.t[-1], 20001)
+    i = np.clip(np.searchsorted(traj.t, tt, side="right") - 1, 0, len(traj.t) - 2)
+    sew = traj.sewing[i] & traj.sewing[i + 1]
+    return np.abs(sp(tt[sew], 1)).max(), np.abs(sp(tt[sew], 2)).max()
+
+
+@pytest.fixture(scope="module", params=[BUILTIN_HAT, TILT_ROTATE], ids=["hat", "tilt_rotate"])
+def runs(request):
+    cell = load_cell(request.param)
+    auto = coordinate_cell(cell, every_segment=True)
+    return cell, auto, simulate(cell, mode="kinematic"), simulate(auto.cell, mode="kinematic")
+
+
+def test_auto_passes_every_check_and_beats_the_hand_schedule(runs):
+    cell, auto, paper, chosen = runs
+    failed = [c.name for c in chosen.checks if not c.passed]
+    assert not failed, failed
+    assert all(c.passed for c in paper.checks)
+    pm, am = paper.metrics, chosen.metrics
+    # cycle time (the retimed transition) and the joint-limit margin
+    assert am["duration_s"] <= 0.9 * pm["duration_s"]
+    assert am["ik"]["joint_limit_margin_rad"] >= 0.3
+    assert am["ik"]["joint_limit_margin_rad"] > 2 * pm["ik"]["joint_limit_margin_rad"]
+    # farther from singularities while sewing (2x is not reached: docs/positioner.md)
+    assert am["posture"]["sigma_min_sewing"] >= 1.5 * pm["posture"]["sigma_min_sewing"]
+    # less arm motion: travel over the program, peak speed and acceleration while sewing
+    assert am["posture"]["joint_travel_total_rad"] < 0.5 * pm["posture"]["joint_travel_total_rad"]
+    for a, p in zip(_sewing_peaks(chosen.trajectory), _sewing_peaks(paper.trajectory)):
+        assert a < 0.5 * p
+    # the needle on the fabric is the same as planned: exact feed, same checks, same samples
+    for name in ("feed", "feed_jacobian", "stitch_length"):
+        assert next(c for c in chosen.checks if c.name == name).passed
+    ref = make_plan(cell)
+    plan = make_plan(auto.cell)
+    for i in (0, 2):
+        np.testing.assert_array_equal(plan.segments[i].p_pbase, ref.segments[i].p_pbase)
+        np.testing.assert_array_equal(plan.segments[i].t, ref.segments[i].t)
+
+
+def test_chosen_theta_is_c2_and_within_the_positioner_limits(runs):
+    cell, auto, _, _ = runs
+    plan = make_plan(auto.cell)            # harden's schedule-vs-limit check runs in here
+    pos = cell.positioner
+    segs = plan.segments
+    for a, b in zip(segs[:-1], segs[1:]):
+        for o in range(3):
+            ea = a.schedule.derivative([a.duration], a.duration, o)[0]
+            eb = b.schedule.derivative([0.0], b.duration, o)[0]
+            np.testing.assert_allclose(ea, eb, atol=1e-6 * (1 + 10 * o))
+    for sp in segs:
+        tt = np.linspace(0, sp.duration, 801)
+        th = sp.schedule.at(tt, sp.duration)
+        assert np.all(th >= pos.lower - 1e-9) and np.all(th <= pos.upper + 1e-9)
+        assert np.all(np.abs(sp.schedule.velocity(tt, sp.duration)) <= pos.max_velocity + 1e-9)
+        acc = np.abs(sp.schedule.acceleration(tt, sp.duration))
+        assert np.all(acc <= pos.acceleration_limits * (1 + 1e-6))
+
+
+def test_a_cell_the_hand_schedule_cannot_sew_is_sewn_with_auto(tmp_path):
+    """The brim sewn with the positioner held still: the arm alone must go round the cap and
+    leaves its joint limits (then loses the path); with auto the positioner turns the cap."""
+    held = BUILTIN_HAT.read_text().replace(
+        "positioner: {velocity: {start_rad: [0, 0], rate_rad_per_s: [50/360*pi, 0]}}",
+        "positioner: {hold_rad: [0, 0]}")
+    f = tmp_path / "held.yaml"
+    f.write_text(held)
+    cell = load_cell(f)
+    with pytest.raises(ReachabilityError, match="outside|no IK solution|out of reach"):
+        simulate(cell, mode="kinematic")
+    f2 = tmp_path / "auto.yaml"
+    f2.write_text(held.replace("positioner: {hold_rad: [0, 0]}", "positioner: {auto: {}}"))
+    co = coordinate_cell(load_cell(f2))
+    assert co.report["start"] == "grid search"
+    r = simulate(co.cell, mode="kinematic")
+    failed = [c.name for c in r.checks if not c.passed]
+    assert not failed, failed
+    # the crown and the transition keep their hand-written schedules
+    traj = plan_cell(co.cell)
+    ref = plan_cell(load_cell(None))
+    crown = traj.segment_slice("crown")
+    np.testing.assert_array_equal(traj.theta[crown], ref.theta[crown])
+    assert r.metrics["ik"]["joint_limit_margin_rad"] > 0.0
