@@ -160,13 +160,15 @@ class BatchArm:
         H[:, :, 3:, :] = np.swapaxes(dw, 2, 3)
         return H
 
-    def sigma_min(self, q, *, gradient: bool = False):
+    def sigma_min(self, q, *, gradient: bool = False, jac=None):
         """Smallest singular value of the Jacobian (and its gradient in q).
 
         Parameters
         ----------
         q : (N, k) array_like, rad
         gradient : bool
+        jac : tuple, optional
+            ``(J, z)`` from :meth:`jacobian` at q, when the caller has them already.
 
         Returns
         -------
@@ -176,7 +178,10 @@ class BatchArm:
         dsigma : (N, k) ndarray
             ``d sigma / dq`` (only with ``gradient=True``).
         """
-        J, _, (z, _) = self.jacobian(q)
+        if jac is None:
+            J, _, (z, _) = self.jacobian(q)
+        else:
+            J, z = jac
         if not gradient:
             # the eigenvalues of J J^T are sigma^2: half the time of a batched SVD
             lam = np.linalg.eigvalsh(J @ np.swapaxes(J, 1, 2))[:, 0]

@@ -102,10 +102,15 @@ class Coordination:
     report : dict
         JSON-ready: per segment what was chosen, the cost before and after, the smallest
         joint-limit margin and singular value over the program, timings (s).
+    paths : dict
+        Per retimed transition (segment index): ``(path, S, vmax, amax)``, the joint path
+        ``path(s, nu)`` over reference time [0, S] and the limits its timing respected (for
+        benches comparing timings).
     """
 
     cell: Cell
     report: dict = field(default_factory=dict)
+    paths: dict = field(default_factory=dict)
 
 
 def needs_coordination(cell: Cell) -> bool:
@@ -314,7 +319,7 @@ class _Cost:
         return q, good
 
     # -------------------------------------------------------------- the cost
-    def terms(self, q: np.ndarray, theta: np.ndarray, *, gradient: bool):
+    def terms(self, q: np.ndarray, theta: np.ndarray, *, gradient: bool, jac=None):
         arm, w = self.arm, self.w
         N, k = q.shape
         gq = np.zeros((N, k))
@@ -329,9 +334,9 @@ class _Cost:
         gq += wl * (-2.0 * h_lo / m0 + 2.0 * h_hi / m0)
         # singularity: against the arm's best smallest singular value
         if gradient:
-            sigma, dsig = arm.sigma_min(q, gradient=True)
+            sigma, dsig = arm.sigma_min(q, gradient=True, jac=jac)
         else:
-            sigma = arm.sigma_min(q)
+            sigma = arm.sigma_min(q, jac=jac)
         self._sigma, self._dsig = sigma, (dsig if gradient else None)
         ws = w * self.wt["singularity"]
         f, df = singularity_cost(sigma, self.sigma_best)
@@ -429,9 +434,9 @@ class _Cost:
             out = (1e6 + 1e3 * float(d @ d), 2e3 * d, np.full(int(sew.sum()), -1.0),
                    np.zeros((int(sew.sum()), len(c))))
         else:
-            terms, gq, gth = self.terms(q, theta, gradient=True)
+            J, T, (z, _) = self.arm.jacobian(q)
+            terms, gq, gth = self.terms(q, theta, gradient=True, jac=(J, z))
             self.q, self._c_last, self.last = q, c.copy(), terms
-            J, T, _ = self.arm.jacobian(q)
             X = self.twists(theta, T[:, :3, 3])
             G = np.linalg.solve(J, X) if J.shape[2] == 6 else np.linalg.pinv(J) @ X
             gth = gth + np.einsum("nkm,nk->nm", G, gq)
@@ -579,11 +584,12 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     report["timings_s"]["optimise"] = time.perf_counter() - t0
     tick("optimise")
     resolved = _resolve(cell, prog, model, c, q)
-    resolved = _retime(resolved, arm, q, model.theta(c), prog, report)
+    paths: dict = {}
+    resolved = _retime(resolved, arm, q, model.theta(c), prog, report, paths)
     report["timings_s"]["retime"] = time.perf_counter() - t0
     report["timings_s"]["total"] = time.perf_counter() - t0
     tick("retime")
-    return Coordination(cell=resolved, report=report)
+    return Coordination(cell=resolved, report=report, paths=paths)
 
 
 def _start(cell, original, prog, model, arm, report, start="auto"):
@@ -722,7 +728,7 @@ def _resolve(cell, prog, model, c, q) -> Cell:
     return replace(cell, segments=tuple(segs), arm=arm)
 
 
-def _retime(cell, arm, q, theta, prog, report) -> Cell:
+def _retime(cell, arm, q, theta, prog, report, paths=None) -> Cell:
     """Time-optimal laws for the transitions whose duration is auto.
 
     The law keeps every joint within its limits along the continuous path; what the twin
@@ -772,6 +778,8 @@ def _retime(cell, arm, q, theta, prog, report) -> Cell:
                                 f"joint limits ({max(rv.max(), ra.max()):.3g} of a limit)",
                                 file=cell.path, field=f"segments[{i}].duration_s")
         segs[i] = replace(s, time_law=sol.law)
+        if paths is not None:
+            paths[i] = (path, D, vmax, amax)
         names = list(arm.names) + [f"positioner {j + 1}" for j in range(pos.n_joints)]
         kind, col = sol.binding.split()
         report["transitions"].append({"name": s.name, "reference_duration_s": D,
