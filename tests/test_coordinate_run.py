@@ -33,18 +33,36 @@ def _sewing_peaks(traj):
     return np.abs(sp(tt[sew], 1)).max(), np.abs(sp(tt[sew], 2)).max()
 
 
+class _Baseline:
+    """The hand-written schedule's figures from the float64 IK alone (its twin run is
+    tests/test_sim_run.py's and the bench's)."""
+
+    def __init__(self, cell):
+        from sewtwin.sim.coordinate import _arm, _follow
+        from sewtwin.sim.posture import posture_metrics
+
+        arm = _arm(cell)
+        traj = plan_cell(cell)
+        q, solved = _follow(arm, traj.T_world_needle, cell.arm.home)
+        assert solved == len(traj)
+        self.trajectory = traj.with_joints(q)
+        self.metrics = {"duration_s": float(traj.t[-1]),
+                        "ik": {"joint_limit_margin_rad": float(arm.margins(q).min())},
+                        "posture": posture_metrics(arm.chain, cell.arm.T_flange_needle, q,
+                                                   traj.sewing)}
+
+
 @pytest.fixture(scope="module", params=[BUILTIN_HAT, TILT_ROTATE], ids=["hat", "tilt_rotate"])
 def runs(request):
     cell = load_cell(request.param)
     auto = coordinate_cell(cell, every_segment=True)
-    return cell, auto, simulate(cell, mode="kinematic"), simulate(auto.cell, mode="kinematic")
+    return cell, auto, _Baseline(cell), simulate(auto.cell, mode="kinematic")
 
 
 def test_auto_passes_every_check_and_beats_the_hand_schedule(runs):
     cell, auto, paper, chosen = runs
     failed = [c.name for c in chosen.checks if not c.passed]
     assert not failed, failed
-    assert all(c.passed for c in paper.checks)
     pm, am = paper.metrics, chosen.metrics
     # cycle time (the retimed transition) and the joint-limit margin
     assert am["duration_s"] <= 0.9 * pm["duration_s"]

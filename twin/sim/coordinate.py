@@ -736,14 +736,14 @@ def _retime(cell, arm, q, theta, prog, report, paths=None) -> Cell:
     limit between them (measured on the hat: 6.2 rad/s^2 against 5). So the samples' spline
     (:func:`sewtwin.sim.feasibility.joint_spline`, with the seams' nodes on both sides) is
     checked too, and the limits tightened by what it passes, until it holds."""
-    from sewtwin.plan import make_plan
     from sewtwin.sim.timeopt import time_optimal_law
 
     if not any(isinstance(s, TransitionSegment) and s.duration_auto for s in cell.segments):
         return cell
-    plan = make_plan(replace(cell, segments=tuple(
-        replace(s, duration_auto=False) if isinstance(s, TransitionSegment) else s
-        for s in cell.segments)))
+    # the transitions' lifted paths do not depend on theta: the program's placeholder plan
+    # has them (planning the resolved cell at its reference timing would check the
+    # reference's speeds against the limits, which the retiming is there to meet)
+    plan = prog.plan
     segs = list(cell.segments)
     pos = cell.positioner
     a_arm = cell.arm.max_acceleration
