@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 from scipy.interpolate import PchipInterpolator
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -38,6 +37,9 @@ class JointLimits:
         Acceleration limits (> 0).
     names : tuple of str
         Joint names for reports.
+    units : tuple of str
+        Position unit of each value for reports (``rad`` by default; ``m`` for positions,
+        ``""`` for quaternion components in pose space); rates add ``/s``, ``/s^2``.
     """
 
     lower: np.ndarray
@@ -45,6 +47,7 @@ class JointLimits:
     velocity: np.ndarray
     acceleration: np.ndarray
     names: tuple[str, ...] = ()
+    units: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         arrs = [np.atleast_1d(np.asarray(getattr(self, n), dtype=float))
@@ -62,6 +65,10 @@ class JointLimits:
         if len(names) != k:
             raise ValueError(f"JointLimits.names: expected {k} names, got {len(names)}")
         object.__setattr__(self, "names", names)
+        units = tuple(self.units) or ("rad",) * k
+        if len(units) != k:
+            raise ValueError(f"JointLimits.units: expected {k} units, got {len(units)}")
+        object.__setattr__(self, "units", units)
 
     def __len__(self) -> int:
         return len(self.lower)
@@ -86,11 +93,11 @@ class JointLimits:
         ConfigError
             Unreadable file, missing or non-numeric fields (naming the field path).
         """
+        from sewtwin.yamlio import load_yaml
+
         path = Path(path)
-        try:
-            doc = yaml.safe_load(path.read_text())
-        except (OSError, yaml.YAMLError) as e:
-            raise ConfigError(f"cannot read limits file: {e}", file=path) from e
+        ydoc = load_yaml(path, what="limits")
+        doc = ydoc.data
         if not isinstance(doc, dict) or not isinstance(doc.get("joints"), list) or not doc["joints"]:
             raise ConfigError("expected a mapping with a non-empty 'joints' list", file=path,
                               field="joints")
@@ -99,13 +106,12 @@ class JointLimits:
         names = []
         for i, j in enumerate(doc["joints"]):
             if not isinstance(j, dict):
-                raise ConfigError("expected a mapping", file=path, field=f"joints[{i}]")
+                raise ydoc.error(f"joints[{i}]", "expected a mapping")
             names.append(str(j.get("name", f"q{i + 1}")))
             for key in cols:
                 v = j.get(key)
                 if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-                    raise ConfigError(f"expected a finite number, got {v!r}", file=path,
-                                      field=f"joints[{i}].{key}")
+                    raise ydoc.error(f"joints[{i}].{key}", f"expected a finite number, got {v!r}")
                 cols[key].append(float(v))
         try:
             return cls(*(np.array(cols[k]) for k in cols), names=tuple(names))
@@ -179,6 +185,10 @@ def _ease_lengths(interp, t0: float, t1: float, acceleration, ease: bool) -> tup
         v = np.abs(np.atleast_1d(d(tt)))[: len(amax)]
         # smoothstep's rate changes at most 1.5 / T: keep that term within a third of amax
         need = float(np.max(4.5 * v / amax)) if v.size else 0.0
+        if not need <= 600.0:
+            raise SafetyError(f"refused before the first frame: the trajectory starts or ends "
+                              f"moving so fast that easing it from or to rest would take "
+                              f"{need:.3g} s (speed {float(np.max(v)):.6g} per s)")
         out.append(0.0 if need < 1e-9 else max(0.05, need))
     return out[0], out[1]
 
@@ -275,22 +285,25 @@ def limit_violations(q: np.ndarray, period: float, limits: JointLimits,
         i, j = np.argwhere(bad)[0]
         return [f"{limits.names[j]} sample {i}: not a finite number"]
     tol = 1e-9
-    for kind, arr, lo, hi, unit in (
-        ("position", q, limits.lower, limits.upper, "rad"),
-    ):
+    u = limits.units
+
+    def per(j: int, rate: str) -> str:
+        return f"{u[j]}/{rate}" if u[j] else f"1/{rate}"
+    for kind, arr, lo, hi in (("position", q, limits.lower, limits.upper),):
         for i, j in np.argwhere((arr < lo - tol) | (arr > hi + tol))[:max_report]:
             found.append((int(i), f"{limits.names[j]} sample {i} (t={i * period:.4f} s): {kind} "
-                                  f"{arr[i, j]:.6g} {unit} outside [{lo[j]:.6g}, {hi[j]:.6g}]"))
+                                  f"{arr[i, j]:.6g} {u[j]} outside [{lo[j]:.6g}, {hi[j]:.6g}]"
+                          .replace("  outside", " outside")))
     v0 = np.zeros(q.shape[1]) if v0 is None else np.asarray(v0, dtype=float)
     v = np.diff(q, axis=0) / period
     vv = np.vstack([v0, v])
     for i, j in np.argwhere(np.abs(v) > limits.velocity * (1 + 1e-9))[:max_report]:
         found.append((int(i) + 1, f"{limits.names[j]} sample {i + 1} (t={(i + 1) * period:.4f} s): "
-                                  f"velocity {v[i, j]:.6g} rad/s exceeds {limits.velocity[j]:.6g}"))
+                                  f"velocity {v[i, j]:.6g} {per(j, 's')} exceeds {limits.velocity[j]:.6g}"))
     a = np.diff(vv, axis=0) / period
     for i, j in np.argwhere(np.abs(a) > limits.acceleration * (1 + 1e-9))[:max_report]:
         found.append((int(i) + 1, f"{limits.names[j]} sample {i + 1} (t={(i + 1) * period:.4f} s): "
-                                  f"acceleration {a[i, j]:.6g} rad/s^2 exceeds "
+                                  f"acceleration {a[i, j]:.6g} {per(j, 's^2')} exceeds "
                                   f"{limits.acceleration[j]:.6g}"))
     found.sort(key=lambda x: x[0])
     return [s for _, s in found[:max_report]]

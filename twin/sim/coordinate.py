@@ -571,6 +571,7 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
         return Coordination(cell=cell, report=report)
     tick = (lambda s: None) if progress is None else progress
     prog = _program(cell)
+    cell = _resolve_previous(cell, prog)
     arm = _arm(cell)
     model = ThetaModel(cell, prog)
     report["timings_s"]["program"] = time.perf_counter() - t0
@@ -590,6 +591,21 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     report["timings_s"]["total"] = time.perf_counter() - t0
     tick("retime")
     return Coordination(cell=resolved, report=report, paths=paths)
+
+
+def _resolve_previous(cell: Cell, prog: _Program) -> Cell:
+    """Fixed schedules starting at ``previous`` take their predecessor's end."""
+    segs = list(cell.segments)
+    for i, s in enumerate(segs):
+        if not s.schedule.from_previous:
+            continue
+        prev = segs[i - 1].schedule if i else None
+        if prev is None or prev.kind == "auto":
+            raise PlanningError("'previous' after an auto segment: give the angles, or make "
+                                "this segment auto too", file=cell.path,
+                                field=f"segments[{i}].positioner")
+        segs[i] = replace(s, schedule=s.schedule.resolve(prev.end(prog.durations[i - 1])))
+    return replace(cell, segments=tuple(segs))
 
 
 def _start(cell, original, prog, model, arm, report, start="auto"):
@@ -819,14 +835,14 @@ def _joint_path(cell, arm, plan, i, prog, q, near, per_second: int = 50):
 
     Each dense point is solved in one batch, warm-started by interpolating the optimiser's
     joints at the nodes around it (the same branch)."""
-    from sewtwin.plan import _transition_schedule   # the planner's own blend
+    from sewtwin.plan import resolve_schedules   # the planner's own blend
     from sewtwin.transforms import transforms_from_poses
 
     sp = plan.segments[i]
     D = sp.path.duration
     n = max(20, int(math.ceil(D * per_second)))
     tau = np.linspace(0.0, D, n + 1)
-    sched = _transition_schedule(cell, i, plan.segments[i - 1], plan.segments[i + 1])
+    sched = resolve_schedules(cell, [p.duration for p in plan.segments])[i]
     theta = sched.at(tau, D)
     pos = cell.positioner
     T_pn = transforms_from_poses(sp.path.position(tau), sp.path.orientation(tau))
