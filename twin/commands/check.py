@@ -28,6 +28,10 @@ def register(sub) -> None:
                         "DIR/check_cell.png")
     p.add_argument("--every", type=float, default=None, metavar="S",
                    help="spacing of the checked nodes between key poses, s (default 0.5)")
+    p.add_argument("--positioner", choices=("cell", "auto"), default="cell",
+                   help="cell: the cell's positioner schedules (segments marked auto are "
+                        "chosen by sewtwin); auto: sewtwin chooses the positioner's motion "
+                        "everywhere and times every transition (docs/positioner.md)")
     p.set_defaults(func=run)
 
 
@@ -43,11 +47,16 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"expected a positive number of seconds, got {args.every!r}",
                           field="--every")
     cell = load_cell(args.cell)
+    from sewtwin.sim.coordinate import apply_positioner_option, summary_lines
+
+    cell, report = apply_positioner_option(cell, args.positioner)
     res = check_cell(cell, every_s=every)
     traj = res.plan.trajectory
     print(f"cell        {cell.name} ({cell.path})")
     print(f"plan        {len(traj)} nodes, {traj.t[-1] - traj.t[0]:.2f} s, "
           f"{len(res.plan.segments)} segments")
+    for line in summary_lines(report):
+        print(line)
     print(f"checked     {len(res.nodes)} nodes ({len(res.key_nodes)} at key poses, one every "
           f"{every:g} s, segment ends) with {cell.arm.urdf}")
     for p in res.problems:
