@@ -120,7 +120,7 @@ def _seed(arm, cell, T: np.ndarray, order: np.ndarray, q_from) -> tuple[int, np.
     """Solve one candidate (tried in ``order``) from ``q_from`` or the cell's home."""
     from sewtwin.sim.coordinate import _first_solution
 
-    for c0 in order[:24]:
+    for c0 in order:
         try:
             if q_from is None:
                 q = _first_solution(arm, cell, T[c0])
@@ -137,7 +137,8 @@ def _seed(arm, cell, T: np.ndarray, order: np.ndarray, q_from) -> tuple[int, np.
     return -1, np.zeros(arm.n)
 
 
-def _solve_stage(arm, cell, prog, st: _Stage, prev: _Stage | None, shape) -> None:
+def _solve_stage(arm, cell, prog, st: _Stage, prev: _Stage | None, shape,
+                 hint=None) -> None:
     """IK for every candidate of a stage, each kept on the branch of its warm start."""
     T = _targets(cell, prog, st.node, st.cands)
     S = len(st.cands)
@@ -151,8 +152,12 @@ def _solve_stage(arm, cell, prog, st: _Stage, prev: _Stage | None, shape) -> Non
             best = int(np.argmin(np.where(prev.ok, prev.cost, np.inf)))
             th0, q_from = prev.cands[best], prev.q[best]
         else:
-            th0, q_from = st.cands[len(st.cands) // 2], None
-        c0, q0 = _seed(arm, cell, T, np.argsort(np.linalg.norm(st.cands - th0, axis=1)), q_from)
+            th0 = st.cands[len(st.cands) // 2] if hint is None else hint
+            q_from = None
+        near = np.argsort(np.linalg.norm(st.cands - th0, axis=1))
+        # the nearest candidates first, then a spread over the whole grid
+        order = np.concatenate([near[:24], near[24::max(1, len(near) // 48)]])
+        c0, q0 = _seed(arm, cell, T, order, q_from)
         if c0 >= 0:
             q[c0], ok[c0] = q0, True
     if st.grid:
@@ -252,7 +257,7 @@ class GridResult:
     sigma_floor: float
 
 
-def grid_search(cell, prog, model, arm) -> GridResult:
+def grid_search(cell, prog, model, arm, hint=None) -> GridResult:
     """The cheapest positioner motion on the grid among those that stay far from
     singularities.
 
@@ -269,6 +274,9 @@ def grid_search(cell, prog, model, arm) -> GridResult:
     prog : sewtwin.sim.coordinate._Program
     model : sewtwin.sim._coordmodel.ThetaModel
     arm : sewtwin.sim.batchkin.BatchArm
+    hint : (N, m) ndarray, optional, rad
+        The cell's own schedule at every node (feasible or not): where to seed the first
+        IK solution of a stage that has no warm start.
 
     Returns
     -------
@@ -286,7 +294,7 @@ def grid_search(cell, prog, model, arm) -> GridResult:
     stages = _stages(cell, prog, mesh)
     specs = {i: (s.schedule.auto or AutoSpec()) if s.schedule.kind == "auto" else AutoSpec()
              for i, s in enumerate(cell.segments)}
-    _evaluate(cell, prog, arm, stages, specs, shape)
+    _evaluate(cell, prog, arm, stages, specs, shape, hint)
     steps = _step_sets(cell, prog, arm, stages, specs, shape, h)
     bottleneck = _bottleneck(prog, stages, steps)
     if bottleneck < 0:
@@ -311,12 +319,13 @@ def grid_search(cell, prog, model, arm) -> GridResult:
                       sigma_floor=float(floor))
 
 
-def _evaluate(cell, prog, arm, stages, specs, shape) -> None:
+def _evaluate(cell, prog, arm, stages, specs, shape, hint=None) -> None:
     """IK, node costs and singular values of every candidate of every stage (in place)."""
     pos = cell.positioner
     prev = None
     for k, st in enumerate(stages):
-        _solve_stage(arm, cell, prog, st, prev, shape)
+        _solve_stage(arm, cell, prog, st, prev, shape,
+                     None if hint is None else hint[st.node])
         t = prog.t[st.node]
         span = 0.5 * ((prog.t[stages[k + 1].node] - t if k + 1 < len(stages) else 0.0)
                       + (t - prog.t[stages[k - 1].node] if k else 0.0))

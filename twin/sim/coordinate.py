@@ -148,9 +148,11 @@ def apply_positioner_option(cell: Cell, option: str | None, progress=None):
     Parameters
     ----------
     cell : Cell
-    option : {"cell", "auto"} or None
-        ``auto``: choose the positioner everywhere (:func:`make_auto`); ``cell`` or None:
-        only what the cell file marks ``auto``.
+    option : {"cell", "auto", "max-min"} or None
+        ``auto``: choose the positioner everywhere (:func:`make_auto`); ``max-min``: the same,
+        first maximising the worst-case distance to singularities while sewing (the grid
+        search's max-min pass, then the cost with every sewing node kept within 95 % of
+        it); ``cell`` or None: only what the cell file marks ``auto``.
     progress : callable(str), optional
 
     Returns
@@ -160,10 +162,11 @@ def apply_positioner_option(cell: Cell, option: str | None, progress=None):
     report : dict or None
         :attr:`Coordination.report`, None when nothing was resolved.
     """
-    every = option == "auto"
+    every = option in ("auto", "max-min")
     if not every and not needs_coordination(cell):
         return cell, None
-    co = coordinate_cell(cell, every_segment=every, progress=progress)
+    co = coordinate_cell(cell, every_segment=every, progress=progress,
+                         start="grid" if option == "max-min" else "auto")
     return co.cell, co.report
 
 
@@ -612,7 +615,8 @@ def _start(cell, original, prog, model, arm, report, start="auto"):
     """A feasible start: the cell's own schedules where they are feasible, else the grid."""
     from sewtwin.sim import _coordgrid
 
-    theta_own = _own_theta(original, prog) if start != "grid" else None
+    hint = _own_theta(original, prog)
+    theta_own = hint if start != "grid" else None
     if theta_own is not None:
         c = model.fit(theta_own)
         T = _Cost(cell, prog, model, arm).targets(model.theta(c))
@@ -627,7 +631,7 @@ def _start(cell, original, prog, model, arm, report, start="auto"):
     if start == "own":
         raise PlanningError("the cell's own positioner schedule gives no feasible start",
                             file=cell.path, field="segments")
-    grid = _coordgrid.grid_search(cell, prog, model, arm)
+    grid = _coordgrid.grid_search(cell, prog, model, arm, hint)
     report["grid"] = {"bottleneck_sigma": grid.bottleneck, "sigma_floor": grid.sigma_floor}
     c = model.fit(grid.theta)
     T = _Cost(cell, prog, model, arm).targets(model.theta(c))
