@@ -6,11 +6,11 @@ of the arm's Jacobian while sewing, arm joint travel, peak joint speed and accel
 (whole program and while sewing), the needle-feed checks, and how many of the twin's checks
 pass, each from ``sewtwin.sim.simulate`` (physics at 1 kHz unless ``--kinematic``). Then the
 optimiser's own figures: wall time (with the machine's load average), the start it used, and
-the variants that decided the method (the cell's own schedule as the start vs the grid
-search, and the grid's singular-value floor). Writes the figure of theta(t) beside the
-paper's to ``--figure`` (default docs/img/positioner_auto.png).
+the third column ``max-min`` (the grid search's start with its singular-value floor: what
+``--positioner max-min`` does). Writes the figure of theta(t) beside the paper's to
+``--figure`` (default docs/img/positioner_auto.png).
 
-    python bench/bench_coordinate.py [--kinematic] [--no-variants] [--figure PATH]
+    python bench/bench_coordinate.py [--kinematic] [--figure PATH]
 """
 
 from __future__ import annotations
@@ -52,14 +52,18 @@ def row_values(r) -> dict:
                 passed=sum(x.passed for x in r.checks), total=len(r.checks))
 
 
-def table(name: str, a: dict, b: dict, mode: str) -> None:
+def table(name: str, cols: dict, mode: str) -> None:
+    """Markdown table: one column per schedule, ratios against the first."""
+    names = list(cols)
+    ref = cols[names[0]]
     print(f"\n### {name} ({mode}; `python bench/bench_coordinate.py`)")
-    print("| figure | paper's schedule | auto | auto / paper |")
-    print("| --- | --- | --- | --- |")
+    print("| figure | " + " | ".join(names) + " |")
+    print("| --- |" + " --- |" * len(names))
 
     def line(label, key, fmt, unit=""):
-        print(f"| {label} | {a[key]:{fmt}}{unit} | {b[key]:{fmt}}{unit} | "
-              f"{b[key] / a[key]:.3g}x |")
+        cells = [f"{ref[key]:{fmt}}{unit}"] + [f"{c[key]:{fmt}}{unit} ({c[key] / ref[key]:.3g}x)"
+                                               for c in list(cols.values())[1:]]
+        print(f"| {label} | " + " | ".join(cells) + " |")
 
     line("cycle time", "cycle", ".2f", " s")
     line("smallest joint-limit margin", "margin", ".3f", " rad")
@@ -72,8 +76,9 @@ def table(name: str, a: dict, b: dict, mode: str) -> None:
     for label, key in (("feed error (measured, of V)", "feed"),
                        ("feed error from J(q) q' (of V)", "feed_jac"),
                        ("stitch length error (of d)", "stitch")):
-        print(f"| {label} | {a[key]:.2e} | {b[key]:.2e} | same checks |")
-    print(f"| twin checks passed | {a['passed']}/{a['total']} | {b['passed']}/{b['total']} | |")
+        print(f"| {label} | " + " | ".join(f"{c[key]:.2e}" for c in cols.values()) + " |")
+    print("| twin checks passed | " + " | ".join(f"{c['passed']}/{c['total']}"
+                                                for c in cols.values()) + " |")
 
 
 def figure(results: dict, path: Path) -> Path:
@@ -83,17 +88,17 @@ def figure(results: dict, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(len(results), 1, figsize=(9, 3.3 * len(results)), squeeze=False)
-    for ax, (name, (paper, auto)) in zip(axes[:, 0], results.items()):
-        for traj, style, label in ((paper, "--", "paper"), (auto, "-", "auto")):
+    for ax, (name, (paper, auto, maxmin)) in zip(axes[:, 0], results.items()):
+        for traj, style, label in ((paper, "--", "paper"), (auto, "-", "auto"),
+                                   (maxmin, ":", "max-min")):
             for j in range(traj.theta.shape[1]):
                 ax.plot(traj.t, traj.theta[:, j], style, color=f"C{j}",
                         label=f"theta{j + 1} {label}")
             tr = ~traj.sewing
-            if tr.any():
-                ax.axvspan(traj.t[tr][0], traj.t[tr][-1], color="0.85" if label == "auto"
-                           else "0.93", zorder=0)
-        ax.set_title(f"{name}: positioner joints, the paper's schedule (dashed) and auto; "
-                     f"transitions shaded")
+            if tr.any() and label == "auto":
+                ax.axvspan(traj.t[tr][0], traj.t[tr][-1], color="0.88", zorder=0)
+        ax.set_title(f"{name}: positioner joints, the paper's schedule (dashed), auto (solid) "
+                     f"and max-min (dotted); auto's transition shaded", fontsize=9)
         ax.set_xlabel("t (s)")
         ax.set_ylabel("rad")
         ax.legend(fontsize=7, ncol=4)
@@ -107,7 +112,6 @@ def figure(results: dict, path: Path) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kinematic", action="store_true", help="kinematic replay (faster)")
-    ap.add_argument("--no-variants", action="store_true", help="skip the method variants")
     ap.add_argument("--figure", type=Path, default=Path("docs/img/positioner_auto.png"))
     args = ap.parse_args()
     mode = "kinematic" if args.kinematic else "physics"
@@ -115,48 +119,31 @@ def main() -> None:
     trajs = {}
     for name, path in CELLS.items():
         cell = load_cell(path)
-        load0 = os.getloadavg()[0]
-        t0 = time.perf_counter()
-        co = coordinate_cell(cell, every_segment=True)
-        wall = time.perf_counter() - t0
-        rep = co.report
-        print(f"\n{name}: optimisation {wall:.2f} s wall (load average {load0:.2f} -> "
-              f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores), start: {rep['start']}, "
-              f"SLSQP {rep['optimiser']['iterations']} iterations / "
-              f"{rep['optimiser']['evaluations']} evaluations, steps "
-              + ", ".join(f"{k} {v:.2f}" for k, v in rep["timings_s"].items()))
-        for tr in rep.get("transitions", []):
-            print(f"  transition {tr['name']}: {tr['reference_duration_s']:.3f} -> "
-                  f"{tr['duration_s']:.3f} s, bound by {tr['binding']}")
-        paper = simulate(cell, mode=mode)
-        auto = simulate(co.cell, mode=mode)
-        table(name, row_values(paper), row_values(auto), mode)
-        trajs[name] = (paper.trajectory, auto.trajectory)
-        if not args.no_variants:
-            variants(cell)
+        resolved = {}
+        for label, start in (("auto", "auto"), ("max-min", "grid")):
+            load0 = os.getloadavg()[0]
+            t0, c0 = time.perf_counter(), time.process_time()
+            co = coordinate_cell(cell, every_segment=True, start=start)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            rep = co.report
+            print(f"\n{name} {label}: optimisation {wall:.2f} s wall, {cpu:.2f} s CPU (load "
+                  f"average {load0:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores), "
+                  f"start: {rep['start']}, SLSQP {rep['optimiser']['iterations']} iterations / "
+                  f"{rep['optimiser']['evaluations']} evaluations, floor "
+                  f"{rep['optimiser']['sigma_floor']}, cost after "
+                  f"{rep['cost_after']['total']:.3f}; steps "
+                  + ", ".join(f"{k} {v:.2f}" for k, v in rep["timings_s"].items()))
+            for tr in rep.get("transitions", []):
+                print(f"  transition {tr['name']}: {tr['reference_duration_s']:.3f} -> "
+                      f"{tr['duration_s']:.3f} s, bound by {tr['binding']}")
+            resolved[label] = co.cell
+        runs = {"paper's schedule": simulate(cell, mode=mode)}
+        for label, c in resolved.items():
+            runs[label] = simulate(c, mode=mode)
+        table(name, {k: row_values(r) for k, r in runs.items()}, mode)
+        trajs[name] = (runs["paper's schedule"].trajectory, runs["auto"].trajectory,
+                       runs["max-min"].trajectory)
     print(f"\nwrote {figure(trajs, args.figure)}")
-
-
-def variants(cell) -> None:
-    """The figures that chose the method: start and singular-value floor."""
-    from sewtwin.plan import plan_cell
-    from sewtwin.sim.coordinate import _arm, _follow
-
-    arm = _arm(cell)
-    print("\n| start | floor | optimiser wall s | cost after | margin rad | sigma_min sewing | "
-          "cycle s |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for start in ("own", "grid"):
-        t0 = time.perf_counter()
-        co = coordinate_cell(cell, every_segment=True, start=start)
-        wall = time.perf_counter() - t0
-        traj = plan_cell(co.cell)
-        Q, _ = _follow(arm, traj.T_world_needle, co.cell.arm.home)
-        rep = co.report
-        floor = rep["optimiser"]["sigma_floor"]
-        print(f"| {start} | {'-' if floor is None else f'{floor:.3f}'} | {wall:.1f} | "
-              f"{rep['cost_after']['total']:.3f} | {arm.margins(Q).min():.3f} | "
-              f"{arm.sigma_min(Q)[traj.sewing].min():.3f} | {traj.t[-1]:.2f} |")
 
 
 if __name__ == "__main__":
