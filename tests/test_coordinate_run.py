@@ -127,3 +127,20 @@ def test_a_cell_the_hand_schedule_cannot_sew_is_sewn_with_auto(tmp_path):
     crown = traj.segment_slice("crown")
     np.testing.assert_array_equal(traj.theta[crown], ref.theta[crown])
     assert r.metrics["ik"]["joint_limit_margin_rad"] > 0.0
+
+
+def test_max_min_keeps_the_tilt_rotate_cell_twice_as_far_from_singularities():
+    """--positioner max-min: the grid's worst-case singular value first, then the cost."""
+    from sewtwin.sim.coordinate import apply_positioner_option
+
+    cell = load_cell(TILT_ROTATE)
+    resolved, report = apply_positioner_option(cell, "max-min")
+    assert report["start"] == "grid search"
+    assert report["optimiser"]["sigma_floor"] is not None
+    base = _Baseline(cell)
+    r = simulate(resolved, mode="kinematic")
+    failed = [c.name for c in r.checks if not c.passed]
+    assert not failed, failed
+    assert r.metrics["posture"]["sigma_min_sewing"] >= 2 * base.metrics["posture"]["sigma_min_sewing"]
+    assert r.metrics["duration_s"] <= 0.9 * base.metrics["duration_s"]
+    assert r.metrics["ik"]["joint_limit_margin_rad"] >= 0.3
