@@ -112,7 +112,7 @@ def test_a_cell_the_hand_schedule_cannot_sew_is_sewn_with_auto(tmp_path):
     f = tmp_path / "held.yaml"
     f.write_text(held)
     cell = load_cell(f)
-    with pytest.raises(ReachabilityError, match="outside|no IK solution|out of reach"):
+    with pytest.raises(ReachabilityError, match="joint limit|outside|no IK solution|out of reach"):
         simulate(cell, mode="kinematic")
     f2 = tmp_path / "auto.yaml"
     f2.write_text(held.replace("positioner: {hold_rad: [0, 0]}", "positioner: {auto: {}}"))

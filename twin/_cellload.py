@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sewtwin.cell import (AUTO_WEIGHTS, DEFAULT_POSITIONER_ACCELERATION, ArmSpec, AutoSpec,
+from sewtwin.cell import (AUTO_WEIGHTS, ArmSpec, AutoSpec,
                           Cell, DHRow, KeyPose, PositionerSpec, ProcessSpec, Schedule,
                           SewSegment, TemplateSpec, TransitionSegment)
 from sewtwin._numbers import MAX_EXPR_CHARS, eval_angle, magnitude_cap
@@ -237,12 +237,17 @@ def _positioner(ctx: _Ctx, v) -> PositionerSpec:
         if x <= 0:
             raise ctx.err(f"positioner.max_velocity_rad_per_s[{i}]",
                           f"expected > 0, got {_show(x)}")
-    amax = ctx.vector(v.get("max_acceleration_rad_per_s2", [DEFAULT_POSITIONER_ACCELERATION] * m),
-                      "positioner.max_acceleration_rad_per_s2", m, angle=True)
-    for i, x in enumerate(amax):
-        if x <= 0:
-            raise ctx.err(f"positioner.max_acceleration_rad_per_s2[{i}]",
-                          f"expected > 0, got {_show(x)}")
+    # None without the key: the planner checks hand-written schedules against an
+    # acceleration limit only where the cell gives one; sewtwin's own choices (auto) keep
+    # within DEFAULT_POSITIONER_ACCELERATION then (PositionerSpec.acceleration_limits)
+    amax = None
+    if "max_acceleration_rad_per_s2" in v:
+        amax = ctx.vector(v["max_acceleration_rad_per_s2"],
+                          "positioner.max_acceleration_rad_per_s2", m, angle=True)
+        for i, x in enumerate(amax):
+            if x <= 0:
+                raise ctx.err(f"positioner.max_acceleration_rad_per_s2[{i}]",
+                              f"expected > 0, got {_show(x)}")
     return PositionerSpec(dh=tuple(dh), T_last_pbase=pbase, lower=lower, upper=upper,
                           max_velocity=vmax, max_acceleration=amax)
 

@@ -89,8 +89,9 @@ class PositionerSpec:
     max_velocity : (m,) ndarray, rad/s
         Joint speed limits.
     max_acceleration : (m,) ndarray or None, rad/s^2
-        Joint acceleration limits; None: :data:`DEFAULT_POSITIONER_ACCELERATION` each (see
-        :attr:`acceleration_limits`).
+        Joint acceleration limits from the cell file; None when it gives none (hand-written
+        schedules are then not checked for acceleration; sewtwin's own choices keep within
+        :data:`DEFAULT_POSITIONER_ACCELERATION`, see :attr:`acceleration_limits`).
     """
 
     dh: tuple[DHRow, ...]
