@@ -1,0 +1,150 @@
+"""Coordinated motion: the hand-written (paper's) positioner schedule against ``auto``.
+
+For the built-in hat cell and the tilt-rotate example cell, prints the README's
+"Coordinated motion" table: cycle time, smallest joint-limit margin, smallest singular value
+of the arm's Jacobian while sewing, arm joint travel, peak joint speed and acceleration
+(whole program and while sewing), the needle-feed checks, and how many of the twin's checks
+pass, each from ``sewtwin.sim.simulate`` (physics at 1 kHz unless ``--kinematic``). Then the
+optimiser's own figures: wall time (with the machine's load average), the start it used, and
+the third column ``max-min`` (the grid search's start with its singular-value floor: what
+``--positioner max-min`` does). Writes the figure of theta(t) beside the paper's to
+``--figure`` (default docs/img/positioner_auto.png).
+
+    python bench/bench_coordinate.py [--kinematic] [--figure PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sewtwin.cell import BUILTIN_HAT, load_cell
+from sewtwin.sim.coordinate import coordinate_cell
+from sewtwin.sim.feasibility import joint_spline
+from sewtwin.sim.simulate import simulate
+
+CELLS = {"hat": BUILTIN_HAT, "tilt_rotate": BUILTIN_HAT.with_name("tilt_rotate.yaml")}
+
+
+def peaks(traj) -> dict:
+    """Peak joint speed / acceleration (rad/s, rad/s^2) of the twin's joint spline."""
+    sp = joint_spline(traj.t, traj.joints, traj.sewing)
+    tt = np.linspace(traj.t[0], traj.t[-1], 40001)
+    i = np.clip(np.searchsorted(traj.t, tt, side="right") - 1, 0, len(traj.t) - 2)
+    sew = traj.sewing[i] & traj.sewing[i + 1]
+    qd, qdd = np.abs(sp(tt, 1)), np.abs(sp(tt, 2))
+    return dict(qd=qd.max(), qdd=qdd.max(), qd_sew=qd[sew].max(), qdd_sew=qdd[sew].max())
+
+
+def row_values(r) -> dict:
+    m = r.metrics
+    c = {x.name: x for x in r.checks}
+    p = peaks(r.trajectory)
+    return dict(cycle=m["duration_s"], margin=m["ik"]["joint_limit_margin_rad"],
+                sigma=m["posture"]["sigma_min_sewing"],
+                travel=m["posture"]["joint_travel_total_rad"], **p,
+                feed=c["feed"].value, feed_jac=c["feed_jacobian"].value,
+                stitch=c["stitch_length"].value,
+                passed=sum(x.passed for x in r.checks), total=len(r.checks))
+
+
+def table(name: str, cols: dict, mode: str) -> None:
+    """Markdown table: one column per schedule, ratios against the first."""
+    names = list(cols)
+    ref = cols[names[0]]
+    print(f"\n### {name} ({mode}; `python bench/bench_coordinate.py`)")
+    print("| figure | " + " | ".join(names) + " |")
+    print("| --- |" + " --- |" * len(names))
+
+    def line(label, key, fmt, unit=""):
+        cells = [f"{ref[key]:{fmt}}{unit}"] + [f"{c[key]:{fmt}}{unit} ({c[key] / ref[key]:.3g}x)"
+                                               for c in list(cols.values())[1:]]
+        print(f"| {label} | " + " | ".join(cells) + " |")
+
+    line("cycle time", "cycle", ".2f", " s")
+    line("smallest joint-limit margin", "margin", ".3f", " rad")
+    line("smallest singular value of J, sewing", "sigma", ".3f")
+    line("arm joint travel (sum over joints)", "travel", ".2f", " rad")
+    line("peak joint speed, whole program", "qd", ".3f", " rad/s")
+    line("peak joint acceleration, whole program", "qdd", ".3f", " rad/s^2")
+    line("peak joint speed, sewing", "qd_sew", ".3f", " rad/s")
+    line("peak joint acceleration, sewing", "qdd_sew", ".3f", " rad/s^2")
+    for label, key in (("feed error (measured, of V)", "feed"),
+                       ("feed error from J(q) q' (of V)", "feed_jac"),
+                       ("stitch length error (of d)", "stitch")):
+        print(f"| {label} | " + " | ".join(f"{c[key]:.2e}" for c in cols.values()) + " |")
+    print("| twin checks passed | " + " | ".join(f"{c['passed']}/{c['total']}"
+                                                for c in cols.values()) + " |")
+
+
+def figure(results: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(results), 1, figsize=(9, 3.3 * len(results)), squeeze=False)
+    for ax, (name, (paper, auto, maxmin)) in zip(axes[:, 0], results.items()):
+        for traj, style, label in ((paper, "--", "paper"), (auto, "-", "auto"),
+                                   (maxmin, ":", "max-min")):
+            for j in range(traj.theta.shape[1]):
+                ax.plot(traj.t, traj.theta[:, j], style, color=f"C{j}",
+                        label=f"theta{j + 1} {label}")
+            tr = ~traj.sewing
+            if tr.any() and label == "auto":
+                ax.axvspan(traj.t[tr][0], traj.t[tr][-1], color="0.88", zorder=0)
+        ax.set_title(f"{name}: positioner joints, the paper's schedule (dashed), auto (solid) "
+                     f"and max-min (dotted); auto's transition shaded", fontsize=9)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("rad")
+        ax.legend(fontsize=7, ncol=4)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--kinematic", action="store_true", help="kinematic replay (faster)")
+    ap.add_argument("--figure", type=Path, default=Path("docs/img/positioner_auto.png"))
+    args = ap.parse_args()
+    mode = "kinematic" if args.kinematic else "physics"
+    print(f"cpus {os.cpu_count()}, load average at start {os.getloadavg()[0]:.2f}")
+    trajs = {}
+    for name, path in CELLS.items():
+        cell = load_cell(path)
+        resolved = {}
+        for label, start in (("auto", "auto"), ("max-min", "grid")):
+            load0 = os.getloadavg()[0]
+            t0, c0 = time.perf_counter(), time.process_time()
+            co = coordinate_cell(cell, every_segment=True, start=start)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            rep = co.report
+            print(f"\n{name} {label}: optimisation {wall:.2f} s wall, {cpu:.2f} s CPU (load "
+                  f"average {load0:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores), "
+                  f"start: {rep['start']}, SLSQP {rep['optimiser']['iterations']} iterations / "
+                  f"{rep['optimiser']['evaluations']} evaluations, floor "
+                  f"{rep['optimiser']['sigma_floor']}, cost after "
+                  f"{rep['cost_after']['total']:.3f}; steps "
+                  + ", ".join(f"{k} {v:.2f}" for k, v in rep["timings_s"].items()))
+            for tr in rep.get("transitions", []):
+                print(f"  transition {tr['name']}: {tr['reference_duration_s']:.3f} -> "
+                      f"{tr['duration_s']:.3f} s, bound by {tr['binding']}")
+            resolved[label] = co.cell
+        runs = {"paper's schedule": simulate(cell, mode=mode)}
+        for label, c in resolved.items():
+            runs[label] = simulate(c, mode=mode)
+        table(name, {k: row_values(r) for k, r in runs.items()}, mode)
+        trajs[name] = (runs["paper's schedule"].trajectory, runs["auto"].trajectory,
+                       runs["max-min"].trajectory)
+    print(f"\nwrote {figure(trajs, args.figure)}")
+
+
+if __name__ == "__main__":
+    main()
