@@ -68,6 +68,9 @@ class SegmentPlan:
         The resolved positioner schedule (``previous`` filled in).
     stats : dict
         JSON-ready figures: length, fit residual, feed error, ...
+    schedule : sewtwin.cell.Schedule or None
+        The positioner schedule as run, on this segment's own clock (a transition's blend
+        with its neighbours' end speeds; a retimed transition's schedule on its time law).
     """
 
     name: str
@@ -87,6 +90,7 @@ class SegmentPlan:
     surface_seam: object = None
     schedule: object = None
     stats: dict = field(default_factory=dict)
+    schedule: object = None
 
 
 @dataclass
@@ -164,7 +168,9 @@ def _make_plan(cell: Cell, *, feed_method: str | None = None,
         if isinstance(seg, TransitionSegment):
             planned[i] = _plan_transition(cell, i, seg, planned[i - 1], planned[i + 1])
     segs = [planned[i] for i in range(len(cell.segments))]
-    schedules = resolve_schedules(cell, [sp.duration for sp in segs])
+    retimed = {i: sp.path.duration for i, sp in enumerate(segs)
+               if sp.kind == "transition" and cell.segments[i].time_law is not None}
+    schedules = resolve_schedules(cell, [sp.duration for sp in segs], retimed)
     for sp, sched in zip(segs, schedules):
         sp.schedule = sched
         sp.theta = sched.at(sp.t, sp.duration)
@@ -218,39 +224,61 @@ def _make_plan(cell: Cell, *, feed_method: str | None = None,
 
 
 # ----------------------------------------------------------------------------- schedules
-def resolve_schedules(cell: Cell, durations) -> list[Schedule]:
-    """Every segment's positioner schedule, ready to evaluate.
+def resolve_schedules(cell: Cell, durations, references=None) -> list[Schedule]:
+    """Every segment's positioner schedule, ready to evaluate on the segment's own clock.
 
     ``previous`` starts take the previous segment's end (its schedule at its duration), in
-    segment order; a transition's ``blend_rad`` takes its neighbours' joint speeds at its
-    ends. This is the one place the plan turns the cell's schedules into evaluable ones.
+    segment order; a transition's ``blend_rad`` takes its neighbours' joint speeds and
+    accelerations at its ends; a transition with a time law runs its schedule on the law's
+    clock. This is the one place the plan turns the cell's schedules into evaluable ones.
 
     Parameters
     ----------
     cell : Cell
     durations : sequence of float, s
         Each segment's duration (sewing: from feed sampling; transitions: planned).
+    references : dict of int to float, optional
+        Reference duration (s) of each retimed transition (its schedule's own duration).
 
     Returns
     -------
     list of Schedule
+
+    Raises
+    ------
+    PlanningError
+        An unresolved ``auto`` schedule (the commands resolve them with
+        :func:`sewtwin.sim.coordinate.coordinate_cell`).
     """
+    references = references or {}
+
+    def own(k):          # the duration a segment's schedule itself runs over
+        return references.get(k, durations[k])
+
     out: list[Schedule] = []
     for i, seg in enumerate(cell.segments):
         sched = seg.schedule
+        if sched.kind == "auto":
+            raise PlanningError("positioner: auto must be resolved with the arm's kinematics: "
+                                "sewtwin.sim.coordinate.coordinate_cell (sewtwin plan and "
+                                "simulate do)", file=cell.path, field=f"segments[{i}].positioner")
         if sched.from_previous:
             if i == 0:
                 raise PlanningError("'previous' in the first segment: nothing to start from",
                                     file=cell.path, field="segments[0].positioner")
-            sched = sched.resolve(out[i - 1].end(durations[i - 1]))
+            sched = sched.resolve(out[i - 1].end(own(i - 1)))
         out.append(sched)
     for i, seg in enumerate(cell.segments):
         if isinstance(seg, TransitionSegment) and out[i].kind == "blend":
             # the positioner leaves and joins at the neighbouring segments' joint speeds
-            out[i] = replace(out[i],
-                             v_start=out[i - 1].velocity([durations[i - 1]],
-                                                         durations[i - 1])[0],
-                             v_end=out[i + 1].velocity([0.0], durations[i + 1])[0])
+            # and accelerations
+            a, b, Da, Db = out[i - 1], out[i + 1], durations[i - 1], durations[i + 1]
+            out[i] = replace(out[i], v_start=a.velocity([Da], Da)[0],
+                             v_end=b.velocity([0.0], Db)[0],
+                             a_start=a.acceleration([Da], Da)[0],
+                             a_end=b.acceleration([0.0], Db)[0])
+    for i, D0 in references.items():
+        out[i] = out[i].retimed(cell.segments[i].time_law, D0)
     return out
 
 
@@ -445,6 +473,12 @@ def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPl
         raise PlanningError("a transition must stand between two sewing segments",
                             file=cell.path, field=f"segments[{i}]")
     V = proc.V
+    law = seg.time_law
+    if seg.duration_auto and law is None:
+        raise PlanningError("duration_s: auto needs the arm's and the positioner's limits: "
+                            "resolve the cell with sewtwin.sim.coordinate.coordinate_cell "
+                            "(sewtwin plan and simulate do)", file=cell.path,
+                            field=f"segments[{i}].duration_s")
     t_a = _unit(prev.curve.derivatives([1.0], order=1)[1][0])
     t_b = _unit(nxt.curve.derivatives([0.0], order=1)[1][0])
     # The needle's angular velocity where the seams stop and start (pbase, rad/s), at the
@@ -458,16 +492,26 @@ def _plan_transition(cell: Cell, i: int, seg: TransitionSegment, prev: SegmentPl
                                w_a=w_a, w_b=w_b)
     except ValueError as e:
         raise PlanningError(str(e), file=cell.path, field=f"segments[{i}].duration_s") from e
-    t = transition_times(path.duration, proc.T)
-    p = path.position(t)
-    v = path.position(t, 1)
-    q = path.orientation(t)
+    # A time law retimes the planned (reference) transition: tau(t) is the reference's own
+    # time, with tau' = 1 at both ends so every speed still joins the seams'.
+    duration = path.duration if law is None else float(law.duration)
+    t = transition_times(duration, proc.T)
+    tau = t if law is None else law(t)
+    rate = np.ones_like(t) if law is None else law(t, 1)
+    p = path.position(tau)
+    v = path.position(tau, 1) * rate[:, None]
+    q = path.orientation(tau)
+    speed = path.max_speed
+    if law is not None:
+        tt = np.linspace(0.0, duration, 2001)
+        speed = float(np.max(np.linalg.norm(path.position(law(tt), 1), axis=1) * law(tt, 1)))
     stats = {"name": seg.name, "kind": "transition", "samples": int(len(t)),
-             "duration_s": path.duration, "length_m": path.length,
-             "max_speed_m_per_s": path.max_speed}
-    return SegmentPlan(name=seg.name, kind="transition", t=t, u=t / path.duration, p_pbase=p,
+             "duration_s": duration, "length_m": path.length, "max_speed_m_per_s": speed}
+    if law is not None:
+        stats["reference_duration_s"] = path.duration
+    return SegmentPlan(name=seg.name, kind="transition", t=t, u=tau / path.duration, p_pbase=p,
                        q_pbase=q, theta=None, feed=np.linalg.norm(v, axis=1),
-                       duration=path.duration, path=path, stats=stats)
+                       duration=duration, path=path, stats=stats)
 
 
 def _check_continuity(cell: Cell, segs: list) -> None:
