@@ -227,6 +227,10 @@ class MockController(threading.Thread):
         self._stale_frames: list | None = None
         self._offset = np.zeros(k)
         self.velocity_fb = False
+        #: Buffered play-out depth from HOST_CONTROL (0: apply on arrival).
+        self.depth = 0
+        self.underruns = 0
+        self._ss_counter = 0
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> "MockController":
@@ -270,6 +274,12 @@ class MockController(threading.Thread):
         return {base + i for i in range(n)}
 
     def _reset_stream(self) -> None:
+        import collections
+
+        self._buf: collections.deque = collections.deque()
+        self._playing = False
+        self._stop_pending = False
+        self._under_row = 0
         self._sets = 0
         self._expect: dict[int, int] = {}
         self._partial: dict[int, tuple] = {}
@@ -395,7 +405,47 @@ class MockController(threading.Thread):
         else:
             values = D.raw3_to_pose(raw[:6], mode >> 2)
             mode &= 0x3
+        if self.depth:
+            # Buffered: keep it for the controller's own clock (played in _play).
+            self._buf.append((values, counter, mode))
+            self._last_cmd_time = self.clock.now()
+            return
         self._tick(values, counter, mode)
+
+    def _play(self, now: float) -> None:
+        """Buffered mode: one sample per period on the controller's clock."""
+        if self.state not in ("READY", "TRACKING"):
+            return
+        if not self._playing:
+            if len(self._buf) < self.depth:
+                return
+            self._playing = True
+            self._next_tick = now
+        if now < self._next_tick:
+            return
+        # Keep the phase; a tick that came late (this thread was away) plays once, not twice.
+        self._next_tick = max(self._next_tick + self.period, now - 0.5 * self.period)
+        if self._buf:
+            self._under_row = 0
+            values, counter, mode = self._buf.popleft()
+            self._tick(values, counter, mode)
+            self._send_stream_status()
+        else:
+            self.underruns += 1
+            self._under_row += 1
+            if self._prev_cmd is not None:
+                self.servo.step(self._prev_cmd, self.period)   # hold the last target
+            if self._stop_pending:
+                self._stop_pending = False
+                self._set_state("HOLDING")
+            elif self._under_row > 3:
+                self._set_state("FAULT", "UNDERRUN")
+
+    def _send_stream_status(self) -> None:
+        s = self._sets - 1
+        payload = struct.pack("<HBB", s & 0xFFFF, min(len(self._buf), 255), self.underruns & 0xFF)
+        self._send(D.STREAM_STATUS, D.pack_bytes(D.STREAM_STATUS, payload, self._ss_counter))
+        self._ss_counter = (self._ss_counter + 1) & 0xF
 
     def _tick(self, values: np.ndarray, counter: int, mode: int) -> None:
         s = self._sets
@@ -443,6 +493,9 @@ class MockController(threading.Thread):
         if period_us:
             self.period = period_us * 1e-6
         self.velocity_fb = bool(flags & 1)
+        depth = flags >> 1
+        if depth != self.depth and self.state != "TRACKING":
+            self.depth = depth
         if command == 1 and self.state in ("READY", "HOLDING"):
             self._reset_stream()
             self._prev_cmd = None
@@ -458,6 +511,11 @@ class MockController(threading.Thread):
             return
         self.stops.append(self._sets)
         if self.state in ("READY", "TRACKING"):
+            reason = msg.data[0]
+            if self.depth and self._playing and reason != 1 and self._buf:
+                self._stop_pending = True       # end / user: play the buffered ramp out
+                return
+            self._buf.clear()                   # fault: flush and brake now
             self._set_state("HOLDING")
 
     # ------------------------------------------------------------------ thread
@@ -480,9 +538,12 @@ class MockController(threading.Thread):
             self._on_stop(msg)
 
     def _timers(self, now: float) -> None:
+        if self.depth:
+            self._play(now)
         if self.state != "TRACKING":
             self.servo.brake(now - self._last_poll)
-        elif now - self._last_cmd_time > max(self.watchdog_periods * self.period, 0.02):
+        elif (not self.depth and
+              now - self._last_cmd_time > max(self.watchdog_periods * self.period, 0.02)):
             self._set_state("FAULT", "WATCHDOG")
         if now >= self._next_hb:
             self._next_hb = now + self.heartbeat_period

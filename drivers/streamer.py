@@ -37,7 +37,8 @@ import numpy as np
 from sewtwin.drivers.bus import bus_load
 from sewtwin.drivers.clock import Clock, RealClock
 from sewtwin.drivers.framelog import FrameLog
-from sewtwin.drivers.protocols import Feedback, Protocol, ProtocolFault, ProtocolWarning, Status
+from sewtwin.drivers.protocols import (BufferStatus, Feedback, Protocol, ProtocolFault,
+                                       ProtocolWarning, Status)
 from sewtwin.drivers.safety import (JointLimits, approach, check_limits, resample, resample_poses,
                             stop_ramp)
 from sewtwin.drivers.safety import retime as retime_fn
@@ -54,7 +55,7 @@ POSE_LIMITS = JointLimits(np.r_[[-5.0] * 3, [-1.0001] * 4], np.r_[[5.0] * 3, [1.
 
 # Faults after which the controller still follows and the bus still works: ramp down.
 _RAMP_KINDS = {"e2e", "feedback-timeout", "heartbeat-loss", "following-error",
-               "limit-violation", "user"}
+               "limit-violation", "user", "deadline"}
 
 
 @dataclass
@@ -88,6 +89,10 @@ class StreamConfig:
         Try SCHED_FIFO for the streaming thread (never required).
     spin_s : float, s
         Spin (instead of sleep) for the last ``spin_s`` before each deadline.
+    max_misses : int
+        Missed periods in a row tolerated before a controlled stop (fault ``deadline``).
+    miss_fraction : float
+        A period is missed when the loop reaches it later than this fraction of a period.
     max_commands : int
         Refuse a plan of more commands than this before allocating it (5 million: 5.5 h at
         250 Hz, 1.4 h at 1 kHz; about 360 MB for nine axes).
@@ -108,6 +113,8 @@ class StreamConfig:
     realtime: bool = False
     spin_s: float = 0.0008
     max_commands: int = 5_000_000
+    max_misses: int = 3
+    miss_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.rate_hz <= 2000.0:
@@ -187,6 +194,15 @@ class StreamResult:
     feedback_log : list of (seq, values, velocities or None)
         Every complete feedback set during the run and the command it acknowledged (for a
         digital shadow).
+    warnings : list of str
+        Warnings received (EMCY warnings...), in order.
+    missed, max_missed_in_a_row : int
+        Periods the loop reached later than ``miss_fraction`` of a period (deadline policy),
+        and the longest run of them.
+    buffer_depth : int
+        Controller-side buffer (dbc buffered mode; 0 otherwise).
+    buffer_min_level, underruns : int or None, int
+        Lowest buffer level the controller reported while streaming, and its underrun count.
     """
 
     completed: bool = False
@@ -207,6 +223,12 @@ class StreamResult:
     realtime: str = "SCHED_OTHER"
     start_feedback: np.ndarray | None = None
     feedback_log: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+    missed: int = 0
+    max_missed_in_a_row: int = 0
+    buffer_depth: int = 0
+    buffer_min_level: int | None = None
+    underruns: int = 0
 
 
 def stream_values(trajectory, protocol: Protocol) -> tuple[np.ndarray, dict]:
@@ -472,6 +494,8 @@ class Streamer:
     def received(self, msg: can.Message) -> list:
         """Log, count and decode one received frame; return its events."""
         self._frames_received += 1
+        if self.clock.simulated:
+            msg.timestamp = self.clock.wall()      # one time base in the log
         if self.log is not None:
             self.log.rx(msg)
         events = self.protocol.decode(msg)
@@ -500,6 +524,8 @@ class Streamer:
         self._boot_id = None
         self._pending: list[_Fault] = []
         self._fb_log: list | None = None
+        self._res: StreamResult | None = None
+        self._feeding = False
 
     def _absorb(self, ev) -> None:
         """Update the watch state from one event (faults are queued, raised by _check)."""
@@ -531,6 +557,12 @@ class Streamer:
                                                   f"{ev.fault}{axis}"))
         elif isinstance(ev, ProtocolFault):
             self._pending.append(_Fault(ev.kind, ev.detail))
+        elif isinstance(ev, BufferStatus):
+            if self._res is not None and self._last_acked_seq >= 0 and self._feeding:
+                r = self._res
+                r.buffer_min_level = (ev.level if r.buffer_min_level is None
+                                      else min(r.buffer_min_level, ev.level))
+                r.underruns = ev.underruns
         elif isinstance(ev, ProtocolWarning):
             self.warnings.append(ev.detail)
             if self.warning_sink is not None:
@@ -579,7 +611,8 @@ class Streamer:
             missing = self.protocol.missing_feedback()
             if missing:
                 raise _Fault("feedback-timeout", missing)
-        allowed = cfg.max_ack_lag + cfg.feedback_divider - 1
+        K = int(getattr(self.protocol, "buffer_depth", 0) or 0)
+        allowed = cfg.max_ack_lag + cfg.feedback_divider - 1 + (K + 1 if K else 0)
         lag = (self._seq - 1) - self._last_acked_seq
         if lag > allowed:
             self._drain(cfg.period, until=lambda: bool(self._pending) or
@@ -719,20 +752,28 @@ class Streamer:
         f0 = self._frames_sent
         r0 = self._frames_received
         w0 = len(self.warnings)
-        lateness = np.zeros(len(items) + cfg.max_ack_lag + cfg.feedback_divider + 2)
+        lateness: list[float] = []
         self._fb_log = res.feedback_log
+        self._res = res
         res.realtime = self._enter_realtime()
         t0 = self.clock.now() + P
         c = 0
         last_values = None
         prev_values = None
+        K = int(getattr(self.protocol, "buffer_depth", 0) or 0)
+        late_limit = cfg.miss_fraction * P
+        pos = 0
+        in_a_row = 0
+        res.buffer_depth = K
+        self._feeding = True
         try:
             try:
-                for idx, values in items:
+                while pos < len(items):
                     deadline = t0 + c * P
                     self._wait_until(deadline)
                     now = self.clock.now()
-                    lateness[c] = now - deadline
+                    late = now - deadline
+                    lateness.append(late)
                     c += 1
                     self._drain()
                     if self.stop_requested:
@@ -740,48 +781,85 @@ class Streamer:
                                else "SIGINT")
                         raise _Fault("user", f"stop requested ({'Ctrl-C' if why == 'SIGINT' else why})")
                     self._check(now, streaming=True)
-                    frames = self.protocol.command_frames(self._seq, values)
-                    frames += self.protocol.keepalive_frames(now)
-                    try:
-                        for f in frames:
-                            self._send(f)
-                    except can.CanError as e:
-                        if getattr(self.bus, "state", None) == can.BusState.ERROR:
-                            raise _Fault("bus-off", f"send failed and the CAN controller "
-                                                    f"reports bus-off ({e})") from e
-                        raise _Fault("send-error", f"{e.__class__.__name__}: {e}") from e
-                    res.sent.append((self._seq, idx, values, False))
-                    self._sent_hist.append((self._seq, idx, values))
-                    self._seq += 1
-                    prev_values, last_values = last_values, values
-                    if idx >= 0:
-                        res.next_index = idx + 1
+                    if late > late_limit:
+                        # Deadline policy: a missed period is never made up by late frames
+                        # back to back. Unbuffered (cia402 SYNC, dbc version 1): it is
+                        # skipped, its sample never sent (the next SYNC carries the sample of
+                        # its own time). Buffered (dbc): the controller's buffer absorbs it.
+                        missed = 1 + int((late - late_limit) // P)
+                        res.missed += missed
+                        in_a_row += missed
+                        res.max_missed_in_a_row = max(res.max_missed_in_a_row, in_a_row)
+                        c += missed - 1
+                        if in_a_row > cfg.max_misses:
+                            raise _Fault("deadline", f"{in_a_row} periods missed in a row "
+                                                     f"(allowed {cfg.max_misses}; the host was "
+                                                     f"{1e3 * late:.1f} ms late)")
+                        if not K:
+                            pos += missed
+                            continue
+                    else:
+                        in_a_row = 0
+                    n_send = 1
+                    if K:
+                        # Keep the controller K samples ahead: one extra set when short (at
+                        # most every second period), none when ahead.
+                        lead = (self._seq - 1) - self._last_acked_seq
+                        if lead < K - 1 and not (c % 2 and self._last_acked_seq >= 0):
+                            n_send = 2
+                        elif lead > K + 1:
+                            n_send = 0
+                    keep = self.protocol.keepalive_frames(now)
+                    for k in range(n_send):
+                        if pos >= len(items):
+                            break
+                        idx, values = items[pos]
+                        pos += 1
+                        frames = self.protocol.command_frames(self._seq, values)
+                        self._send_all(frames + (keep if k == 0 else []))
+                        res.sent.append((self._seq, idx, values, False))
+                        self._sent_hist.append((self._seq, idx, values))
+                        self._seq += 1
+                        prev_values, last_values = last_values, values
+                        if idx >= 0:
+                            res.next_index = idx + 1
+                    if n_send == 0 and keep:
+                        self._send_all(keep)
                     if progress is not None and c % 25 == 0:
-                        progress(idx, len(plan), float(lateness[c - 1]))
+                        progress(items[max(min(pos, len(items)) - 1, 0)][0], len(plan),
+                                 float(lateness[-1]))
+                self._feeding = False      # the buffer drains from here: not a low level
                 # Wait for the last acknowledgement (wall time: the loop may run late). With
                 # feedback every d commands, the last one answered may be up to d - 1 earlier.
                 last_fb = self._seq - cfg.feedback_divider
-                self._drain((cfg.max_ack_lag + cfg.feedback_divider + 1) * P,
+                self._drain((cfg.max_ack_lag + cfg.feedback_divider + 1 + 2 * K) * P,
                             until=lambda: bool(self._pending) or
                             self._last_acked_seq >= last_fb)
                 self._check(self.clock.now(), streaming=False)
                 if self._last_acked_seq < last_fb:
                     raise _Fault("feedback-timeout", "last command never acknowledged")
+                self._wait_slot(t0)
                 self._send_stop(res, "end")
                 res.completed = True
             except _Fault as fault:
                 res.fault_kind = fault.kind
                 res.reason = f"{fault.kind}: {fault.detail}"
                 res.fault_seq = self._seq
-                if fault.kind in _RAMP_KINDS and last_values is not None:
+                # Buffered: a fault stop flushes the controller's buffer and it brakes at once
+                # (STOP REASON fault); a user stop ramps after the buffered samples.
+                ramp = fault.kind in _RAMP_KINDS and (not K or fault.kind == "user")
+                if ramp and last_values is not None:
                     c = self._ramp(res, t0, c, last_values, prev_values)
+                self._wait_slot(t0)
                 self._send_stop(res, "user" if fault.kind == "user" else "fault")
             # Collect what the controller says after the stop (logged), a few periods.
             self._drain(3 * P)
         finally:
             self._leave_realtime()
             self._fb_log = None
-        res.lateness = lateness[:c]
+            self._res = None
+            self._feeding = False
+        res.lateness = np.asarray(lateness)
         res.frames_sent = self._frames_sent - f0
         res.frames_received = self._frames_received - r0
         res.hold = None if last_values is None else np.array(last_values, dtype=float)
@@ -792,6 +870,23 @@ class Streamer:
         acked = [idx for seq, idx, _, hold in res.sent if seq <= self._last_acked_seq and idx >= 0]
         res.last_acked = max(acked) if acked else -1
         return res
+
+    def _wait_slot(self, t0: float) -> None:
+        """Wait for the next period boundary: stop frames (a SYNC for cia402) keep the rhythm
+        instead of following the last command back to back."""
+        P = self.config.period
+        now = self.clock.now()
+        self._wait_until(t0 + (math.floor((now - t0) / P + 1e-9) + 1) * P)
+
+    def _send_all(self, frames) -> None:
+        try:
+            for f in frames:
+                self._send(f)
+        except can.CanError as e:
+            if getattr(self.bus, "state", None) == can.BusState.ERROR:
+                raise _Fault("bus-off", f"send failed and the CAN controller "
+                                        f"reports bus-off ({e})") from e
+            raise _Fault("send-error", f"{e.__class__.__name__}: {e}") from e
 
     def _ramp(self, res: StreamResult, t0: float, c: int, last, prev) -> int:
         P = self.config.period

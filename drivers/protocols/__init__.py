@@ -20,7 +20,7 @@ import numpy as np
 from sewtwin.errors import HardwareInitError
 
 __all__ = ["PROTOCOLS", "get_protocol", "Protocol", "Feedback", "Status", "ProtocolFault",
-           "ProtocolWarning"]
+           "ProtocolWarning", "BufferStatus"]
 
 #: Protocol name -> "module:Class".
 PROTOCOLS: dict[str, str] = {
@@ -117,6 +117,25 @@ class ProtocolFault:
 
     kind: str
     detail: str
+
+
+@dataclass
+class BufferStatus:
+    """The controller's play-out buffer (dbc buffered mode), after each applied set.
+
+    Attributes
+    ----------
+    played : int
+        Index (low 16 bits) of the sample the controller applied.
+    level : int
+        Samples buffered after it.
+    underruns : int
+        Ticks so far (mod 256) at which the buffer was empty.
+    """
+
+    played: int
+    level: int
+    underruns: int
 
 
 @dataclass

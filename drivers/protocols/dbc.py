@@ -35,12 +35,13 @@ import numpy as np
 from crccheck.crc import Crc8Autosar
 
 from sewtwin.drivers.bus import FrameSpec
-from sewtwin.drivers.protocols import Capabilities, Feedback, Protocol, ProtocolFault, Status
+from sewtwin.drivers.protocols import (BufferStatus, Capabilities, Feedback, Protocol,
+                                       ProtocolFault, Status)
 
 __all__ = [
     "DBC_PATH", "DbcProtocol", "crc8", "pack_pair", "unpack_pair", "pack_bytes",
     "JOINT_CMD", "JOINT_FB", "POSE_CMD", "POSE_FB", "JOINT_VEL", "VELOCITY_SCALE", "ESTOP", "STOP", "STATUS", "HOST_CONTROL",
-    "STATES", "FAULTS", "COMMANDS", "STOP_REASONS", "MODE_TRACK", "MODE_HOLD",
+    "STATES", "FAULTS", "STREAM_STATUS", "MAX_BUFFER", "COMMANDS", "STOP_REASONS", "MODE_TRACK", "MODE_HOLD",
     "JOINT_SCALE", "POSE_SCALES", "MAX_AXES", "DBC_VERSION", "SLOT_RANGE", "pack_wide",
     "unpack_wide", "WIDE_SLOT", "pose_to_raw3", "raw3_to_pose", "pose_to_raw", "raw_to_pose", "check_crc",
 ]
@@ -49,6 +50,11 @@ DBC_PATH = Path(__file__).resolve().parent.parent / "sewtwin.dbc"
 
 JOINT_CMD, JOINT_FB, POSE_CMD, POSE_FB, JOINT_VEL = 0x100, 0x180, 0x110, 0x190, 0x1A0
 ESTOP, STOP, STATUS, HOST_CONTROL = 0x010, 0x020, 0x1F0, 0x1F1
+#: Controller -> host, buffered mode: PLAYED (u16), LEVEL, UNDERRUNS after each applied set.
+STREAM_STATUS = 0x1F2
+#: Largest controller-side buffer depth: with the 4-bit COUNTER as acknowledgement the
+#: samples in flight must stay well under 16.
+MAX_BUFFER = 12
 MAX_AXES = 9
 #: Slot 9 is carried alone in a 48-bit signal (JOINT_CMD_5 / JOINT_FB_5).
 WIDE_SLOT = 9
@@ -60,7 +66,7 @@ VELOCITY_SCALE = 1e-5
 POSE_SCALES = np.array([1e-6, 1e-6, 1e-6, 1.25e-7, 1.25e-7, 1.25e-7])
 MODE_IDLE, MODE_TRACK, MODE_HOLD = 0, 1, 2
 STATES = ("BOOT", "READY", "TRACKING", "HOLDING", "FAULT", "ESTOP")
-FAULTS = ("NONE", "WATCHDOG", "COMMAND_E2E", "LIMIT", "FOLLOWING", "INTERNAL")
+FAULTS = ("NONE", "WATCHDOG", "COMMAND_E2E", "LIMIT", "FOLLOWING", "INTERNAL", "UNDERRUN")
 COMMANDS = ("NONE", "ENABLE", "DISABLE", "RESET")
 STOP_REASONS = ("end", "fault", "user")
 
@@ -238,7 +244,12 @@ class DbcProtocol(Protocol):
     name = "dbc"
 
     def __init__(self, n_axes: int, space: str = "joint", heartbeat_period: float = 0.05,
-                 velocity_feedback: bool = False, axes=None) -> None:
+                 velocity_feedback: bool = False, axes=None, buffer_depth: int = 0) -> None:
+        if not 0 <= int(buffer_depth) <= MAX_BUFFER:
+            raise ValueError(f"Expected a buffer depth of 0..{MAX_BUFFER} samples, got "
+                             f"{buffer_depth}")
+        #: Controller-side buffer (samples): 0 applies each set on arrival (version 1).
+        self.buffer_depth = int(buffer_depth)
         if space == "joint" and int(n_axes) > MAX_AXES:
             raise ValueError(f"Expected at most {MAX_AXES} axes for the dbc protocol, got {n_axes}")
         super().__init__(n_axes, space, axes)
@@ -305,7 +316,8 @@ class DbcProtocol(Protocol):
     # ------------------------------------------------------------------ host frames
     def _control(self, command: int) -> can.Message:
         payload = struct.pack("<BBBHB", command, self.n_axes, 0 if self.space == "joint" else 1,
-                              min(self._period_us, 0xFFFF), int(self.velocity_feedback))
+                              min(self._period_us, 0xFFFF),
+                              int(self.velocity_feedback) | (self.buffer_depth << 1))
         data = pack_bytes(HOST_CONTROL, payload, self._ctl_counter)
         self._ctl_counter = (self._ctl_counter + 1) & 0xF
         return can.Message(arbitration_id=HOST_CONTROL, data=data, is_extended_id=False)
@@ -392,6 +404,11 @@ class DbcProtocol(Protocol):
             return [Status(state, fault, d[3], msg.timestamp, axis)]
         if fid == ESTOP:
             return [ProtocolFault("estop", f"controller e-stop (source {msg.data[0]})")]
+        if fid == STREAM_STATUS:
+            if not check_crc(fid, msg.data):
+                return [ProtocolFault("e2e", "STREAM_STATUS: CRC mismatch")]
+            played, level, under = struct.unpack_from("<HBB", bytes(msg.data))
+            return [BufferStatus(played, level, under)]
         return []
 
     def _decode_feedback(self, k: int, msg) -> list:
@@ -436,7 +453,12 @@ class DbcProtocol(Protocol):
 
     def frame_set(self, rate_hz, feedback_divider):
         hb = 1.0 / self.heartbeat_period
-        return [FrameSpec("command", 8, rate_hz * self._n_frames),
+        # Buffered: after a late period the host catches up with at most one extra set every
+        # second period (1.5x the command frames), and the controller adds STREAM_STATUS.
+        catch_up = 1.5 if self.buffer_depth else 1.0
+        extra = ([FrameSpec("stream status", 8, rate_hz / feedback_divider)]
+                 if self.buffer_depth else [])
+        return extra + [FrameSpec("command", 8, rate_hz * self._n_frames * catch_up),
                 FrameSpec("feedback", 8, rate_hz * self._n_slots / feedback_divider),
                 FrameSpec("host heartbeat", 8, hb),
                 FrameSpec("controller status", 8, max(hb, 20.0))]
