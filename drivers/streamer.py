@@ -90,7 +90,8 @@ class StreamConfig:
     spin_s : float, s
         Spin (instead of sleep) for the last ``spin_s`` before each deadline.
     max_misses : int
-        Missed periods in a row tolerated before a controlled stop (fault ``deadline``).
+        Missed periods in a row tolerated before a controlled stop (fault ``deadline``); with a
+        controller-side buffer of K samples, ``max_misses + K``.
     miss_fraction : float
         A period is missed when the loop reaches it later than this fraction of a period.
     max_commands : int
@@ -791,9 +792,11 @@ class Streamer:
                         in_a_row += missed
                         res.max_missed_in_a_row = max(res.max_missed_in_a_row, in_a_row)
                         c += missed - 1
-                        if in_a_row > cfg.max_misses:
+                        # Buffered, the controller's K samples cover K more of them.
+                        allowed = cfg.max_misses + K
+                        if in_a_row > allowed:
                             raise _Fault("deadline", f"{in_a_row} periods missed in a row "
-                                                     f"(allowed {cfg.max_misses}; the host was "
+                                                     f"(allowed {allowed}; the host was "
                                                      f"{1e3 * late:.1f} ms late)")
                         if not K:
                             pos += missed

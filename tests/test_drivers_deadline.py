@@ -97,10 +97,12 @@ def test_cia402_skips_a_missed_period_instead_of_sending_it_late(tmp_path):
 
 @pytest.mark.parametrize("proto_name", ["dbc", "cia402"])
 def test_more_misses_in_a_row_than_allowed_is_a_controlled_stop(proto_name, tmp_path):
-    proto = D.DbcProtocol(6, buffer_depth=8) if proto_name == "dbc" else Cia402Protocol(6)
+    # dbc with a 2-sample buffer: 2 + 0 misses allowed... max_misses + K in all.
+    proto = D.DbcProtocol(6, buffer_depth=2) if proto_name == "dbc" else Cia402Protocol(6)
     mock_cls = MockController if proto_name == "dbc" else MockCia402Controller
     st, plan, res, mock, frames = _run(f"dl-stop-{proto_name}", proto, mock_cls, tmp_path,
-                                       stall_at=(100,), stall_periods=4.0, max_misses=2)
+                                       stall_at=(100,), stall_periods=4.0,
+                                       max_misses=2 if proto_name == "cia402" else 0)
     # (cia402: kept under the drives' own SYNC timeout of 5 periods, which would stop them
     # first: max_misses x period must stay below it.)
     assert not res.completed and res.fault_kind == "deadline", res.reason

@@ -106,6 +106,13 @@ def register(sub) -> None:
                         "exceeded (same path) instead of refusing")
     p.add_argument("--feedback-divider", type=_number(1, 240, integer=True, what="an integer"),
                    default=1, help="controller feedback every N commands (lowers the bus load)")
+    p.add_argument("--buffer", type=_number(0, 12, integer=True, what="a sample count"),
+                   default=None,
+                   help="dbc: controller-side buffer of K samples played on the controller's "
+                        "own clock (0: apply on arrival; default: 20 ms worth, at most 12)")
+    p.add_argument("--max-misses", type=_number(0, 1000, integer=True, what="a period count"),
+                   default=3, help="missed periods in a row tolerated before a controlled "
+                                   "stop (default 3)")
     p.add_argument("--velocity-feedback", action="store_true",
                    help="dbc: the controller also reports joint speeds (JOINT_VEL), checked "
                         "against the limits")
@@ -241,9 +248,15 @@ def _make_protocol(args, bus, space, n_axes):
         if args.velocity_feedback and (bus.protocol != "dbc" or space != "joint"):
             raise ValueError("--velocity-feedback is for the dbc protocol in joint space")
         if bus.protocol == "dbc":
+            depth = (args.buffer if args.buffer is not None
+                     else min(12, math.ceil(0.02 * args.rate - 1e-9)))
             return proto_cls(n_axes, space, heartbeat_period=hb,
                              velocity_feedback=args.velocity_feedback,
-                             axes=list(bus.axes) if space == "joint" else None)
+                             axes=list(bus.axes) if space == "joint" else None,
+                             buffer_depth=depth)
+        if args.buffer:
+            raise ValueError("--buffer is for the dbc protocol (cia402 keeps CSP: SYNC every "
+                             "period, no buffer)")
         return proto_cls(n_axes, space, axes=list(bus.axes), host_node_id=bus.host_node_id,
                          host_heartbeat_period=hb)
     except ValueError as e:
@@ -308,7 +321,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = StreamConfig(rate_hz=args.rate, bitrate=bitrate,
                        data_bitrate=args.data_bitrate, max_bus_load=args.max_bus_load,
                        feedback_divider=args.feedback_divider, realtime=args.realtime,
-                       following_error=args.following_error,
+                       following_error=args.following_error, max_misses=args.max_misses,
                        heartbeat_timeout=2.5 * max([a.heartbeat_ms for a in bus_cfg.axes] +
                                                    [bus_cfg.host_heartbeat_ms]) / 1000.0)
 
@@ -514,6 +527,12 @@ def _stream(streamer, plan, args, previous=None, shadow=None):
           f"received {res.frames_received}; {res.realtime}")
     print(f"lateness      p50 {np.percentile(late, 50):.0f} us  p99 {np.percentile(late, 99):.0f} us"
           f"  max {late.max():.0f} us")
+    buf = (f"; buffer {res.buffer_depth} samples, lowest level "
+           f"{res.buffer_min_level if res.buffer_min_level is not None else '-'}, underruns "
+           f"{res.underruns}" if res.buffer_depth else
+           "; missed periods skipped (no buffer)")
+    print(f"deadline      {res.missed} periods missed, at most {res.max_missed_in_a_row} in a row "
+          f"(allowed {streamer.config.max_misses + res.buffer_depth}){buf}")
     for w in res.warnings:
         print(f"warning       {w}")
     if res.completed:
