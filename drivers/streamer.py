@@ -344,6 +344,9 @@ class Streamer:
         #: Called as ``sink(seq, actual, command, previous_command)`` for every feedback set
         #: while streaming (from the streaming thread: keep it quick, e.g. a queue put).
         self.feedback_sink: Callable | None = None
+        #: Optional ``() -> None or a signal name``, asked every period (another process's
+        #: stop request, see :mod:`sewtwin.drivers.hotloop`).
+        self.stop_source: Callable | None = None
         #: Called with each warning line (EMCY warnings...) as it arrives.
         self.warning_sink: Callable | None = None
         #: Every warning of this streamer's runs, in order.
@@ -777,6 +780,8 @@ class Streamer:
                     lateness.append(late)
                     c += 1
                     self._drain()
+                    if not self.stop_requested and self.stop_source is not None:
+                        self.stop_requested = self.stop_source() or False
                     if self.stop_requested:
                         why = (self.stop_requested if isinstance(self.stop_requested, str)
                                else "SIGINT")

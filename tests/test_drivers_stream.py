@@ -174,8 +174,8 @@ def test_cli_load_check_uses_python_can_configured_bitrate(tmp_path, capsys, mon
         assert main(["stream", str(good), "--interface", "virtual", "--channel", "cli-rate",
                      "--no-progress"]) == 2
         err = capsys.readouterr().err
-        # nine axes (the hat bus file: arm, positioner, needle) on the dbc stream
-        assert "bus load 274.3 %" in err and "125000 bit/s" in err and "--retime" not in err
+        # nine axes (the hat bus file: arm, positioner, needle) on the buffered dbc stream
+        assert "bus load 368.8 %" in err and "125000 bit/s" in err and "--retime" not in err
         assert ear.recv(timeout=0.05) is None
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
 import sys
 import time
@@ -354,13 +355,13 @@ def _print_plan(args, note, plan, space, protocol, bus_cfg, cfg) -> None:
           f"(limit {100 * cfg.max_bus_load:.0f} %)")
 
 
-def _start_mock(args, plan, protocol, limits, space, n_axes, clock):
+def _mock_spec(args, plan, protocol, limits, space, n_axes):
+    """What the hot loop's child needs to run the mock controller (and the injected fault)."""
     import numpy as np
 
     from sewtwin.drivers.mock import FaultSpec
     from sewtwin.drivers.safety import JointLimits
 
-    channel = args.channel or f"sewtwin-mock-{id(args)}"
     fault = None
     if args.fault:
         fault = FaultSpec(args.fault, args.fault_at if args.fault_at is not None
@@ -372,97 +373,159 @@ def _start_mock(args, plan, protocol, limits, space, n_axes, clock):
                                  limits.velocity, limits.acceleration)
     kwargs = dict(n_axes=n_axes, space=space, initial=protocol.to_device(plan.values[0]),
                   limits=dev_limits, rate_hz=args.rate, feedback_divider=args.feedback_divider,
-                  fault=None if fault and fault.name in ("send-error", "bus-off") else fault,
-                  clock=clock)
-    if args.protocol == "cia402" or protocol.name == "cia402":
-        from sewtwin.drivers.mock_cia402 import MockCia402Controller
-
-        mock = MockCia402Controller(channel, counts_per_rad=protocol.counts,
-                                    node_ids=protocol.node_ids, **kwargs)
-    else:
-        from sewtwin.drivers.mock import MockController
-
-        mock = MockController(channel, **kwargs)
-    mock.start()
-    return mock, channel, fault
+                  fault=None if fault and fault.name in ("send-error", "bus-off") else fault)
+    if protocol.name == "cia402":
+        kwargs.update(counts_per_rad=protocol.counts, node_ids=protocol.node_ids)
+    return {"kind": protocol.name, "kwargs": kwargs, "clock": args.mock_clock}, fault
 
 
 def _run_stream(args, plan, protocol, limits, cfg, cell, space, n_axes) -> int:
-    from sewtwin.drivers.bus import open_bus
-    from sewtwin.drivers.clock import RealClock, SimClock
-    from sewtwin.drivers.framelog import FrameLog
-    from sewtwin.drivers.mock import FaultyBus
-    from sewtwin.drivers.streamer import Streamer
+    """Run the hot loop in its own process; progress, shadow and the log stay here."""
+    import types
 
-    clock = SimClock() if args.mock_clock == "sim" else RealClock(cfg.spin_s)
-    mock = None
+    from sewtwin.drivers.framelog import FrameLog
+    from sewtwin.drivers.hotloop import HotLoopSpec, start
+
     interface, channel = args.interface, args.channel
-    fault = None
-    bus = log = shadow = None
-    results = []
+    mock_spec = fault = None
+    if args.mock:
+        interface = interface or "virtual"
+        if interface != "virtual":
+            raise ConfigError("--mock runs on python-can's virtual interface",
+                              field="--interface")
+        channel = channel or f"sewtwin-mock-{os.getpid()}-{id(args)}"
+        mock_spec, fault = _mock_spec(args, plan, protocol, limits, space, n_axes)
+    spec = HotLoopSpec(plan, protocol, limits, cfg, interface, channel,
+                       args.bitrate if not args.mock else None, True if args.fd else None,
+                       args.data_bitrate, resume=args.resume, mock=mock_spec,
+                       faulty=fault if fault is not None and fault.name in ("send-error",
+                                                                             "bus-off") else None,
+                       realtime=args.realtime, feedback=args.shadow)
+    if spec.faulty is not None:
+        spec.extra["command_ids"] = ({0x200 + i for i in protocol.node_ids}
+                                     if protocol.name == "cia402" else set(protocol._cmd_ids))
+    log = FrameLog(args.log, channel=str(channel or "can0")) if args.log is not None else None
+    shadow = _LiveShadow(cell, protocol.columns()) if args.shadow else None
+    ui = _Ui(args, plan, shadow)
+
+    def on_frame(m):
+        if log is not None:
+            log.rx(m) if m.is_rx else log.tx(m, m.timestamp)
+    # python-can's virtual interface lives inside one process: a stream to other users of
+    # this process's virtual bus (no --mock) stays in it.
+    hot = start(spec, on_frame, ui.item, inline=(interface == "virtual" and not args.mock))
+    sigs = [signal.SIGINT, signal.SIGTERM] + ([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])
+    # SIGINT (Ctrl-C), SIGTERM and SIGHUP all ask the hot loop for the same controlled stop.
+    old = {sg: signal.signal(sg, lambda signum, frame: hot.request_stop(signum)) for sg in sigs}
     try:
-        if args.mock:
-            interface = interface or "virtual"
-            if interface != "virtual":
-                raise ConfigError("--mock runs on python-can's virtual interface",
-                                  field="--interface")
-            mock, channel, fault = _start_mock(args, plan, protocol, limits, space, n_axes,
-                                               clock)
-        bus = open_bus(interface, channel, args.bitrate if not args.mock else None,
-                       True if args.fd else None, args.data_bitrate)
-        if args.mock and args.fault in ("send-error", "bus-off"):
-            ids = ({0x200 + i for i in protocol.node_ids} if protocol.name == "cia402" else
-                   set(getattr(protocol, "_cmd_ids")))
-            bus = FaultyBus(bus, fault, ids)
-        if args.log is not None:
-            log = FrameLog(args.log, channel=str(channel or "can0"))
-        streamer = Streamer(bus, protocol, limits, cfg, log, clock=clock)
-        streamer.warning_sink = lambda line: print(f"warning       {line}", file=sys.stderr)
-        if args.shadow:
-            shadow = _LiveShadow(cell, protocol.columns())
-            streamer.feedback_sink = shadow.sink
-        result = _stream(streamer, plan, args, shadow=shadow)
-        results.append(result)
-        if not result.completed and args.resume and mock is not None and \
-                result.fault_kind != "user":
-            mock.clear_fault()
-            if isinstance(bus, FaultyBus):
-                bus = bus._bus
-                streamer.bus = bus
-            print(f"resume        from acknowledged sample {result.last_acked}")
-            results.append(_stream(streamer, plan, args, previous=result, shadow=shadow))
-        if getattr(protocol, "host_loss_setup", None):
-            print(f"host loss     {protocol.host_loss_setup[0]}"
-                  + (f" (and {len(protocol.host_loss_setup) - 1} more drives alike)"
-                     if len(protocol.host_loss_setup) > 1 else ""))
+        out = hot.wait()
     finally:
+        for sg, handler in old.items():
+            signal.signal(sg, handler)
+        ui.close()
         if shadow is not None:
             shadow.close()
-        log_error = None
-        if log is not None:
-            try:
-                log.close()
-            except Exception as e:          # reported below; the bus is closed regardless
-                log_error = e
-        if bus is not None:
-            bus.shutdown()
-        if mock is not None:
-            mock.close()
-    last = results[-1]
+    log_error = None
+    if log is not None:
+        try:
+            log.close()
+        except Exception as e:              # reported below
+            log_error = e
+    if out["error"] is not None:
+        raise out["error"]
+    results = out["results"]
+    for k, res in enumerate(results):
+        if k:
+            print(f"resume        from acknowledged sample {results[k - 1].last_acked}")
+        _print_result(res, plan, k > 0, cfg, out.get("memory", ""))
+    if out["host_loss"]:
+        print(f"host loss     {out['host_loss'][0]}"
+              + (f" (and {len(out['host_loss']) - 1} more drives alike)"
+                 if len(out["host_loss"]) > 1 else ""))
     if log_error is not None:
-        # The stream already stopped on it (or ended); the log is incomplete: say so once.
         print(f"sewtwin stream: error: {log_error.one_line()}", file=sys.stderr)
-    if mock is not None:
-        _mock_report(mock, plan, protocol, results)
+    if out["mock"] is not None:
+        _mock_report(types.SimpleNamespace(**out["mock"]), plan, protocol, results)
     if shadow is not None:
         shadow.report()
     if args.log is not None and log_error is None:
         _replay_report(args.log, log)
+    last = results[-1]
     if log_error is not None:
         return 1
     if last.completed:
         return 0
     return 130 if last.fault_kind == "user" else 1
+
+
+class _Ui:
+    """Progress bar, shadow feed and warnings from the hot loop's UI pipe (a reader thread)."""
+
+    def __init__(self, args, plan, shadow) -> None:
+        self.bar = None
+        self.plan = plan
+        self.shadow = shadow
+        self.last = 0
+        if not args.no_progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=len(plan), unit="cmd", file=sys.stderr, leave=False,
+                            desc="stream")
+
+    def item(self, item) -> None:
+        kind = item[0]
+        if kind == "progress" and self.bar is not None:
+            _, idx, total, late = item
+            if idx >= 0:
+                sh = self.shadow
+                dev = f" needle dev {1e3 * sh.dp[-1]:.3f} mm" if sh is not None and sh.dp else ""
+                self.bar.set_postfix_str(f"sample {idx} late {1e6 * late:.0f} us "
+                                         f"load {100 * self.plan.bus_load:.0f}%{dev}",
+                                         refresh=False)
+                self.bar.update(max(0, idx - self.last))
+                self.last = idx
+        elif kind == "feedback" and self.shadow is not None:
+            _, seq, actual, command, previous = item
+            self.shadow.sink(seq, actual, command, previous)
+        elif kind == "warning":
+            print(f"warning       {item[1]}", file=sys.stderr)
+        elif kind == "resume" and self.bar is not None:
+            self.bar.reset()
+            self.last = 0
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _print_result(res, plan, resumed: bool, cfg, memory: str) -> None:
+    import numpy as np
+
+    late = res.lateness * 1e6 if res.lateness.size else np.zeros(1)
+    sched = res.realtime + (f", {memory}" if memory else "")
+    print(f"{'resumed' if resumed else 'streamed'}      "
+          f"{res.next_index - res.first_index}/{len(plan) - res.first_index} plan commands "
+          f"(from {res.first_index}); frames sent {res.frames_sent}, received "
+          f"{res.frames_received}; hot loop in its own process, {sched}")
+    print(f"lateness      p50 {np.percentile(late, 50):.0f} us  p99 {np.percentile(late, 99):.0f} us"
+          f"  max {late.max():.0f} us")
+    buf = (f"; buffer {res.buffer_depth} samples, lowest level "
+           f"{res.buffer_min_level if res.buffer_min_level is not None else '-'}, underruns "
+           f"{res.underruns}" if res.buffer_depth else
+           "; missed periods skipped (no buffer)")
+    print(f"deadline      {res.missed} periods missed, at most {res.max_missed_in_a_row} in a row "
+          f"(allowed {cfg.max_misses + res.buffer_depth}){buf}")
+    for w in res.warnings:
+        print(f"warning       {w}")
+    if res.completed:
+        print("status        completed; stop sequence sent (the controller holds the last "
+              "pose: dbc HOLDING, cia402 drives SWITCHED ON)")
+    else:
+        ramp = sum(1 for s in res.sent if s[3])
+        print(f"STOPPED       {res.reason}")
+        print(f"              detected before command {res.fault_seq - res.seq_start} of this run; "
+              f"stop ramp {ramp} periods, stop frames {'sent' if res.stop_sent else 'NOT sent'}; "
+              f"last acknowledged plan sample {res.last_acked}")
 
 
 def _configured_bitrate(args) -> int | None:
@@ -481,97 +544,44 @@ def _configured_bitrate(args) -> int | None:
         return None
 
 
-def _stream(streamer, plan, args, previous=None, shadow=None):
-    """One run (or resume) with the progress bar and signal handling; prints its summary."""
-    import numpy as np
-
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(plan), unit="cmd", file=sys.stderr, leave=False,
-                   desc="resume" if previous is not None else "stream")
-    last = [0]
-
-    def progress(idx, total, late):
-        if bar is not None and idx >= 0:
-            dev = f" needle dev {1e3 * shadow.dp[-1]:.3f} mm" if shadow is not None and shadow.dp else ""
-            bar.set_postfix_str(f"sample {idx} late {1e6 * late:.0f} us "
-                                f"load {100 * plan.bus_load:.0f}%{dev}", refresh=False)
-            bar.update(max(0, idx - last[0]))
-            last[0] = idx
-
-    def on_signal(signum, frame):
-        streamer.stop_requested = signal.Signals(signum).name
-
-    # SIGINT (Ctrl-C), SIGTERM and SIGHUP all give the same controlled stop.
-    sigs = [signal.SIGINT, signal.SIGTERM] + ([signal.SIGHUP] if hasattr(signal, "SIGHUP") else [])
-    old = {sg: signal.signal(sg, on_signal) for sg in sigs}
-    try:
-        t0 = time.perf_counter()
-        if previous is None:
-            res = streamer.run(plan, progress=progress)
-        else:
-            res = streamer.resume(plan, previous, progress=progress)
-        wall = time.perf_counter() - t0
-    finally:
-        for sg, handler in old.items():
-            signal.signal(sg, handler)
-        streamer.stop_requested = False
-        if bar is not None:
-            bar.close()
-    late = res.lateness * 1e6 if res.lateness.size else np.zeros(1)
-    print(f"{'resumed' if previous is not None else 'streamed'}      "
-          f"{res.next_index - res.first_index}/{len(plan) - res.first_index} plan commands "
-          f"(from {res.first_index}) in {wall:.3f} s; frames sent {res.frames_sent}, "
-          f"received {res.frames_received}; {res.realtime}")
-    print(f"lateness      p50 {np.percentile(late, 50):.0f} us  p99 {np.percentile(late, 99):.0f} us"
-          f"  max {late.max():.0f} us")
-    buf = (f"; buffer {res.buffer_depth} samples, lowest level "
-           f"{res.buffer_min_level if res.buffer_min_level is not None else '-'}, underruns "
-           f"{res.underruns}" if res.buffer_depth else
-           "; missed periods skipped (no buffer)")
-    print(f"deadline      {res.missed} periods missed, at most {res.max_missed_in_a_row} in a row "
-          f"(allowed {streamer.config.max_misses + res.buffer_depth}){buf}")
-    for w in res.warnings:
-        print(f"warning       {w}")
-    if res.completed:
-        print("status        completed; stop sequence sent (the controller holds the last "
-              "pose: dbc HOLDING, cia402 drives SWITCHED ON)")
-    else:
-        ramp = sum(1 for s in res.sent if s[3])
-        print(f"STOPPED       {res.reason}")
-        print(f"              detected before command {res.fault_seq - res.seq_start} of this run; "
-              f"stop ramp {ramp} periods, stop frames {'sent' if res.stop_sent else 'NOT sent'}; "
-              f"last acknowledged plan sample {res.last_acked}")
-    return res
-
-
 def _mock_report(mock, plan, protocol, results) -> None:
+    """What the mock applied against what was sent, per run (paired by sequence number)."""
     import numpy as np
 
     q = protocol.capabilities.quantum
-    received = [protocol.from_device(r[3]) for r in mock.received]
-    print(f"mock          received {len(received)} command sets; events: "
+    print(f"mock          received {len(mock.received)} command sets; events: "
           f"{', '.join(mock.events[-4:]) or 'none'}")
-    # The mock's command sets, in order, against what was sent and against the plan itself.
-    sent_all = [(idx, v, hold) for res in results for _, idx, v, hold in res.sent]
-    n = min(len(sent_all), len(received))
-    if n:
-        rec = np.asarray(received[:n])[:, : plan.values.shape[1]].copy()
-        sent_v = np.asarray([v for _, v, _ in sent_all[:n]])
-        if plan.space == "pose":
-            # q and -q are one orientation: compare on the sent quaternion's side.
-            flip = np.sum(rec[:, 3:] * sent_v[:, 3:], axis=1) < 0
-            rec[flip, 3:] *= -1
-        err = np.max(np.abs(rec - sent_v), axis=0)
-        track = [(k, idx) for k, (idx, _, hold) in enumerate(sent_all[:n]) if idx >= 0 and not hold]
-        vs_plan = (np.max(np.abs(rec[[k for k, _ in track]] - plan.values[[i for _, i in track]])
-                          / q) if track else float("nan"))
-        lost = len(sent_all) - len(received)
+    # The mock numbers the sets it applies from 0 at every enable, as the streamer does.
+    runs, cur = [], []
+    for r in mock.received:
+        if r[0] == 0 and cur:
+            runs.append(cur)
+            cur = []
+        cur.append(r)
+    if cur:
+        runs.append(cur)
+    runs = runs[-len(results):]
+    errs, track_err, lost = [], [], 0
+    for res, rec in zip(results, runs):
+        sent = {seq - res.seq_start: (idx, v, hold) for seq, idx, v, hold in res.sent}
+        for s, _, _, values in rec:
+            if s not in sent:
+                continue
+            idx, v, hold = sent[s]
+            got = protocol.from_device(values)[: len(v)].copy()
+            if plan.space == "pose" and np.dot(got[3:], v[3:]) < 0:
+                got[3:] *= -1                # q and -q: one orientation
+            errs.append(np.abs(got - v))
+            if idx >= 0 and not hold:
+                track_err.append(np.abs(got - plan.values[idx]))
+        if res.completed:
+            lost += max(0, len(res.sent) - len(rec))
+    if errs:
+        err = np.max(errs, axis=0)
+        vs_plan = np.max(np.array(track_err) / q) if track_err else float("nan")
         print(f"mock check    max |received - sent| / quantum per axis "
               f"{np.array2string(err / q, precision=2)} (quantum {np.array2string(q, precision=2)}"
-              f"); frames lost {max(lost, 0)}")
+              f"); frames lost {lost}")
         # Pose streams send the smallest three quaternion components; the fourth is rebuilt
         # from them, within about twice their quantum.
         tol = 0.5 * q * (1 + 1e-6) + 1e-12
@@ -581,8 +591,8 @@ def _mock_report(mock, plan, protocol, results) -> None:
               f"{'yes' if np.all(err <= tol) else 'NO'}"
               + (" (quaternion components: within 2 quanta, the rebuilt one)"
                  if plan.space == "pose" else ""))
-        print(f"              max |received - resampled plan| over {len(track)} plan commands: "
-              f"{vs_plan:.2f} quantum")
+        print(f"              max |received - resampled plan| over {len(track_err)} plan "
+              f"commands: {vs_plan:.2f} quantum")
 
 
 class _LiveShadow:
