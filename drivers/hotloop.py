@@ -240,7 +240,8 @@ def _child(spec: HotLoopSpec, log_fd: int, ui_fd: int, result_conn, stop, *paren
             bus.shutdown()
         if mock is not None:
             mock.close()
-            out["mock"] = {"received": mock.received, "events": mock.events}
+            out["mock"] = {"received": mock.received, "events": mock.events,
+                           "applied_at": list(getattr(mock, "applied_at", []))}
         out["log_error"] = None if log.error is None else repr(log.error)
         out["unlogged"] = log.unlogged
         try:

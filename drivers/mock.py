@@ -205,6 +205,8 @@ class MockController(threading.Thread):
         self.injected_at: int | None = None
         self.received: list[tuple[int, int, int, np.ndarray]] = []   # (set, counter, mode, values)
         self.stops: list[int] = []
+        #: Controller time (s) at which each received set was applied (timing benches).
+        self.applied_at: list[float] = []
         self.events: list[str] = []
         self.state = "BOOT"
         self.fault_code = "NONE"
@@ -451,6 +453,7 @@ class MockController(threading.Thread):
         s = self._sets
         self._sets += 1
         self.received.append((s, counter, mode, values))
+        self.applied_at.append(self.clock.now())
         self._last_cmd_time = self.clock.now()
         if self.state == "READY":
             self._set_state("TRACKING")

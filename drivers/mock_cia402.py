@@ -110,6 +110,8 @@ class MockCia402Controller:
         self.received: list[tuple[int, int, int, np.ndarray]] = []
         self.events: list[str] = []
         self.stops: list[int] = []
+        #: Time (s) of each SYNC that applied a command set (timing benches).
+        self.applied_at: list[float] = []
         self._offset = np.zeros(self.n_axes)
         #: (node id, 0x6007 code) of every host-loss reaction taken.
         self.host_loss_reactions: list[tuple[int, int]] = []
@@ -344,6 +346,7 @@ class MockCia402Controller:
                 d.node.emcy.send(0x8250, 0x11)
                 self.events.append(f"drive {d.node.id}: RPDO timeout at SYNC {counter}")
             if any(d.state == "OPERATION ENABLED" for d in self.drives):
+                self.applied_at.append(self._last_sync)
                 self.received.append((s, counter, 1, np.array(
                     [np.nan if t is None else t for t in targets], dtype=float) / self.counts_per_rad))
 
