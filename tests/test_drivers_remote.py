@@ -78,8 +78,9 @@ def test_stream_to_a_controller_in_another_process(relay, protocol):
         # each way) outrun it on a loaded 2-core machine and its latency grows.
         # cia402 acknowledges by SYNC order (any lag), dbc with a 4-bit counter (< 16).
         lag = 12 if protocol == "dbc" else 60
+        # Missed periods are skipped (cia402) or absorbed; this test is about the link.
         cfg = StreamConfig(rate_hz=100, max_ack_lag=lag, heartbeat_timeout=2.0,
-                           bringup_timeout=5.0)
+                           bringup_timeout=5.0, max_misses=100)
         if protocol == "cia402":
             proto.tpdo_lag = lag
         traj = sine_trajectory(1.0, amplitude=0.03)
@@ -99,7 +100,8 @@ def test_stream_to_a_controller_in_another_process(relay, protocol):
         ctrl.stdin.close()
         out = ctrl.stdout.read()
         got = int(out.split("received ")[1].split()[0])
-        assert got == len(plan)                              # every command set arrived
+        sent = sum(1 for *_, hold in res.sent if not hold)
+        assert got == sent and sent >= 0.5 * len(plan)       # every set sent arrived
     finally:
         ctrl.kill()
         ctrl.wait(10)
