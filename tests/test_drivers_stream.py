@@ -141,7 +141,8 @@ def test_cli_fault_names_are_the_mock_faults():
     assert set(_FAULT_NAMES) == set(FAULTS)
 
 
-def test_cli_bad_input_exits_2_and_sends_nothing(tmp_path, capsys):
+def test_cli_bad_input_exits_2_and_sends_nothing(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)                # the default log of a real-bus stream goes here
     good = tmp_path / "t.csv"
     sine_trajectory(1.0, amplitude=0.05).write(good)
     bad = tmp_path / "bad.csv"
@@ -167,6 +168,7 @@ def test_cli_bad_input_exits_2_and_sends_nothing(tmp_path, capsys):
 
 
 def test_cli_load_check_uses_python_can_configured_bitrate(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     good = tmp_path / "t.csv"
     sine_trajectory(1.0, amplitude=0.05).write(good)
     monkeypatch.setenv("CAN_BITRATE", "125000")
