@@ -74,11 +74,13 @@ def _gaps(ts) -> np.ndarray:
     return np.diff(t) if len(t) > 1 else np.zeros(0)
 
 
-def run_streams(name, kind, n, rate, divider, buffer, streams, seconds, channel_base):
+def run_streams(name, kind, n, rate, divider, buffer, streams, seconds, channel_base,
+                realtime=False):
     """(completed count, controller gaps (s) of all streams, reasons of the failures)."""
     proto = _protocol(kind, n, buffer)
     limits = JointLimits(np.full(n, -1e8), np.full(n, 1e8), np.full(n, 200.0), np.full(n, 2e4))
-    cfg = StreamConfig(rate_hz=rate, feedback_divider=divider, max_bus_load=0.70)
+    cfg = StreamConfig(rate_hz=rate, feedback_divider=divider, max_bus_load=0.70,
+                       realtime=realtime)
     planner = Streamer(_Null(), proto, limits, cfg)
     plan = planner.prepare(sine_trajectory(seconds, n_axes=6, amplitude=0.03))
     done, gaps, reasons = 0, [], []
@@ -89,7 +91,8 @@ def run_streams(name, kind, n, rate, divider, buffer, streams, seconds, channel_
                                limits=limits, rate_hz=rate, feedback_divider=divider)}
         if kind == "cia402":
             mock["kwargs"].update(counts_per_rad=proto.counts, node_ids=proto.node_ids)
-        spec = HotLoopSpec(plan, proto, limits, cfg, "virtual", channel, mock=mock)
+        spec = HotLoopSpec(plan, proto, limits, cfg, "virtual", channel, mock=mock,
+                           realtime=realtime)
         hot = start(spec, lambda m: None, lambda item: None)
         out = hot.wait()
         if out["error"] is not None:
@@ -146,8 +149,11 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--background", type=int, nargs="+", default=[0, 2])
     ap.add_argument("--only", default=None, help="run the configurations whose name has this")
+    ap.add_argument("--realtime", action="store_true",
+                    help="the hot loop's process under SCHED_FIFO 50 with memory locked")
     args = ap.parse_args()
-    print(f"machine: {os.cpu_count()} cores; load average {os.getloadavg()}")
+    print(f"machine: {os.cpu_count()} cores; load average {os.getloadavg()}"
+          f"{'; hot loop SCHED_FIFO 50' if args.realtime else ''}")
     for nbg in args.background:
         hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
                 for _ in range(nbg)]
@@ -163,7 +169,8 @@ def main() -> int:
                     continue
                 done, g, reasons, plan = run_streams(name, kind, n, rate, div, buf,
                                                      args.streams, args.seconds,
-                                                     f"busy-{nbg}-{kind}-{n}-{rate}")
+                                                     f"busy-{nbg}-{kind}-{n}-{rate}",
+                                                     args.realtime)
                 sp = send_periodic_gaps(kind, n, rate, args.seconds)
                 P = 1.0 / rate
                 print(f"| {name} (load {100 * plan.bus_load:.0f} %) | {done}/{args.streams} | "

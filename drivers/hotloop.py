@@ -200,6 +200,10 @@ def _child(spec: HotLoopSpec, log_fd: int, ui_fd: int, result_conn, stop, *paren
                  else RealClock(spec.config.spin_s))
         if spec.realtime:
             out["memory"] = _lock_memory()
+            try:                                   # threads started from here inherit it
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+            except (AttributeError, PermissionError, OSError):
+                pass
         if spec.mock is not None:
             kw = dict(spec.mock["kwargs"], clock=clock)
             if spec.mock["kind"] == "cia402":

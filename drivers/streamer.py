@@ -2,24 +2,34 @@
 
 Order of work, and why:
 
-1. :meth:`Streamer.prepare` resamples the trajectory to the controller period (PCHIP, no
-   overshoot), checks every command against the joint position, velocity and acceleration
-   limits and the bus load against ``max_bus_load`` -- all before the bus is touched, so a
-   refused plan sends nothing.
+1. :meth:`Streamer.prepare` builds one value per axis of the protocol (arm joints, positioner
+   joints, the needle shaft from :mod:`sewtwin.drivers.needle`; :func:`stream_values`),
+   refuses samples outside the position limits and plans longer than ``max_commands`` before
+   allocating, resamples to the controller period (PCHIP, no overshoot; the needle shaft
+   evaluated exactly), checks every command against every axis's position, velocity and
+   acceleration limits and what its frame can carry, and the bus load against
+   ``max_bus_load`` -- all before the bus is touched, so a refused plan sends nothing.
 2. :meth:`Streamer.run` brings the controller up (protocol set-up), checks that it stands at
-   the first command, then sends one command per period on absolute deadlines
-   (``t0 + i * period``; sleep until ``spin_s`` before the deadline, then spin, releasing the
-   GIL so an in-process mock keeps running). Each period it first drains the receive queue and
-   evaluates every watchdog: E2E errors, feedback acknowledgement lag, heartbeat timeout,
-   following error, actual joint limits, controller fault/e-stop/reboot, send errors, bus-off.
+   the first command, then works period by period on absolute deadlines
+   (``t0 + i * period``, on a :mod:`sewtwin.drivers.clock` clock: real, or simulated in
+   tests). Each period it first drains the receive queue and evaluates every watchdog: E2E
+   errors, the log writer, feedback acknowledgement lag, heartbeat timeout, following error,
+   actual limits, controller fault/e-stop/reboot, send errors, bus-off. Then the deadline
+   policy: a period reached more than ``miss_fraction`` late is missed -- skipped
+   (unbuffered: its sample is never sent, the next one carries its own time) or absorbed
+   (a controller-side buffer of K samples, dbc); more than ``max_misses`` (+ K) in a row is
+   a controlled stop. Frames are never sent late back to back; with a buffer the host keeps
+   K samples ahead and catches up by at most one extra set every second period.
 3. On a fault it sends nothing but the hold/stop sequence: a synchronised deceleration ramp
-   within the acceleration limits (when the controller still follows and the bus works) and
-   the protocol's stop frames. :class:`StreamResult` gives the reason and the last sample the
-   controller acknowledged; :meth:`Streamer.resume` continues from there with a quintic move
-   from the held position into the plan's own state (position, velocity, acceleration), so
-   there is no jump.
+   within the acceleration limits (when the controller still follows and the bus works;
+   buffered, only for a user stop -- a fault stop flushes the controller's buffer) and the
+   protocol's stop frames on the next period boundary. :class:`StreamResult` gives the
+   reason and the last sample the controller acknowledged; :meth:`Streamer.resume` continues
+   from there with a quintic move from the held position into the plan's own state
+   (position, velocity, acceleration), so there is no jump.
 
-Every frame sent and received goes to the :class:`sewtwin.drivers.framelog.FrameLog`.
+Every frame sent and received goes to the log (:class:`sewtwin.drivers.framelog.FrameLog`, or
+the hot loop's log pipe, :mod:`sewtwin.drivers.hotloop`), a sent one before it leaves.
 """
 
 from __future__ import annotations
