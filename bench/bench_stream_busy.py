@@ -39,10 +39,10 @@ from sewtwin.drivers.streamer import StreamConfig, Streamer
 from sewtwin.drivers.testing import sine_trajectory
 
 CONFIGS = [  # name, protocol, axes, rate, divider, buffer
-    ("6 axes 250 Hz dbc buffered", "dbc", 6, 250, 1, 5),
+    ("6 axes 250 Hz dbc buffered", "dbc", 6, 250, 1, 25),
     ("6 axes 250 Hz cia402", "cia402", 6, 250, 1, 0),
     ("6 axes 1 kHz dbc div 2", "dbc", 6, 1000, 2, 0),
-    ("9 axes 250 Hz dbc buffered", "dbc", 9, 250, 1, 5),
+    ("9 axes 250 Hz dbc buffered", "dbc", 9, 250, 1, 25),
     ("9 axes 250 Hz cia402", "cia402", 9, 250, 1, 0),
     ("9 axes 500 Hz dbc", "dbc", 9, 500, 1, 0),
 ]

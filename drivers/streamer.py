@@ -345,7 +345,7 @@ class Streamer:
         else:
             self.limits = POSE_LIMITS
         self._seq = 0
-        self._sent_hist: collections.deque = collections.deque(maxlen=64)
+        self._sent_hist: collections.deque = collections.deque(maxlen=512)
         self._frames_sent = 0
         self._frames_received = 0
         #: Frames logged whose ``send`` raised (they never left).
@@ -540,19 +540,20 @@ class Streamer:
         self._fb_log: list | None = None
         self._res: StreamResult | None = None
         self._feeding = False
+        self._fb_wait: Feedback | None = None
 
     def _absorb(self, ev) -> None:
         """Update the watch state from one event (faults are queued, raised by _check)."""
         if isinstance(ev, Feedback):
             self._last_fb = ev
+            if getattr(self.protocol, "buffer_depth", 0):
+                # Buffered: the 4-bit ACK is ambiguous with many sets in flight; the
+                # STREAM_STATUS that follows names the applied sample (16-bit PLAYED).
+                self._fb_wait = ev
+                return
             seq = self._seq_of_ack(ev.ack)
             if seq is not None:
-                self._last_acked_seq = max(self._last_acked_seq, seq)
-                if self._fb_log is not None:
-                    self._fb_log.append((seq, ev.values, ev.velocities))
-                if self.feedback_sink is not None and self._fb_log is not None:
-                    self.feedback_sink(seq, ev.values, self._command_of(seq),
-                                       self._command_of(seq - 1))
+                self._acked(seq, ev)
         elif isinstance(ev, Status):
             if ev.heartbeat:
                 self._last_hb[ev.source] = self.clock.now()
@@ -572,6 +573,10 @@ class Streamer:
         elif isinstance(ev, ProtocolFault):
             self._pending.append(_Fault(ev.kind, ev.detail))
         elif isinstance(ev, BufferStatus):
+            seq = self._seq_of_played(ev.played)
+            fb, self._fb_wait = self._fb_wait, None
+            if seq is not None and fb is not None:
+                self._acked(seq, fb)
             if self._res is not None and self._last_acked_seq >= 0 and self._feeding:
                 r = self._res
                 r.buffer_min_level = (ev.level if r.buffer_min_level is None
@@ -587,6 +592,21 @@ class Streamer:
             if s == seq:
                 return v
         return None
+
+    def _acked(self, seq: int, ev: Feedback) -> None:
+        self._last_acked_seq = max(self._last_acked_seq, seq)
+        if self._fb_log is not None:
+            self._fb_log.append((seq, ev.values, ev.velocities))
+        if self.feedback_sink is not None and self._fb_log is not None:
+            self.feedback_sink(seq, ev.values, self._command_of(seq), self._command_of(seq - 1))
+
+    def _seq_of_played(self, played: int) -> int | None:
+        """The stream sequence number a 16-bit PLAYED index names (the latest such, sent)."""
+        last = self._seq - 1
+        if last < 0:
+            return None
+        seq = last - ((last - played) % 65536)
+        return seq if seq >= 0 else None
 
     def _seq_of_ack(self, ack: int) -> int | None:
         for seq, _, _ in reversed(self._sent_hist):

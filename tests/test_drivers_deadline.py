@@ -138,3 +138,17 @@ def test_dbc_buffered_controller_stops_itself_when_the_host_is_lost(tmp_path):
     finally:
         mock.close()
         bus.shutdown()
+
+
+def test_dbc_deep_buffer_absorbs_a_100_ms_stall(tmp_path):
+    # K = 40 (160 ms at 250 Hz): the 16-bit PLAYED of STREAM_STATUS acknowledges, so the
+    # 4-bit ACK's ambiguity does not limit the depth.
+    proto = D.DbcProtocol(6, buffer_depth=40)
+    st, plan, res, mock, frames = _run("dl-deep", proto, MockController, tmp_path,
+                                       stall_at=(150,), stall_periods=25.6)
+    assert res.completed, res.reason
+    assert res.max_missed_in_a_row == 25 and mock.underruns == 0
+    got = np.array([r[3] for r in mock.received])
+    assert len(got) == len(plan) and np.max(np.abs(got - plan.values)) <= 0.5e-6 + 1e-12
+    # following-error and acknowledgement watchdogs stayed armed: feedback of every sample
+    assert len(res.feedback_log) >= len(plan) - 1

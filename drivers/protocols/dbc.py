@@ -52,9 +52,9 @@ JOINT_CMD, JOINT_FB, POSE_CMD, POSE_FB, JOINT_VEL = 0x100, 0x180, 0x110, 0x190, 
 ESTOP, STOP, STATUS, HOST_CONTROL = 0x010, 0x020, 0x1F0, 0x1F1
 #: Controller -> host, buffered mode: PLAYED (u16), LEVEL, UNDERRUNS after each applied set.
 STREAM_STATUS = 0x1F2
-#: Largest controller-side buffer depth: with the 4-bit COUNTER as acknowledgement the
-#: samples in flight must stay well under 16.
-MAX_BUFFER = 12
+#: Largest controller-side buffer depth (samples): STREAM_STATUS's 16-bit PLAYED names the
+#: applied sample unambiguously; the 7-bit BUFFER_DEPTH field carries up to 127.
+MAX_BUFFER = 100
 MAX_AXES = 9
 #: Slot 9 is carried alone in a 48-bit signal (JOINT_CMD_5 / JOINT_FB_5).
 WIDE_SLOT = 9
