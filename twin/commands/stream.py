@@ -215,8 +215,10 @@ def _stream_limits(args, bus, limits, cell, traj, space):
     pos = cell.positioner if cell is not None else None
     for j in range(bus.n_positioner):
         if pos is not None and j < len(pos.lower):
-            rows[f"theta{j + 1}"] = [pos.lower[j], pos.upper[j], pos.max_velocity[j],
-                                     args.max_acceleration]
+            acc = getattr(pos, "max_acceleration", None)
+            acc = (float(np.broadcast_to(np.asarray(acc, dtype=float), (len(pos.lower),))[j])
+                   if acc is not None else args.max_acceleration)
+            rows[f"theta{j + 1}"] = [pos.lower[j], pos.upper[j], pos.max_velocity[j], acc]
         else:
             rows[f"theta{j + 1}"] = [-2 * math.pi, 2 * math.pi, 2.0, args.max_acceleration]
     if bus.has_needle:
