@@ -176,7 +176,6 @@ def _make_plan(cell: Cell, *, feed_method: str | None = None,
         sp.theta = sched.at(sp.t, sp.duration)
     _check_continuity(cell, segs)
     plan_checks.check_planned(cell, segs)
-    plan_checks.check_planned(cell, segs)
 
     # Stitch the segments end to end in time. Sewing segments keep both ends; transitions
     # hold only interior samples; two seams back to back share the joining sample.
@@ -335,13 +334,42 @@ def _seam_fit(cell: Cell, i: int, seg: SewSegment, surface: _SurfaceOnDemand):
                               parametrization=proc.parametrization)
     except ValueError as e:
         raise PlanningError(str(e), file=cell.path, field=f"{where}.on_surface") from e
-    # Report the calibrated points' distance from the seam that is sewn.
-    u_pts = seam.fit.curve.closest_parameters(points)
+    # Report the calibrated points' distance from the seam that is sewn, each at its own
+    # place along it (a global closest point would put the first point of a closed seam,
+    # which is also its last, at the end).
+    u_pts = _parameters_along(fit.curve, fit.u_points, seam.fit.curve, points)
     resid = np.linalg.norm(seam.fit.curve.evaluate(u_pts) - points, axis=1)
     fit = replace(seam.fit, u_points=u_pts, residual=resid,
                   max_residual=float(resid.max()),
                   rms_residual=float(np.sqrt(np.mean(resid ** 2))), mode=proc.fit)
     return fit, seam
+
+
+def _parameters_along(first, u_first, curve, points) -> np.ndarray:
+    """Parameters (n,) on ``curve`` of the points (n, 3) m, in their order along the seam.
+
+    ``first`` is the curve the points were fitted with, ``u_first`` (n,) their parameters
+    there. Each point starts at the same fraction of arc length on ``curve`` (the refits
+    onto the surface keep the seam's course) and Newton steps move it to the nearest curve
+    point from there; the ends stay at u = 0 and 1, where every fit starts and ends.
+    """
+    frac = first.cumulative_arc_length(np.asarray(u_first, float)) / first.length
+    u = parameters_at_arc_length(curve, frac * curve.length)
+    X = np.asarray(points, float)
+    for _ in range(20):
+        C, d1, d2 = curve.derivatives(u, order=2)
+        r = C - X
+        f = np.einsum("ij,ij->i", r, d1)
+        fp = np.einsum("ij,ij->i", d1, d1) + np.einsum("ij,ij->i", r, d2)
+        step = np.where(fp > 0.0, f / np.where(fp > 0.0, fp, 1.0), 0.0)
+        u_new = np.clip(u - step, 0.0, 1.0)
+        worse = np.linalg.norm(curve.evaluate(u_new) - X, axis=1) > np.linalg.norm(r, axis=1)
+        u_new = np.where(worse, u, u_new)
+        if np.max(np.abs(u_new - u)) <= 1e-15:
+            break
+        u = u_new
+    u[0], u[-1] = 0.0, 1.0
+    return u
 
 
 def _key_frames(cell: Cell, i: int, seg: SewSegment, curve, u_keys, s_keys, normal_at,
