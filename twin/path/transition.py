@@ -77,8 +77,52 @@ class TransitionPath:
         tau_b = (t - D) * x ** 3
         A = R_a * Rotation.from_rotvec(tau_a[:, None] * wa_body)
         B = R_b * Rotation.from_rotvec(tau_b[:, None] * wb_body)
-        L = (A.inv() * B).as_rotvec()
+        L = self._continuous_log(t, (A.inv() * B).as_rotvec())
         return (A * Rotation.from_rotvec(sigma[:, None] * L)).as_quat()
+
+    def _continuous_log(self, t: np.ndarray, L: np.ndarray) -> np.ndarray:
+        """``log(A^-1 B)`` (n, 3) on the branch that is continuous in t.
+
+        The principal rotation vector flips from +pi to -pi about its axis when the relative
+        rotation between the run-on end frames passes half a turn (seams whose needle turns
+        fast at the ends run on far enough to do so); A exp(sigma L) then jumps by up to
+        sigma * 2 pi, a whole wrist turn in one sample. The branch is followed on a fine grid
+        from the middle of the move (where the principal value is kept) outwards, and each
+        requested time takes the branch nearest that reference.
+        """
+        grid = np.linspace(0.0, self.duration, 4001)
+        ref = self._principal_log(grid)
+        mid = len(grid) // 2
+        for order in (range(mid + 1, len(grid)), range(mid - 1, -1, -1)):
+            prev = mid
+            for k in order:
+                ref[k] = _nearest_branch(ref[k], ref[prev])
+                prev = k
+        near = np.stack([np.interp(t, grid, ref[:, j]) for j in range(3)], axis=1)
+        return _nearest_branch(L, near)
+
+    def _principal_log(self, t: np.ndarray) -> np.ndarray:
+        D = self.duration
+        x = t / D
+        R_a, R_b = Rotation.from_quat(self.q_a), Rotation.from_quat(self.q_b)
+        wa_body, wb_body = R_a.inv().apply(self.w_a), R_b.inv().apply(self.w_b)
+        A = R_a * Rotation.from_rotvec((t * (1.0 - x) ** 3)[:, None] * wa_body)
+        B = R_b * Rotation.from_rotvec(((t - D) * x ** 3)[:, None] * wb_body)
+        return (A.inv() * B).as_rotvec()
+
+
+def _nearest_branch(r: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Of the rotation vectors r + 2 pi k r/|r| (same rotation), the one nearest ``ref``.
+
+    r, ref : (n, 3) or (3,) arrays, rad.
+    """
+    r = np.asarray(r, float)
+    ref = np.asarray(ref, float)
+    ang = np.linalg.norm(r, axis=-1, keepdims=True)
+    axis = np.where(ang > 1e-12, r / np.where(ang > 1e-12, ang, 1.0), 0.0)
+    cands = np.stack([r + 2.0 * math.pi * k * axis for k in (-2, -1, 0, 1, 2)], axis=0)
+    best = np.argmin(np.linalg.norm(cands - ref[None], axis=-1), axis=0)
+    return np.take_along_axis(cands, best[None, ..., None], axis=0)[0]
 
 
 def plan_transition(p_a, v_a, q_a, p_b, v_b, q_b, *, lift: float, via=None,

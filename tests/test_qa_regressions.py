@@ -1,0 +1,199 @@
+"""Regressions found by testing from the docs alone (the README's cell table, docs/*.md).
+
+Each test is named after the defect it pins. Cells are written here from the README's
+table, meshes made with trimesh; oracles: the analytic surfaces those meshes approximate,
+scipy's Rotation, trimesh's own queries.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from sewtwin.cell import load_cell
+from sewtwin.path.transition import plan_transition
+from sewtwin.plan import make_plan
+
+trimesh = pytest.importorskip("trimesh")
+
+R_CYL_MM, H_CYL_MM = 75.0, 150.0
+
+
+def _cylinder_stl(folder):
+    m = trimesh.creation.cylinder(radius=R_CYL_MM, height=H_CYL_MM, sections=256)
+    m.apply_translation([0.0, 0.0, H_CYL_MM / 2])
+    m.export(folder / "cyl.stl")
+
+
+def _points(P, indent=6):
+    return "".join(f"{' ' * indent}- [{p[0]:.7f}, {p[1]:.7f}, {p[2]:.7f}]\n" for p in P)
+
+
+def _cell(folder, segments: str, name="qa") -> str:
+    """A cell from the README's table: shipped arm, the hat's positioner, a mesh in mm."""
+    _cylinder_stl(folder)
+    text = textwrap.dedent("""\
+        name: {name}
+        arm:
+          urdf: builtin:sewtwin_arm.urdf
+          base: {{position_m: [0, 0, 0], quaternion_xyzw: [0, 0, 0, 1]}}
+          flange_link: flange
+          tool: {{position_m: [0, 0, 0.2], quaternion_xyzw: [0, 0, 0, 1]}}
+        positioner:
+          dh:
+            - {{alpha_rad: -pi/2, a_m: 0.0, d_m: 0.1, theta_offset_rad: 0.0}}
+            - {{alpha_rad: pi/2, a_m: 0.0, d_m: 0.0, theta_offset_rad: 0.0}}
+          pbase: {{position_m: [0, 0, 0], quaternion_xyzw: [0, 0, 0, 1]}}
+          lower_rad: [-6.5, -1.75]
+          upper_rad: [6.5, 1.75]
+          max_velocity_rad_per_s: [1.0, 1.0]
+        T_world_temp: {{position_m: [0.70, -0.30, 0.25], quaternion_xyzw: [0, 0, 0, 1]}}
+        template: {{kind: mesh, mesh: cyl.stl, unit: mm}}
+        process:
+          sampling_time_s: 0.1
+          stitch_length_m: 0.003
+          needle_rate_per_min: 1000
+          nurbs_degree: 5
+          fit: interpolate
+          parametrization: centripetal
+          feed_method: exact
+          orientation: spline
+          transition_speed_m_per_s: 0.05
+        segments:
+        """).format(name=name)
+    path = folder / "cell.yaml"
+    path.write_text(text + segments)
+    return path
+
+
+def _band(rng, z=0.075, start=2.6, n=9, off=(0.001, 0.002)):
+    """A closed band around the cylinder: n points picked off the surface, the first again."""
+    r = R_CYL_MM / 1000
+    a = start + np.linspace(0.0, 2 * np.pi, n + 1)[:-1] + rng.uniform(-0.1, 0.1, n)
+    d = rng.uniform(*off, n) * rng.choice([-1.0, 1.0], n)
+    P = np.c_[(r + d) * np.cos(a), (r + d) * np.sin(a), np.full(n, z)]
+    return np.vstack([P, P[:1]])
+
+
+def _cylinder_inward(P):
+    n = np.c_[P[:, 0], P[:, 1], np.zeros(len(P))]
+    return -n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def test_closed_seam_on_surface_key_pose_at_its_first_point(tmp_path):
+    """A closed band on a mesh (last point = first) with key poses at its first, a middle
+    and its last point: was "two key poses fall on the same place of the fitted seam"
+    (the first point was located at the seam's end by a global closest-point search)."""
+    rng = np.random.default_rng(1234)
+    P = _band(rng)
+    seg = (
+        "  - name: band\n    kind: sew\n    on_surface: true\n"
+        "    positioner: {velocity: {start_rad: [0, 0], rate_rad_per_s: [-0.6, 0]}}\n"
+        "    key_poses:\n      - {point: 0}\n      - {point: 4, label: mid}\n"
+        "      - {point: 9}\n"
+        "    points_m:\n" + _points(P))
+    plan = make_plan(load_cell(_cell(tmp_path, seg)))
+    sp = plan.segments[0]
+    s_keys = np.asarray(sp.stats["key_s_m"])
+    L = sp.samples.length
+    assert s_keys[0] == 0.0 and abs(s_keys[-1] - L) < 1e-9
+    # the middle key sits near its point's place along the band (4/9 of the way round)
+    assert abs(s_keys[1] / L - 4 / 9) < 0.05
+    # a closed seam: it ends where it starts, and the needle frame is the same there
+    assert np.linalg.norm(sp.p_pbase[0] - sp.p_pbase[-1]) < 1e-9
+    ang = (Rotation.from_quat(sp.q_pbase[0]).inv() * Rotation.from_quat(sp.q_pbase[-1]))
+    assert ang.magnitude() < 1e-3
+    z = Rotation.from_quat(sp.q_pbase).apply([0.0, 0.0, 1.0])
+    err = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", z, _cylinder_inward(sp.p_pbase)),
+                                       -1, 1)))
+    assert err.max() < 0.5
+    # every calibrated point's reported distance is its distance from the sewn seam
+    assert sp.fit.max_residual < 2.5e-3
+
+
+def _max_angular_rate(orientation, D, n=20001):
+    t = np.linspace(0.0, D, n)
+    R = Rotation.from_quat(orientation(t))
+    return float(np.max((R[1:] * R[:-1].inv()).magnitude() / np.diff(t)))
+
+
+def test_transition_orientation_continuous_when_the_end_frames_turn_past_half_a_turn():
+    """The transition's geodesic between the run-on end frames was the principal log: when
+    their relative rotation passed pi (a seam ending with the needle turning fast) it flipped
+    and the needle jumped 2.4 rad in one sample (1188 rad/s at T = 2 ms)."""
+    q_a = Rotation.from_euler("z", 0.0).as_quat()
+    q_b = Rotation.from_euler("z", 3.0).as_quat()       # 172 deg apart ...
+    w_a = np.array([0.0, 0.0, -3.3])                     # ... and the seam's rate turns A away
+    path = plan_transition([0, 0, 0], [0.05, 0, 0], q_a, [0.1, 0, 0], [0.05, 0, 0], q_b,
+                           lift=0.015, speed=0.05, duration=4.0, T=0.1, w_a=w_a,
+                           w_b=np.array([0.0, 0.0, 0.67]))
+    # the principal relative angle does pass pi on the way (the case that broke)
+    rel = [path._principal_log(np.array([t])) for t in np.linspace(0, 4.0, 401)]
+    assert max(np.linalg.norm(r) for r in rel) > math.pi - 1e-3
+    rate = _max_angular_rate(path.orientation, path.duration)
+    assert rate < 3 * 3.3, rate
+    # the ends are the seams' frames and rates (scipy, one-sided differences)
+    q0, q1 = path.orientation(np.array([0.0, path.duration]))
+    assert (Rotation.from_quat(q0).inv() * Rotation.from_quat(q_a)).magnitude() < 1e-12
+    assert (Rotation.from_quat(q1).inv() * Rotation.from_quat(q_b)).magnitude() < 1e-12
+    h = 1e-6
+    Ra = Rotation.from_quat(path.orientation(np.array([0.0, h])))
+    w0 = (Ra[1] * Ra[0].inv()).as_rotvec() / h
+    assert np.linalg.norm(w0 - w_a) < 1e-3
+    # a query one time at a time gives the batch's values (the branch does not depend on
+    # which times are asked together)
+    t = np.linspace(0.0, path.duration, 57)
+    batch = path.orientation(t)
+    single = np.array([path.orientation(np.array([x]))[0] for x in t])
+    assert np.abs(batch - single).max() < 1e-12
+
+
+# Picked by hand on the 75 mm cylinder (pbase, m), 1-2 mm off: a helix that ends steeply
+# (the needle turns at 3.3 rad/s there) and a closed band.
+HELIX = [[-0.0515489, 0.0571049, 0.0291118], [-0.0571293, 0.0456748, 0.0417344],
+         [-0.0623863, 0.0389838, 0.0521385], [-0.0698235, 0.0321481, 0.0637982],
+         [-0.0735371, 0.0200482, 0.0749193], [-0.0759528, 0.0100250, 0.0878056],
+         [-0.0734372, -0.0021556, 0.0982162], [-0.0724809, -0.0105617, 0.1098728]]
+BAND = [[-0.0595442, 0.0430847, 0.075], [-0.0724010, -0.0093537, 0.075],
+        [-0.0433737, -0.0593708, 0.075], [-0.0000170, -0.0762258, 0.075],
+        [0.0513754, -0.0564193, 0.075], [0.0723890, -0.0113442, 0.075],
+        [0.0685670, 0.0343003, 0.075], [0.0223116, 0.0697341, 0.075],
+        [-0.0256179, 0.0693195, 0.075], [-0.0595442, 0.0430847, 0.075]]
+
+
+def test_transition_after_a_fast_turning_seam_on_a_mesh_has_no_orientation_jump(tmp_path):
+    """End to end: the helix, a lifted transition, the closed band sewn while the positioner
+    turns: the planned needle orientation in pbase (the trajectory's pq columns) turned
+    2.4 rad in one 5 ms sample inside the transition; now it turns no faster than the
+    seams do, and is continuous at both junctions."""
+    seg = (
+        "  - name: helix\n    kind: sew\n    on_surface: true\n"
+        "    positioner: {hold_rad: [0, 0]}\n    key_poses: {every_m: 0.02}\n"
+        "    points_m:\n" + _points(HELIX) +
+        "  - name: lift\n    kind: transition\n    lift_m: 0.015\n    duration_s: 4.0\n"
+        "    positioner: {blend_rad: {from: previous, to: [0.5, 0]}}\n"
+        "  - name: band\n    kind: sew\n    on_surface: true\n"
+        "    positioner: {velocity: {start_rad: previous, rate_rad_per_s: [-0.6, 0]}}\n"
+        "    key_poses: [{point: 1}, {point: 4}, {point: 8}]\n"
+        "    points_m:\n" + _points(BAND))
+    path = _cell(tmp_path, seg)
+    path.write_text(path.read_text().replace("sampling_time_s: 0.1", "sampling_time_s: 0.005"))
+    traj = make_plan(load_cell(path)).trajectory
+    R = Rotation.from_quat(traj.q_pbase)
+    w = (R[1:] * R[:-1].inv()).as_rotvec() / np.diff(traj.t)[:, None]
+    rate = np.linalg.norm(w, axis=1)
+    in_lift = traj.segment[1:] == "lift"
+    seam_rate = rate[~in_lift].max()
+    assert rate.max() <= 1.05 * seam_rate, (rate.max(), seam_rate)
+    # continuity at the junctions: omega steps there no more than it does from interval to
+    # interval just before and just after (a jump would stand out by orders of magnitude)
+    steps = np.linalg.norm(np.diff(w, axis=0), axis=1)
+    for j in np.flatnonzero(traj.segment[1:] != traj.segment[:-1]):
+        around = np.r_[steps[j - 5:j - 1], steps[j + 2:j + 6]].max()
+        assert steps[j - 1:j + 2].max() <= 1.5 * around + 1e-6, (j, steps[j - 5:j + 6])
