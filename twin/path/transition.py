@@ -90,14 +90,16 @@ class TransitionPath:
         from the middle of the move (where the principal value is kept) outwards, and each
         requested time takes the branch nearest that reference.
         """
-        grid = np.linspace(0.0, self.duration, 4001)
-        ref = self._principal_log(grid)
+        grid = np.linspace(0.0, self.duration, 2001)
+        cands = _branches(self._principal_log(grid))          # (5, g, 3)
+        ref = np.empty((len(grid), 3))
         mid = len(grid) // 2
+        ref[mid] = cands[2, mid]                              # the principal value
         for order in (range(mid + 1, len(grid)), range(mid - 1, -1, -1)):
-            prev = mid
+            prev = ref[mid]
             for k in order:
-                ref[k] = _nearest_branch(ref[k], ref[prev])
-                prev = k
+                c = cands[:, k]
+                prev = ref[k] = c[np.argmin(((c - prev) ** 2).sum(axis=1))]
         near = np.stack([np.interp(t, grid, ref[:, j]) for j in range(3)], axis=1)
         return _nearest_branch(L, near)
 
@@ -111,17 +113,18 @@ class TransitionPath:
         return (A.inv() * B).as_rotvec()
 
 
-def _nearest_branch(r: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """Of the rotation vectors r + 2 pi k r/|r| (same rotation), the one nearest ``ref``.
-
-    r, ref : (n, 3) or (3,) arrays, rad.
-    """
+def _branches(r: np.ndarray) -> np.ndarray:
+    """The rotation vectors r + 2 pi k r/|r|, k = -2..2 (one rotation): (5, n, 3), rad."""
     r = np.asarray(r, float)
-    ref = np.asarray(ref, float)
     ang = np.linalg.norm(r, axis=-1, keepdims=True)
     axis = np.where(ang > 1e-12, r / np.where(ang > 1e-12, ang, 1.0), 0.0)
-    cands = np.stack([r + 2.0 * math.pi * k * axis for k in (-2, -1, 0, 1, 2)], axis=0)
-    best = np.argmin(np.linalg.norm(cands - ref[None], axis=-1), axis=0)
+    return np.stack([r + 2.0 * math.pi * k * axis for k in (-2, -1, 0, 1, 2)], axis=0)
+
+
+def _nearest_branch(r: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Of the rotation vectors that give the rotation r (n, 3), those nearest ``ref`` (n, 3)."""
+    cands = _branches(r)
+    best = np.argmin(np.linalg.norm(cands - np.asarray(ref, float)[None], axis=-1), axis=0)
     return np.take_along_axis(cands, best[None, ..., None], axis=0)[0]
 
 
