@@ -197,3 +197,77 @@ def test_transition_after_a_fast_turning_seam_on_a_mesh_has_no_orientation_jump(
     for j in np.flatnonzero(traj.segment[1:] != traj.segment[:-1]):
         around = np.r_[steps[j - 5:j - 1], steps[j + 2:j + 6]].max()
         assert steps[j - 1:j + 2].max() <= 1.5 * around + 1e-6, (j, steps[j - 5:j + 6])
+
+
+def _rounded_box(b=(0.06, 0.05, 0.04), r=0.012):
+    """A box with rounded edges and corners: trimesh's convex hull of 8 icospheres."""
+    sph = trimesh.creation.icosphere(subdivisions=4, radius=r)
+    b = np.asarray(b)
+    pts = [sph.vertices + b * s for s in np.array(np.meshgrid(*[[-1, 1]] * 3)).T.reshape(-1, 3)]
+    return trimesh.convex.convex_hull(np.vstack(pts)), b, r
+
+
+def _rbox_truth(P, b, r):
+    """Closest point region and outward normal of the analytic rounded box at points P."""
+    q = np.abs(P) - b
+    g = np.sign(P) * np.maximum(q, 0.0)
+    out = np.linalg.norm(g, axis=1)
+    n = np.where(out[:, None] > 1e-12, g / np.where(out > 1e-12, out, 1)[:, None], 0.0)
+    face = np.argmax(q, axis=1)
+    flat = out < 1e-12
+    n[flat] = 0.0
+    n[flat, face[flat]] = np.sign(P[flat, face[flat]])
+    return (q > 0).sum(axis=1), n
+
+
+def _mesh_normal_errors(mesh, P, truth):
+    from sewtwin.surface import MeshSurface
+
+    hit = MeshSurface(mesh).closest(P)
+    region, n = truth(hit.point)
+    return region, np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", hit.normal, n), -1, 1)))
+
+
+def test_mesh_normals_on_flat_faces_beside_fine_fillets_are_the_faces_own():
+    """A rounded box (large flat triangles beside thin fillet strips): the interpolated
+    normal was 1.2 deg off in the middle of the flat faces and 2.2 deg on the fillets
+    (the border vertices' normals leaned toward the small faces and the lean spread over
+    the big triangles); the needle's Z is asked to be within 0.5 deg."""
+    mesh, b, r = _rounded_box()
+    rng = np.random.default_rng(1234)
+    # points on the analytic surface: random directions pushed out to it
+    P = rng.uniform(-1, 1, (3000, 3)) * (b + r)
+    q = np.clip(P, -b, b)
+    d = P - q
+    d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-300
+    P = q + r * d
+    region, err = _mesh_normal_errors(mesh, P, lambda X: _rbox_truth(X, b, r))
+    assert err[region == 1].max() < 1e-6            # flat faces: exact
+    assert err[region == 2].max() < 0.7             # edge fillets (cylinders)
+    assert np.percentile(err, 95) < 0.1
+
+
+def test_mesh_normals_of_a_capsule_and_spheres():
+    """The same rule on trimesh's capsule (long side strips, small cap quads: 1.4 deg before,
+    now under 0.2) and unchanged where tessellation is even (UV sphere, icosphere)."""
+    rng = np.random.default_rng(1234)
+    cap = trimesh.creation.capsule(height=0.1, radius=0.04, count=[32, 32])
+
+    def capsule_truth(X):
+        axis_pt = np.c_[np.zeros(len(X)), np.zeros(len(X)), np.clip(X[:, 2], -0.05, 0.05)]
+        n = X - axis_pt
+        return np.zeros(len(X), int), n / np.linalg.norm(n, axis=1, keepdims=True)
+
+    P = rng.uniform([-0.05, -0.05, -0.1], [0.05, 0.05, 0.1], (2000, 3))
+    _, err = _mesh_normal_errors(cap, P, capsule_truth)
+    assert err.max() < 0.2, err.max()
+
+    def sphere_truth(X):
+        return np.zeros(len(X), int), X / np.linalg.norm(X, axis=1, keepdims=True)
+
+    P = rng.normal(size=(2000, 3))
+    P = 0.1 * P / np.linalg.norm(P, axis=1, keepdims=True)
+    for m, bound in ((trimesh.creation.uv_sphere(radius=0.1, count=[48, 48]), 0.05),
+                     (trimesh.creation.icosphere(subdivisions=3, radius=0.1), 0.31)):
+        _, err = _mesh_normal_errors(m, P, sphere_truth)
+        assert err.max() < bound, err.max()

@@ -42,6 +42,10 @@ __all__ = ["Surface", "SurfacePoints", "MeshSurface", "EllipsoidCrownSurface",
 CREASE_ANGLE_DEG = 30.0
 #: A template's largest extent must lie in this range (m); outside it the unit is wrong.
 MESH_SIZE_RANGE_M = (0.01, 2.0)
+#: Faces in a coplanar group this many times smaller than the largest group at a vertex
+#: are left out of that vertex's normal (:func:`_planar_vertex_normals`).
+PLANAR_DOMINANCE = 10.0
+_FLAT_COS = float(np.cos(1e-4))   # faces within 1e-4 rad of their group's normal
 #: ``template.unit`` -> metres per file unit.
 MESH_UNITS = {"m": 1.0, "mm": 1e-3}
 
@@ -137,8 +141,10 @@ class MeshSurface(Surface):
             raise ValueError("internal: smooth shading lost faces")
         inv = np.empty(len(order), dtype=np.intp)
         inv[order] = np.arange(len(order))
+        corners = np.asarray(smooth.faces)[inv]          # (f, 3) split-vertex ids
+        normals = _planar_vertex_normals(mesh, corners, np.asarray(smooth.vertex_normals))
         # corner normals (f, 3 corners, 3) of the original faces, split at creases only
-        self._corner_normals = np.asarray(smooth.vertex_normals)[np.asarray(smooth.faces)[inv]]
+        self._corner_normals = normals[corners]
 
     @property
     def bounds(self) -> np.ndarray:
@@ -176,6 +182,57 @@ class MeshSurface(Surface):
 
     def triangles(self) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(self.mesh.vertices, float), np.asarray(self.mesh.faces)
+
+
+def _planar_vertex_normals(mesh, corners: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Vertex normals (v, 3) that ignore much smaller faces beside large ones.
+
+    CAD meshes tessellate a flat face into a few large triangles and the fillet beside it
+    into many thin ones; a convex hull of rounded corners has long strips along its edges
+    and tiny faces at its corners. An averaged vertex normal on such a border leans toward
+    the small faces, and barycentric interpolation spreads the lean over the whole large
+    triangle next to it (a rounded box's flat faces read 1.2 deg off mid-face, its edge
+    fillets 1.1 deg). Where the faces meet tangentially, the true normal on the border is
+    the large faces' own. So at each vertex, faces whose coplanar group (trimesh's facets;
+    a lone face is its own group) is smaller than 1/:data:`PLANAR_DOMINANCE` of the largest
+    flat group there (two or more faces within 1e-4 rad of one plane) are left out of the
+    angle-weighted average; a vertex among lone faces of uneven size (a curved patch) is
+    left as it is. Evenly tessellated surfaces (a 256-segment cylinder's side strips, a
+    revolved cap's rings, UV and icospheres) keep trimesh's normals.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    corners : (f, 3) int ndarray
+        Each original face's vertex ids in the crease-split vertex set.
+    normals : (v, 3) ndarray
+        Angle-weighted normals of the split vertices (trimesh's).
+    """
+    nf = len(mesh.faces)
+    area = np.asarray(mesh.area_faces, float).copy()
+    flat = np.zeros(nf)          # area of the face's coplanar group of two or more faces
+    fn = np.asarray(mesh.face_normals)
+    for k, faces in enumerate(mesh.facets):
+        # trimesh groups nearly coplanar faces (a UV sphere's pole fan is one "facet");
+        # only truly flat groups count here
+        if np.min(fn[faces] @ mesh.facets_normal[k]) >= _FLAT_COS:
+            area[faces] = flat[faces] = mesh.facets_area[k]
+    face = np.repeat(np.arange(nf), 3)
+    vert = corners.ravel()
+    a = area[face]
+    best = np.zeros(len(normals))
+    np.maximum.at(best, vert, flat[face])     # the largest flat group at each vertex
+    small = a * PLANAR_DOMINANCE < best[vert]
+    touched = np.unique(vert[small])
+    if touched.size == 0:
+        return normals
+    keep = ~small & np.isin(vert, touched)
+    w = np.asarray(mesh.face_angles, float).ravel()[keep]
+    acc = np.zeros((len(normals), 3))
+    np.add.at(acc, vert[keep], w[:, None] * np.asarray(mesh.face_normals)[face[keep]])
+    out = normals.copy()
+    out[touched] = acc[touched] / np.linalg.norm(acc[touched], axis=1, keepdims=True)
+    return out
 
 
 def load_mesh_surface(path, unit: str = "m", *, cell_file=None,
