@@ -271,3 +271,52 @@ def test_mesh_normals_of_a_capsule_and_spheres():
                      (trimesh.creation.icosphere(subdivisions=3, radius=0.1), 0.31)):
         _, err = _mesh_normal_errors(m, P, sphere_truth)
         assert err.max() < bound, err.max()
+
+
+def _plan_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "sewtwin.cli", "plan", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def _one_line_exit_2(proc, *words):
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    return lines[0]
+
+
+@pytest.mark.parametrize("case", ["folder", "device", "symlink_loop", "random_bytes",
+                                  "latin1_obj", "oversize"])
+def test_mesh_file_that_is_not_a_mesh_is_one_line(tmp_path, case):
+    """A folder or /dev/null was "not found", a symlink loop exit 3 (RuntimeError), random
+    bytes named .stl "No module named 'charset_normalizer'", a 3 GiB file was read for 36 s
+    (6.4 GB resident) before "has no faces"; now each is one line naming template.mesh, and
+    the size is checked before reading."""
+    seg = ("  - name: s\n    kind: sew\n    positioner: {hold_rad: [0, 0]}\n"
+           "    key_poses: [{point: 0, normal: [0, 1, 0]}]\n    points_m:\n"
+           + _points(np.c_[np.linspace(-0.05, 0.05, 6), np.full(6, 0.075), np.full(6, 0.05)]))
+    path = _cell(tmp_path, seg)
+    name = {"folder": "sub.stl", "device": "/dev/null", "symlink_loop": "loop.stl",
+            "random_bytes": "junk.stl", "latin1_obj": "junk.obj", "oversize": "big.stl"}[case]
+    if case == "folder":
+        (tmp_path / name).mkdir()
+    elif case == "symlink_loop":
+        (tmp_path / name).symlink_to(name)
+    elif case == "random_bytes":
+        (tmp_path / name).write_bytes(np.random.default_rng(1234).bytes(3000))
+    elif case == "latin1_obj":
+        (tmp_path / name).write_bytes("# caf\xe9\nv 0 0 0\n".encode("latin-1"))
+    elif case == "oversize":
+        with open(tmp_path / name, "wb") as f:
+            f.truncate(300 * 2 ** 20)       # sparse: nothing is written to disk
+    path.write_text(path.read_text().replace("mesh: cyl.stl", f"mesh: '{name}'"))
+    proc = _plan_cli(path, "--out", tmp_path / "o.csv")
+    line = _one_line_exit_2(proc, "cell.yaml:", "template.mesh")
+    expect = {"folder": "is a folder", "device": "not a regular file",
+              "symlink_loop": "symbolic links", "random_bytes": "not a binary STL",
+              "latin1_obj": "byte 5 is not UTF-8",
+              "oversize": "at most 268435456 bytes"}[case]
+    assert expect in line, line
+    assert not (tmp_path / "o.csv").exists()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -268,7 +269,8 @@ def _template(ctx: _Ctx, v, cell_path: Path) -> TemplateSpec:
             raise ctx.err("template", "missing required key 'mesh' for kind: mesh (an OBJ, "
                                       "STL or PLY file, relative to the cell file)")
         mesh = Path(ctx.string(v["mesh"], "template.mesh"))
-        mesh = mesh if mesh.is_absolute() else (cell_path.parent / mesh).resolve()
+        # absolute without resolving links: the loader names a symlink loop as such
+        mesh = mesh if mesh.is_absolute() else Path(os.path.abspath(cell_path.parent / mesh))
         unit = ctx.string(v.get("unit", "m"), "template.unit", tuple(MESH_UNITS))
         # Read and check the mesh now: a bad mesh is bad input, reported like any other.
         surface = load_mesh_surface(mesh, unit, cell_file=ctx.file, field="template.mesh",

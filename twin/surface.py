@@ -27,6 +27,7 @@ the template (into the room, the side the seam allowance stands on).
 
 from __future__ import annotations
 
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +37,7 @@ from sewtwin.errors import ConfigError
 
 __all__ = ["Surface", "SurfacePoints", "MeshSurface", "EllipsoidCrownSurface",
            "load_mesh_surface", "template_surface", "CREASE_ANGLE_DEG", "MESH_SIZE_RANGE_M",
-           "MESH_UNITS"]
+           "MESH_UNITS", "MESH_MAX_BYTES"]
 
 #: Faces meeting at more than this angle (deg) keep separate normals at their shared edge.
 CREASE_ANGLE_DEG = 30.0
@@ -46,6 +47,9 @@ MESH_SIZE_RANGE_M = (0.01, 2.0)
 #: are left out of that vertex's normal (:func:`_planar_vertex_normals`).
 PLANAR_DOMINANCE = 10.0
 _FLAT_COS = float(np.cos(1e-4))   # faces within 1e-4 rad of their group's normal
+#: Largest mesh file read (bytes), checked before reading: 256 MiB (a binary STL of 5.4
+#: million triangles).
+MESH_MAX_BYTES = 256 * 2 ** 20
 #: ``template.unit`` -> metres per file unit.
 MESH_UNITS = {"m": 1.0, "mm": 1e-3}
 
@@ -268,13 +272,36 @@ def load_mesh_surface(path, unit: str = "m", *, cell_file=None,
 
     if unit not in MESH_UNITS:
         raise err(f"expected unit one of {', '.join(MESH_UNITS)}, got {unit!r}")
-    if not path.is_file():
-        raise err(f"mesh file {str(path)!r} not found")
     suffix = path.suffix.lower().lstrip(".")
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise err(f"mesh file {str(path)!r} not found") from None
+    except (OSError, RuntimeError) as e:   # a symlink loop, no permission to look
+        raise err(f"cannot read mesh file {str(path)!r}: {e.strerror or e}"
+                  if isinstance(e, OSError) else
+                  f"cannot read mesh file {str(path)!r}: {e}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise err(f"mesh file {str(path)!r} is a folder; expected an OBJ, STL or PLY file")
+    if not stat.S_ISREG(st.st_mode):
+        raise err(f"mesh file {str(path)!r} is not a regular file (a device or a pipe); "
+                  f"expected an OBJ, STL or PLY file")
     if suffix not in ("obj", "stl", "ply"):
         raise err(f"expected an OBJ, STL or PLY mesh file, got {path.name!r}")
+    if st.st_size > MESH_MAX_BYTES:
+        raise err(f"mesh {path.name!r} is {st.st_size} bytes; at most {MESH_MAX_BYTES} bytes "
+                  f"({MESH_MAX_BYTES // 2 ** 20} MiB) are read")
+    if suffix == "stl":
+        _check_stl_kind(path, st.st_size, err)
+    elif suffix == "obj":
+        _check_text_start(path, err, "an OBJ is text")
     try:
         mesh = trimesh.load(str(path), file_type=suffix, force="mesh", process=True)
+    except ImportError as e:
+        # trimesh guesses the encoding of text that is not UTF-8 with an optional package;
+        # whether it is installed must not change the answer
+        raise err(f"cannot read mesh {path.name!r} as {suffix.upper()}: its text is not "
+                  f"UTF-8") from e
     except Exception as e:  # trimesh raises many kinds on a bad file; all mean unreadable
         raise err(f"cannot read mesh {path.name!r} as {suffix.upper()} "
                   f"({e.__class__.__name__}: {str(e).splitlines()[0] if str(e) else ''})") \
@@ -301,6 +328,35 @@ def load_mesh_surface(path, unit: str = "m", *, cell_file=None,
     if abs(mesh.volume) < 1e-12:
         raise err(f"mesh {path.name!r} encloses no volume; expected a solid template")
     return MeshSurface(mesh, source=str(path))
+
+
+def _check_stl_kind(path: Path, size: int, err) -> None:
+    """Refuse an STL that is neither binary (its size matches its header) nor ASCII text.
+
+    trimesh reads anything that fails the binary check as ASCII, and decodes bytes that
+    are not UTF-8 only if an optional package is installed; checked here so that garbage
+    gets one answer naming the file and what it is not.
+    """
+    with open(path, "rb") as f:
+        head = f.read(84)
+    count = int(np.frombuffer(head, dtype="<u4", offset=80)[0]) if len(head) == 84 else 0
+    if len(head) == 84 and size == 84 + 50 * count:
+        return
+    binary = (f"its {size} bytes do not match the {count} triangles its header gives"
+              if len(head) == 84 else f"{size} bytes is shorter than the 84-byte header")
+    _check_text_start(path, err, f"not a binary STL ({binary}) nor an ASCII STL")
+
+
+def _check_text_start(path: Path, err, what: str) -> None:
+    """Refuse a file whose first 4 KiB are not UTF-8 text (``what`` says why text)."""
+    with open(path, "rb") as f:
+        text = f.read(4096)
+    try:
+        text.decode("utf-8")
+    except UnicodeDecodeError as e:
+        if e.start < len(text) - 4:     # not a multi-byte character cut at the end
+            raise err(f"mesh {path.name!r}: {what}, and byte {e.start} is not UTF-8 "
+                      f"text") from None
 
 
 # ----------------------------------------------------------------------------- analytic
