@@ -228,11 +228,13 @@ def render_view(layout: MarkerLayout, camera: PinholeCamera, T_cam_pbase, *,
         denom = n[0] * x + n[1] * y + n[2]
         with np.errstate(divide="ignore", invalid="ignore"):
             lam = (n @ t) / denom            # depth (z) of the hit point
-        X = np.stack([x * lam - t[0], y * lam - t[1], lam - t[2]], axis=-1)
-        pu = X @ R[:, 0]
-        pv = X @ R[:, 1]
-        cu = np.floor((pu - tex.origin_m[0]) * tex.texels_per_m)
-        cv_ = np.floor((pv - tex.origin_m[1]) * tex.texels_per_m)
+        # Plane coordinates of the hit, R^T (lam [x, y, 1] - t), by columns: no (k, 3) array.
+        xl, yl = x * lam, y * lam
+        k_ = tex.texels_per_m
+        cu = np.floor(((xl * R[0, 0] + yl * R[1, 0] + lam * R[2, 0]) - (t @ R[:, 0])
+                       - tex.origin_m[0]) * k_)
+        cv_ = np.floor(((xl * R[0, 1] + yl * R[1, 1] + lam * R[2, 1]) - (t @ R[:, 1])
+                        - tex.origin_m[1]) * k_)
         th, tw = tex.image.shape
         ok = (lam > 0) & (cu >= 0) & (cu < tw) & (cv_ >= 0) & (cv_ < th)
         if occluder is not None and np.any(ok):
