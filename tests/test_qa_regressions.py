@@ -320,3 +320,37 @@ def test_mesh_file_that_is_not_a_mesh_is_one_line(tmp_path, case):
               "oversize": "at most 268435456 bytes"}[case]
     assert expect in line, line
     assert not (tmp_path / "o.csv").exists()
+
+
+def _helix_every(tmp_path, every: str):
+    seg = ("  - name: helix\n    kind: sew\n    positioner: {hold_rad: [0, 0]}\n"
+           f"    key_poses: {{every_m: {every}}}\n    points_m:\n" + _points(HELIX))
+    return _cell(tmp_path, seg)
+
+
+def test_key_poses_every_picometre_is_refused_before_any_work(tmp_path):
+    """``every_m: 1.0e-12`` asked for 1e11 key poses: the plan ran out of memory. Now one
+    line naming the field and the cap, before fitting."""
+    proc = _plan_cli(_helix_every(tmp_path, "1.0e-12"), "--out", tmp_path / "o.csv")
+    line = _one_line_exit_2(proc, "cell.yaml:", "segments[0].key_poses.every_m",
+                            "more than 20000 per seam")
+    # the suggested spacing is the polyline's length over the cap's intervals
+    P = np.asarray(HELIX)
+    poly = float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)))
+    assert f"at least {poly / 19999:.3g} m" in line, line
+    assert not (tmp_path / "o.csv").exists()
+
+
+def test_key_pose_cap_counts_the_fitted_seam(tmp_path):
+    """Spacing chosen so the points' polyline asks for exactly the cap (20,000 keys) and the
+    fitted curve, longer than its chords, for one more: refused on the fitted length."""
+    from sewtwin.errors import PlanningError
+    from sewtwin.plan_checks import MAX_KEY_POSES
+
+    P = np.asarray(HELIX)
+    poly = float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)))
+    cell = load_cell(_helix_every(tmp_path, repr(poly / (MAX_KEY_POSES - 1))))
+    with pytest.raises(PlanningError) as e:
+        make_plan(cell)
+    assert e.value.field == "segments[0].key_poses.every_m"
+    assert "at least" not in str(e.value).split("long")[0]   # the fitted length, not a bound

@@ -424,8 +424,7 @@ def _key_poses(cell: Cell, i: int, seg: SewSegment, fit, curve):
     """Key poses of a seam as (specs, labels, u_keys, s_keys)."""
     if seg.key_every is not None:
         L = curve.length
-        n = max(1, int(math.ceil(L / seg.key_every - 1e-9)))
-        s_keys = np.linspace(0.0, L, n + 1)
+        s_keys = np.linspace(0.0, L, plan_checks.key_count(cell, i, L))
         u_keys = parameters_at_arc_length(curve, s_keys)
         u_keys[0], u_keys[-1] = 0.0, 1.0
         s_keys = curve.cumulative_arc_length(u_keys)

@@ -33,12 +33,15 @@ from sewtwin.errors import ConfigError, PlanningError, SewTwinError
 from sewtwin.yamlio import field_line
 
 __all__ = ["precheck", "check_feed_samples", "check_planned", "located", "MAX_SAMPLES",
-           "MAX_SEAM_POINTS", "MAX_NEEDLE_SPEED_M_PER_S", "LIMIT_TOL_RAD"]
+           "MAX_SEAM_POINTS", "MAX_KEY_POSES", "MAX_NEEDLE_SPEED_M_PER_S", "LIMIT_TOL_RAD"]
 
 #: Most samples a planned program may have (all segments together).
 MAX_SAMPLES = 500_000
 #: Most calibrated points in one seam (the fit solves one system over all of them).
 MAX_SEAM_POINTS = 20_000
+#: Most key poses on one seam (``key_poses: {every_m: D}`` gives ceil(L / D) + 1): no more
+#: than a seam may have points; 20,000 keys plan in about a minute.
+MAX_KEY_POSES = MAX_SEAM_POINTS
 #: Fastest plausible needle speed relative to the template, sewing or lifted (m/s).
 MAX_NEEDLE_SPEED_M_PER_S = 5.0
 #: Joint angles may pass a limit by this much (rad) before it counts (rounding of -pi/2).
@@ -77,6 +80,10 @@ def precheck(cell: Cell) -> None:
                                   f"per seam (thin the scan first)", file=f,
                                   field=f"{where}.points_m")
             length = _polyline_length(seg.points)
+            if seg.key_every is not None:
+                # the polyline is about as long as the fitted seam: refuse the clear cases
+                # now, check_key_count refuses the rest on the fitted length
+                _key_count(cell, i, length, ConfigError, "at least ")
             counts.append((length / step + 1, f"{where}.points_m",
                            f"seam '{seg.name}' of at least {length:.4g} m"))
         elif isinstance(seg, TransitionSegment):
@@ -145,6 +152,41 @@ def check_feed_samples(cell: Cell, i: int, curve_length: float) -> None:
                             f"V T = {proc.V * proc.T:.3g} m, more than {MAX_SAMPLES} (check the "
                             f"points or the sampling time)", file=cell.path,
                             field=f"segments[{i}].points_m")
+
+
+def key_count(cell: Cell, i: int, curve_length: float) -> int:
+    """Number of key poses ``key_poses: {every_m: D}`` puts on a fitted seam.
+
+    Parameters
+    ----------
+    cell : Cell
+    i : int
+        Index of the sewing segment (its ``key_every`` is set).
+    curve_length : float, m
+        Arc length of the fitted curve.
+
+    Returns
+    -------
+    int
+        N + 1 keys at arc lengths 0, L/N, ..., L with N = ceil(L / D) (at least 1).
+
+    Raises
+    ------
+    PlanningError
+        More than :data:`MAX_KEY_POSES` keys, naming ``segments[i].key_poses.every_m``.
+    """
+    return _key_count(cell, i, curve_length, PlanningError, "")
+
+
+def _key_count(cell: Cell, i: int, length: float, error, about: str) -> int:
+    every = cell.segments[i].key_every
+    n = length / every - 1e-9
+    if not math.isfinite(n) or n + 1 > MAX_KEY_POSES:
+        raise error(f"key poses every {every:.6g} m on a seam {about}{length:.4g} m long are "
+                    f"{n + 1:.3g} key poses, more than {MAX_KEY_POSES} per seam; expected "
+                    f"every_m of at least {length / (MAX_KEY_POSES - 1):.3g} m",
+                    file=cell.path, field=f"segments[{i}].key_poses.every_m")
+    return max(1, int(math.ceil(n))) + 1
 
 
 def _schedule_fields(sched, where: str) -> dict:
