@@ -354,3 +354,61 @@ def test_key_pose_cap_counts_the_fitted_seam(tmp_path):
         make_plan(cell)
     assert e.value.field == "segments[0].key_poses.every_m"
     assert "at least" not in str(e.value).split("long")[0]   # the fitted length, not a bound
+
+
+def test_nearest_turn_against_enumerated_turns():
+    """Oracle: every whole-turn variant of each joint enumerated and the rule applied by
+    hand (within the limits, nearest the reference; nearest overall when none is)."""
+    from sewtwin.sim.ik import _nearest_turn
+
+    rng = np.random.default_rng(1234)
+    lower = np.array([-2.967, -6.109, -1.0, -np.inf, -0.3])
+    upper = np.array([2.967, 6.109, 1.0, np.inf, 0.3])
+    revolute = np.array([True, True, True, True, False])
+    for _ in range(300):
+        q = rng.uniform(-9, 9, 5)
+        ref = rng.uniform(-9, 9, 5)
+        got, k_near = _nearest_turn(q, ref, revolute, lower, upper)
+        for j in range(5):
+            if not revolute[j]:
+                assert got[j] == q[j] and k_near[j] == 0
+                continue
+            turns = q[j] + 2 * np.pi * np.arange(-6, 7)
+            inside = turns[(turns >= lower[j] - 1e-12) & (turns <= upper[j] + 1e-12)]
+            want = inside[np.argmin(np.abs(inside - ref[j]))] if inside.size else q[j]
+            assert abs(got[j] - want) < 1e-12
+            near = turns[np.argmin(np.abs(turns - ref[j]))]
+            assert abs(got[j] + 2 * np.pi * k_near[j] - near) < 1e-9
+
+
+@pytest.mark.parametrize("jump, rate", [(2.0, 0.4), (3.0, 0.4)])
+def test_thinned_ik_keeps_the_wrist_within_its_limits_after_a_jump(jump, rate):
+    """Nodes far apart (``sewtwin check`` thins to one node per 0.5 s) after a real jump of
+    joint_6: the extrapolated start carried the jump on, joint_6 wound a further turn per
+    node (to 8-9 rad, limits +-6.109) and every later node was a joint-limit problem. Now
+    one problem where the continuous motion leaves the limits, joint_6 within them after."""
+    from sewtwin.sim.ik import solve_path
+    from sewtwin.sim.scene import Scene
+
+    cell = load_cell(None)
+    with Scene(cell) as sc:
+        q_true = np.tile(np.asarray(cell.arm.home, float), (12, 1))
+        q_true[:, 5] = 2.0 + np.r_[0.0, rate, 2 * rate, 2 * rate + jump + rate * np.arange(9)]
+        poses = np.array([sc.T_world_needle(q) for q in q_true])
+        problems = []
+        res = solve_path(sc, poses, ["s"] * 12, home=q_true[0], raise_on_failure=False,
+                         problems_out=problems, max_step=0.5)
+        lo, hi = sc.chain.lower[5], sc.chain.upper[5]
+        # the arm reaches every pose (FK of the solution, not the solver's word)
+        for q, T in zip(res.q, poses):
+            assert np.abs(sc.T_world_needle(q) - T).max() < 1e-9
+    kinds = [(p.node, p.kind) for p in problems]
+    first_out = int(np.argmax(q_true[:, 5] > hi))
+    assert kinds == [(3, "branch_jump"), (first_out, "joint_limit")], kinds
+    assert "whole turn away" in problems[1].message
+    assert problems[1].amount == pytest.approx(q_true[first_out, 5] - hi, abs=1e-9)
+    assert np.all((res.q[:, 5] >= lo) & (res.q[:, 5] <= hi))
+    # joint_6 is the true angle modulo a turn, and moves by the true rate after the limit
+    turns = (res.q[:, 5] - q_true[:, 5]) / (2 * np.pi)
+    assert np.abs(turns - np.round(turns)).max() < 1e-9
+    assert np.abs(np.diff(res.q[first_out:, 5]) - rate).max() < 1e-9

@@ -487,6 +487,7 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
         scale = np.r_[1.0, dt / np.median(dt)]
         ratio[2:] = dt[1:] / dt[:-1]
     first_of_segment = np.r_[True, seg[1:] != seg[:-1]] if n else np.zeros(0, bool)
+    revolute = np.array([j.kind in ("revolute", "continuous") for j in chain.movable])
 
     def at(i):
         return dict(node=int(ids[i]), segment=str(seg[i]),
@@ -509,8 +510,10 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
             else:
                 # linear extrapolation in time: 1-2 Newton steps finish. (For a redundant
                 # arm the start also picks the point on the self-motion manifold, so a
-                # short step must not be extrapolated as a long one.)
-                q0 = Q[i - 1] + (Q[i - 1] - Q[i - 2]) * ratio[i]
+                # short step must not be extrapolated as a long one.) A revolute joint's
+                # step counts modulo a turn: a whole turn taken at a limit is no motion,
+                # and extrapolated it wound the wrist a further turn at every thinned node.
+                q0 = Q[i - 1] + _turn_step(Q[i - 1] - Q[i - 2], revolute) * ratio[i]
             failing = i > 0 and not prev_ok and since_seed > 0
             q, ep, er, it, ok = solve_node(chain, T_b, q0, scene.T_flange_needle,
                                            tol_pos=tol_pos, tol_rot=tol_rot,
@@ -536,6 +539,24 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
                 Q[i] = q0   # carry the start on: the next node continues from it
                 continue
             good[i] = True
+            # The same pose with each revolute joint a whole turn off: keep the turn the
+            # continuous motion (the start) has, or the nearest one within the limits.
+            q, k_near = _nearest_turn(q, q0, revolute, chain.lower, chain.upper)
+            Q[i] = q
+            turned = set()
+            for j in np.flatnonzero(k_near != 0):
+                cont = q[j] + 2 * np.pi * k_near[j]
+                past = max(chain.lower[j] - cont, cont - chain.upper[j])
+                side = "lower" if cont < chain.lower[j] else "upper"
+                sm, sd = singularity_measure(chain, q, scene.T_flange_needle)
+                info = at(i)
+                turned.add(j)
+                problems.append(NodeProblem(
+                    info["node"], info["segment"], "joint_limit", float(past), chain.names[j],
+                    sm, sd, f"{_where(**info)}: joint limit: {chain.names[j]} at {cont:.4f} rad "
+                    f"outside [{chain.lower[j]:.4f}, {chain.upper[j]:.4f}], {past:.4f} rad past "
+                    f"its {side} limit following the motion (within the limits only a whole "
+                    f"turn away, at {q[j]:.4f} rad)"))
             bad = np.flatnonzero((q < chain.lower - 1e-12) | (q > chain.upper + 1e-12))
             for j in bad:
                 past = max(chain.lower[j] - q[j], q[j] - chain.upper[j])
@@ -549,6 +570,7 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
                     f"its {side} limit"))
             if i > 0 and good[i - 1]:
                 step = np.abs(q - Q[i - 1])
+                step[list(turned)] = 0.0      # reported above as the limit it is
                 if step.max() > max_step:
                     j = int(step.argmax())
                     sm, sd = singularity_measure(chain, q, scene.T_flange_needle)
@@ -587,6 +609,43 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
     return IKResult(q=Q, pos_err=pe, rot_err=re, iterations=its,
                     max_step=float(np.nanmax(steps)), max_step_node=flat // chain.n + 1,
                     max_step_joint=flat % chain.n, limit_margin=float(np.nanmin(margin)))
+
+
+def _turn_step(dq: np.ndarray, revolute: np.ndarray) -> np.ndarray:
+    """Joint steps (k,), rad, with each revolute joint's taken modulo a turn, in [-pi, pi)."""
+    wrapped = (dq + np.pi) % (2 * np.pi) - np.pi
+    return np.where(revolute, wrapped, dq)
+
+
+def _nearest_turn(q, ref, revolute, lower, upper, tol: float = 1e-12):
+    """The same configuration with revolute joints turned by whole turns toward ``ref``.
+
+    Parameters
+    ----------
+    q, ref : (k,) ndarray, rad (m for prismatic joints)
+        A solution and the configuration it should continue (the Newton start).
+    revolute : (k,) bool ndarray
+    lower, upper : (k,) ndarray
+        Joint limits (+-inf where a joint has none).
+
+    Returns
+    -------
+    q : (k,) ndarray
+        Each revolute joint at the value ``q_j + 2 pi m`` within the limits nearest
+        ``ref_j`` (unchanged when no turn of it is within them).
+    k_near : (k,) int ndarray
+        Turns from the returned value to the one nearest ``ref`` ignoring the limits: not 0
+        where the continuous motion would leave the limits.
+    """
+    turn = 2 * np.pi
+    with np.errstate(invalid="ignore"):
+        m_near = np.round((ref - q) / turn)
+        m_lo = np.ceil((lower - tol - q) / turn)
+        m_hi = np.floor((upper + tol - q) / turn)
+    m = np.where(m_lo <= m_hi, np.clip(m_near, m_lo, m_hi), 0.0)
+    m = np.where(revolute & np.isfinite(m), m, 0.0)
+    m_near = np.where(revolute & np.isfinite(m_near), m_near, 0.0)
+    return q + turn * m, (m_near - m).astype(int)
 
 
 def _where(node: int, segment: str, t: float | None) -> str:
