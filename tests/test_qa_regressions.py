@@ -288,7 +288,7 @@ def _one_line_exit_2(proc, *words):
 
 
 @pytest.mark.parametrize("case", ["folder", "device", "symlink_loop", "random_bytes",
-                                  "latin1_obj", "oversize"])
+                                  "latin1_obj", "nan_obj", "oversize"])
 def test_mesh_file_that_is_not_a_mesh_is_one_line(tmp_path, case):
     """A folder or /dev/null was "not found", a symlink loop exit 3 (RuntimeError), random
     bytes named .stl "No module named 'charset_normalizer'", a 3 GiB file was read for 36 s
@@ -299,13 +299,17 @@ def test_mesh_file_that_is_not_a_mesh_is_one_line(tmp_path, case):
            + _points(np.c_[np.linspace(-0.05, 0.05, 6), np.full(6, 0.075), np.full(6, 0.05)]))
     path = _cell(tmp_path, seg)
     name = {"folder": "sub.stl", "device": "/dev/null", "symlink_loop": "loop.stl",
-            "random_bytes": "junk.stl", "latin1_obj": "junk.obj", "oversize": "big.stl"}[case]
+            "random_bytes": "junk.stl", "latin1_obj": "junk.obj", "nan_obj": "nan.obj",
+            "oversize": "big.stl"}[case]
     if case == "folder":
         (tmp_path / name).mkdir()
     elif case == "symlink_loop":
         (tmp_path / name).symlink_to(name)
     elif case == "random_bytes":
         (tmp_path / name).write_bytes(np.random.default_rng(1234).bytes(3000))
+    elif case == "nan_obj":     # a tetrahedron with one corner at nan: was "not closed"
+        (tmp_path / name).write_text("v nan 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\n"
+                                     "f 1 2 3\nf 1 3 4\nf 1 4 2\nf 2 4 3\n")
     elif case == "latin1_obj":
         (tmp_path / name).write_bytes("# caf\xe9\nv 0 0 0\n".encode("latin-1"))
     elif case == "oversize":
@@ -316,7 +320,7 @@ def test_mesh_file_that_is_not_a_mesh_is_one_line(tmp_path, case):
     line = _one_line_exit_2(proc, "cell.yaml:", "template.mesh")
     expect = {"folder": "is a folder", "device": "not a regular file",
               "symlink_loop": "symbolic links", "random_bytes": "not a binary STL",
-              "latin1_obj": "byte 5 is not UTF-8",
+              "latin1_obj": "byte 5 is not UTF-8", "nan_obj": "1 vertex(es) with non-finite",
               "oversize": "at most 268435456 bytes"}[case]
     assert expect in line, line
     assert not (tmp_path / "o.csv").exists()

@@ -296,7 +296,9 @@ def load_mesh_surface(path, unit: str = "m", *, cell_file=None,
     elif suffix == "obj":
         _check_text_start(path, err, "an OBJ is text")
     try:
-        mesh = trimesh.load(str(path), file_type=suffix, force="mesh", process=True)
+        # unprocessed first: processing drops faces on non-finite vertices, which then
+        # read as holes in the surface
+        mesh = trimesh.load(str(path), file_type=suffix, force="mesh", process=False)
     except ImportError as e:
         # trimesh guesses the encoding of text that is not UTF-8 with an optional package;
         # whether it is installed must not change the answer
@@ -308,8 +310,13 @@ def load_mesh_surface(path, unit: str = "m", *, cell_file=None,
             from e
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise err(f"mesh {path.name!r} has no faces; expected a closed triangle surface")
-    if not np.all(np.isfinite(mesh.vertices)):
-        raise err(f"mesh {path.name!r} has non-finite vertex coordinates")
+    bad = np.flatnonzero(~np.all(np.isfinite(mesh.vertices), axis=1))
+    if bad.size:
+        raise err(f"mesh {path.name!r} has {bad.size} vertex(es) with non-finite coordinates "
+                  f"(nan or inf); expected finite numbers")
+    mesh.process()
+    if len(mesh.faces) == 0:
+        raise err(f"mesh {path.name!r} has no faces; expected a closed triangle surface")
     _, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
     open_edges = int(np.sum(counts != 2))
     if open_edges:
