@@ -416,3 +416,53 @@ def test_thinned_ik_keeps_the_wrist_within_its_limits_after_a_jump(jump, rate):
     turns = (res.q[:, 5] - q_true[:, 5]) / (2 * np.pi)
     assert np.abs(turns - np.round(turns)).max() < 1e-9
     assert np.abs(np.diff(res.q[first_out:, 5]) - rate).max() < 1e-9
+
+
+def _two_seams(hop: str = "", label: str = "'1'", arm_extra: str = "",
+               max_projection: str = "") -> str:
+    """Helix, a transition (plus ``hop``), the band: a cell a user writes from the README."""
+    return ("  - name: helix\n    kind: sew\n    on_surface: true\n" + max_projection +
+            "    positioner: {hold_rad: [0, 0]}\n"
+            f"    key_poses: [{{point: 0, label: {label}}}, {{point: 7}}]\n"
+            "    points_m:\n" + _points(HELIX) +
+            "  - name: lift\n    kind: transition\n    duration_s: 4.0\n"
+            "    positioner: {hold_rad: previous}\n" + hop +
+            "  - name: band\n    kind: sew\n    on_surface: true\n"
+            "    positioner: {hold_rad: previous}\n    key_poses: {every_m: 0.05}\n"
+            "    points_m:\n" + _points(BAND))
+
+
+@pytest.mark.parametrize("case", ["two_transitions", "label_list", "label_bool",
+                                  "acceleration_count", "tiny_projection"])
+def test_cell_slips_are_one_line(tmp_path, case):
+    """Slips in a cell written from the README's table: two transitions in a row were exit 3
+    (KeyError: 2); a label [a] or true was taken as text; two acceleration limits for a
+    six-joint arm passed the plan; max_projection_m 1e-9 read "at most 0.000 mm"."""
+    kw = {"two_transitions": dict(hop="  - name: lift2\n    kind: transition\n"
+                                      "    positioner: {hold_rad: previous}\n"),
+          "label_list": dict(label="[a]"), "label_bool": dict(label="true"),
+          "acceleration_count": {}, "tiny_projection": dict(
+              max_projection="    max_projection_m: 1.0e-9\n")}[case]
+    path = _cell(tmp_path, _two_seams(**kw))
+    if case == "acceleration_count":
+        path.write_text(path.read_text().replace(
+            "  flange_link: flange\n", "  flange_link: flange\n"
+            "  max_acceleration_rad_per_s2: [3.0, 3.0]\n"))
+    proc = _plan_cli(path, "--out", tmp_path / "o.csv")
+    field, words = {
+        "two_transitions": ("segments[2]:", "segments[1] is a transition too"),
+        "label_list": ("segments[0].key_poses[0].label:", "expected a non-empty string"),
+        "label_bool": ("segments[0].key_poses[0].label:", "got True"),
+        "acceleration_count": ("arm.max_acceleration_rad_per_s2:", "or 6 (one per movable"),
+        "tiny_projection": ("segments[0].points_m[", "at most 1e-06 mm (max_projection_m)"),
+    }[case]
+    _one_line_exit_2(proc, "cell.yaml:", field, words)
+    assert not (tmp_path / "o.csv").exists()
+
+
+def test_cell_as_written_from_the_readme_plans_with_an_unquoted_label(tmp_path):
+    """The same cell with none of the slips plans, and ``label: 1`` (unquoted) is the key's
+    label '1' (the hat's own labels are quoted numbers)."""
+    plan = make_plan(load_cell(_cell(tmp_path, _two_seams(label="1"))))
+    assert [sp.name for sp in plan.segments] == ["helix", "lift", "band"]
+    assert plan.segments[0].stats["key_labels"][0] == "1"

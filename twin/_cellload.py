@@ -431,6 +431,9 @@ def _segments(ctx: _Ctx, v, positioner: PositionerSpec, process: ProcessSpec) ->
         if kind == "transition":
             if i == 0 or i == len(v) - 1:
                 raise ctx.err(p, "a transition must stand between two sewing segments")
+            if isinstance(out[-1], TransitionSegment):
+                raise ctx.err(p, f"a transition must stand between two sewing segments; "
+                                 f"segments[{i - 1}] is a transition too (join them into one)")
             dur, dur_auto = None, s.get("duration_s") == "auto"
             if isinstance(s.get("duration_s"), str) and not dur_auto:
                 raise ctx.err(f"{p}.duration_s", f"expected a duration in s (> 0) or auto, "
@@ -502,7 +505,11 @@ def _key_poses(ctx: _Ctx, v, path: str, name: str, n_points: int):
                 kp["quaternion_xyzw"], f"{kpath}.quaternion_xyzw")))
         else:
             keys.append(KeyPose(point=idx))
-        labels.append(str(kp.get("label", f"{name}:{idx}")))
+        label = kp.get("label", f"{name}:{idx}")
+        # an unquoted key number (label: 1) is a label too; a list or a mapping is a slip
+        if isinstance(label, int) and not isinstance(label, bool):
+            label = str(label)
+        labels.append(ctx.string(label, f"{kpath}.label"))
     return keys, labels, None
 
 

@@ -302,7 +302,9 @@ class _SurfaceOnDemand:
 
 
 def _mm(x: float) -> str:
-    return f"{x * 1e3:.3f} mm"
+    # 3 decimals of a mm, or 4 significant digits below that (a max_projection_m of 1e-9 m
+    # was "at most 0.000 mm")
+    return f"{x * 1e3:.3f} mm" if x >= 1e-5 or x == 0.0 else f"{x * 1e3:.4g} mm"
 
 
 def _seam_fit(cell: Cell, i: int, seg: SewSegment, surface: _SurfaceOnDemand):

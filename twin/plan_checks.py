@@ -117,9 +117,11 @@ def precheck(cell: Cell) -> None:
 
 
 def _check_home(cell: Cell) -> None:
-    """``arm.home_rad`` has one angle per movable joint of the arm's URDF (when it reads)."""
+    """``arm.home_rad`` has one angle per movable joint of the arm's URDF (when it reads), and
+    so has ``arm.max_acceleration_rad_per_s2`` when it is a list of more than one."""
     home = cell.arm.home
-    if home is None:
+    acc = cell.arm.max_acceleration
+    if home is None and (acc is None or len(acc) == 1):
         return
     from sewtwin.sim.chain import read_chain  # XML and numpy only: no pybullet here
     from sewtwin.sim.scene import resolve_urdf
@@ -128,10 +130,14 @@ def _check_home(cell: Cell) -> None:
         chain = read_chain(resolve_urdf(cell.arm.urdf, cell.path), cell.arm.flange_link)
     except ConfigError:
         return  # the URDF itself is simulate's to report (plan does not need it)
-    if len(home) != chain.n:
+    if home is not None and len(home) != chain.n:
         raise ConfigError(f"expected {chain.n} joint angles (the movable joints of the arm up "
                           f"to {cell.arm.flange_link!r}), got {len(home)}", file=cell.path,
                           field="arm.home_rad")
+    if acc is not None and len(acc) not in (1, chain.n):
+        raise ConfigError(f"expected one number (every joint) or {chain.n} (one per movable "
+                          f"joint of the arm up to {cell.arm.flange_link!r}), got {len(acc)}",
+                          file=cell.path, field="arm.max_acceleration_rad_per_s2")
 
 
 def check_feed_samples(cell: Cell, i: int, curve_length: float) -> None:
