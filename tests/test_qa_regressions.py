@@ -466,3 +466,11 @@ def test_cell_as_written_from_the_readme_plans_with_an_unquoted_label(tmp_path):
     plan = make_plan(load_cell(_cell(tmp_path, _two_seams(label="1"))))
     assert [sp.name for sp in plan.segments] == ["helix", "lift", "band"]
     assert plan.segments[0].stats["key_labels"][0] == "1"
+
+
+@pytest.mark.parametrize("every", ["inf", "-inf", "nan", "0"])
+def test_check_every_must_be_finite_and_positive(every):
+    """``sewtwin check --every inf`` was exit 3 (OverflowError converting it to a count)."""
+    proc = subprocess.run([sys.executable, "-m", "sewtwin.cli", "check", f"--every={every}"],
+                          capture_output=True, text=True, timeout=300)
+    _one_line_exit_2(proc, "--every:", "positive, finite number of seconds")

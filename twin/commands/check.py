@@ -45,8 +45,8 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     every = CHECK_EVERY_S if args.every is None else args.every
-    if not every > 0:
-        raise ConfigError(f"expected a positive number of seconds, got {args.every!r}",
+    if not 0 < every < float("inf"):
+        raise ConfigError(f"expected a positive, finite number of seconds, got {args.every!r}",
                           field="--every")
     cell = load_cell(args.cell)
     from sewtwin.sim.coordinate import apply_positioner_option, summary_lines
