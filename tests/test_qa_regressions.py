@@ -288,7 +288,7 @@ def _one_line_exit_2(proc, *words):
 
 
 @pytest.mark.parametrize("case", ["folder", "device", "symlink_loop", "random_bytes",
-                                  "latin1_obj", "nan_obj", "oversize"])
+                                  "latin1_obj", "nan_obj", "oversize", "too_many_faces"])
 def test_mesh_file_that_is_not_a_mesh_is_one_line(tmp_path, case):
     """A folder or /dev/null was "not found", a symlink loop exit 3 (RuntimeError), random
     bytes named .stl "No module named 'charset_normalizer'", a 3 GiB file was read for 36 s
@@ -300,7 +300,7 @@ def test_mesh_file_that_is_not_a_mesh_is_one_line(tmp_path, case):
     path = _cell(tmp_path, seg)
     name = {"folder": "sub.stl", "device": "/dev/null", "symlink_loop": "loop.stl",
             "random_bytes": "junk.stl", "latin1_obj": "junk.obj", "nan_obj": "nan.obj",
-            "oversize": "big.stl"}[case]
+            "oversize": "big.stl", "too_many_faces": "fine.stl"}[case]
     if case == "folder":
         (tmp_path / name).mkdir()
     elif case == "symlink_loop":
@@ -315,13 +315,18 @@ def test_mesh_file_that_is_not_a_mesh_is_one_line(tmp_path, case):
     elif case == "oversize":
         with open(tmp_path / name, "wb") as f:
             f.truncate(300 * 2 ** 20)       # sparse: nothing is written to disk
+    elif case == "too_many_faces":          # a binary STL whose size matches its header
+        with open(tmp_path / name, "wb") as f:
+            f.write(b"\0" * 80 + (1_000_001).to_bytes(4, "little"))
+            f.truncate(84 + 50 * 1_000_001)
     path.write_text(path.read_text().replace("mesh: cyl.stl", f"mesh: '{name}'"))
     proc = _plan_cli(path, "--out", tmp_path / "o.csv")
     line = _one_line_exit_2(proc, "cell.yaml:", "template.mesh")
     expect = {"folder": "is a folder", "device": "not a regular file",
               "symlink_loop": "symbolic links", "random_bytes": "not a binary STL",
               "latin1_obj": "byte 5 is not UTF-8", "nan_obj": "1 vertex(es) with non-finite",
-              "oversize": "at most 268435456 bytes"}[case]
+              "oversize": "at most 67108864 bytes",
+              "too_many_faces": "1000001 triangles; at most 1000000"}[case]
     assert expect in line, line
     assert not (tmp_path / "o.csv").exists()
 

@@ -37,7 +37,7 @@ from sewtwin.errors import ConfigError
 
 __all__ = ["Surface", "SurfacePoints", "MeshSurface", "EllipsoidCrownSurface",
            "load_mesh_surface", "template_surface", "CREASE_ANGLE_DEG", "MESH_SIZE_RANGE_M",
-           "MESH_UNITS", "MESH_MAX_BYTES"]
+           "MESH_UNITS", "MESH_MAX_BYTES", "MESH_MAX_FACES"]
 
 #: Faces meeting at more than this angle (deg) keep separate normals at their shared edge.
 CREASE_ANGLE_DEG = 30.0
@@ -47,9 +47,12 @@ MESH_SIZE_RANGE_M = (0.01, 2.0)
 #: are left out of that vertex's normal (:func:`_planar_vertex_normals`).
 PLANAR_DOMINANCE = 10.0
 _FLAT_COS = float(np.cos(1e-4))   # faces within 1e-4 rad of their group's normal
-#: Largest mesh file read (bytes), checked before reading: 256 MiB (a binary STL of 5.4
+#: Largest mesh file read (bytes), checked before reading: 64 MiB (a binary STL of 1.3
 #: million triangles).
-MESH_MAX_BYTES = 256 * 2 ** 20
+MESH_MAX_BYTES = 64 * 2 ** 20
+#: Most triangles in a template mesh (a binary STL's header count is checked before reading,
+#: other files before processing): 1.31 million took 49 s and 1.3 GB to prepare.
+MESH_MAX_FACES = 1_000_000
 #: ``template.unit`` -> metres per file unit.
 MESH_UNITS = {"m": 1.0, "mm": 1e-3}
 
@@ -314,6 +317,9 @@ def load_mesh_surface(path, unit: str = "m", *, cell_file=None,
     if bad.size:
         raise err(f"mesh {path.name!r} has {bad.size} vertex(es) with non-finite coordinates "
                   f"(nan or inf); expected finite numbers")
+    if len(mesh.faces) > MESH_MAX_FACES:
+        raise err(f"mesh {path.name!r} has {len(mesh.faces)} triangles; at most "
+                  f"{MESH_MAX_FACES} are read (decimate it)")
     mesh.process()
     if len(mesh.faces) == 0:
         raise err(f"mesh {path.name!r} has no faces; expected a closed triangle surface")
@@ -348,6 +354,9 @@ def _check_stl_kind(path: Path, size: int, err) -> None:
         head = f.read(84)
     count = int(np.frombuffer(head, dtype="<u4", offset=80)[0]) if len(head) == 84 else 0
     if len(head) == 84 and size == 84 + 50 * count:
+        if count > MESH_MAX_FACES:
+            raise err(f"mesh {path.name!r} has {count} triangles; at most {MESH_MAX_FACES} "
+                      f"are read (decimate it)")
         return
     binary = (f"its {size} bytes do not match the {count} triangles its header gives"
               if len(head) == 84 else f"{size} bytes is shorter than the 84-byte header")
