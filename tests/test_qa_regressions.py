@@ -479,3 +479,42 @@ def test_check_every_must_be_finite_and_positive(every):
     proc = subprocess.run([sys.executable, "-m", "sewtwin.cli", "check", f"--every={every}"],
                           capture_output=True, text=True, timeout=300)
     _one_line_exit_2(proc, "--every:", "positive, finite number of seconds")
+
+
+def _box_cell(tmp_path, seams: str):
+    box = trimesh.creation.box(extents=[0.2, 0.12, 0.1])
+    box.apply_translation([0.0, 0.0, 0.05])
+    box.export(tmp_path / "box.stl")
+    path = _cell(tmp_path, seams)
+    path.write_text(path.read_text().replace("{kind: mesh, mesh: cyl.stl, unit: mm}",
+                                             "{kind: mesh, mesh: box.stl, unit: m}"))
+    return path
+
+
+def _sew(name, P, hold="[0, 0]"):
+    return (f"  - name: {name}\n    kind: sew\n    on_surface: true\n"
+            f"    positioner: {{hold_rad: {hold}}}\n    key_poses: {{every_m: 0.02}}\n"
+            "    points_m:\n" + _points(P))
+
+
+def test_seam_around_a_box_edge_is_refused_naming_the_point(tmp_path):
+    """A seam on_surface around a box's vertical edge planned without a word, the needle
+    turning 90 deg in one sample (25 rad/s at T = 0.05 s). Now refused at the point nearest
+    the edge; the same seam split at the edge plans, each part's needle Z the face's inward
+    normal (trimesh's face normal)."""
+    from sewtwin.errors import PlanningError
+
+    P = np.array([[0.1, -0.04, 0.05], [0.1, 0.0, 0.05], [0.1, 0.04, 0.05], [0.1, 0.06, 0.05],
+                  [0.08, 0.06, 0.05], [0.04, 0.06, 0.05], [0.0, 0.06, 0.05]])
+    with pytest.raises(PlanningError) as e:
+        make_plan(load_cell(_box_cell(tmp_path, _sew("corner", P))))
+    assert e.value.field == "segments[0].points_m[3]"
+    assert "turns 90.0 deg" in str(e.value)
+    a = np.c_[np.full(6, 0.1), np.linspace(-0.04, 0.058, 6), np.full(6, 0.05)]
+    b = np.c_[np.linspace(0.098, 0.0, 6), np.full(6, 0.06), np.full(6, 0.05)]
+    seams = (_sew("a", a) + "  - name: hop\n    kind: transition\n    duration_s: 2.0\n"
+             "    positioner: {hold_rad: previous}\n" + _sew("b", b, "previous"))
+    plan = make_plan(load_cell(_box_cell(tmp_path, seams)))
+    for sp, inward in zip((plan.segments[0], plan.segments[2]), ([-1, 0, 0], [0, -1, 0])):
+        z = Rotation.from_quat(sp.q_pbase).apply([0.0, 0.0, 1.0])
+        assert np.degrees(np.arccos(np.clip(z @ np.array(inward, float), -1, 1))).max() < 0.01

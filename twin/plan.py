@@ -331,6 +331,12 @@ def _seam_fit(cell: Cell, i: int, seg: SewSegment, surface: _SurfaceOnDemand):
                             field=f"{where}.points_m") from e
     if not seg.on_surface:
         return fit, None
+    # An edge found first: refitting a seam onto it halves the node spacing to the cap and
+    # then reports "cannot follow the surface", which does not say where or why.
+    u_chk = np.linspace(0.0, 1.0, int(min(20_001, math.ceil(fit.curve.length / 1e-3) + 2)))
+    _, _, n_chk = surface.project(fit.curve.evaluate(u_chk))
+    _refuse_crease(cell, i, fit.curve.cumulative_arc_length(u_chk), n_chk,
+                   fit.curve.cumulative_arc_length(fit.u_points))
     try:
         seam = fit_on_surface(fit.curve, surface.project, degree=proc.degree,
                               parametrization=proc.parametrization)
@@ -340,11 +346,46 @@ def _seam_fit(cell: Cell, i: int, seg: SewSegment, surface: _SurfaceOnDemand):
     # place along it (a global closest point would put the first point of a closed seam,
     # which is also its last, at the end).
     u_pts = _parameters_along(fit.curve, fit.u_points, seam.fit.curve, points)
+    _refuse_crease(cell, i, seam.s_nodes, seam.normals,
+                   seam.fit.curve.cumulative_arc_length(u_pts))
     resid = np.linalg.norm(seam.fit.curve.evaluate(u_pts) - points, axis=1)
     fit = replace(seam.fit, u_points=u_pts, residual=resid,
                   max_residual=float(resid.max()),
                   rms_residual=float(np.sqrt(np.mean(resid ** 2))), mode=proc.fit)
     return fit, seam
+
+
+def _refuse_crease(cell: Cell, i: int, s: np.ndarray, normals: np.ndarray,
+                   s_pts: np.ndarray) -> None:
+    """Refuse a seam on the surface whose normal turns by a crease between two places.
+
+    Parameters
+    ----------
+    s : (k,) ndarray, m
+        Arc lengths along the seam (at most 5 mm apart).
+    normals : (k, 3) ndarray
+        Surface normals there.
+    s_pts : (p,) ndarray, m
+        Arc lengths of the seam's points (the message names the nearest).
+
+    Across a mesh edge sharper than ``CREASE_ANGLE_DEG`` the normals are not blended, so the
+    needle would turn by the whole angle in one step (a seam around a box's edge turned
+    90 deg in one 50 ms sample, 25 rad/s, with no word).
+    """
+    from sewtwin.surface import CREASE_ANGLE_DEG
+
+    n = normals
+    turn = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n[1:], n[:-1]), -1.0, 1.0)))
+    if not turn.size or turn.max() <= CREASE_ANGLE_DEG:
+        return
+    k = int(np.argmax(turn))
+    s0, s1 = float(s[k]), float(s[k + 1])
+    j = int(np.argmin(np.abs(np.asarray(s_pts) - 0.5 * (s0 + s1))))
+    raise PlanningError(
+        f"the template's normal turns {turn[k]:.1f} deg within {_mm(s1 - s0)} of seam at "
+        f"{s0:.4g} m (near point {j}): an edge or crease sharper than {CREASE_ANGLE_DEG:g} deg "
+        f"that the needle cannot follow; split the seam there or round the edge",
+        file=cell.path, field=f"segments[{i}].points_m[{j}]")
 
 
 def _parameters_along(first, u_first, curve, points) -> np.ndarray:
