@@ -518,3 +518,17 @@ def test_seam_around_a_box_edge_is_refused_naming_the_point(tmp_path):
     for sp, inward in zip((plan.segments[0], plan.segments[2]), ([-1, 0, 0], [0, -1, 0])):
         z = Rotation.from_quat(sp.q_pbase).apply([0.0, 0.0, 1.0])
         assert np.degrees(np.arccos(np.clip(z @ np.array(inward, float), -1, 1))).max() < 0.01
+
+
+def test_check_plot_into_a_file_is_refused_before_the_work(tmp_path):
+    """``sewtwin check --plot afile`` printed the whole check, then "afile: File exists"
+    (exit 2, no field). Now one line naming --plot, before the cell is planned (nothing is
+    printed on stdout)."""
+    (tmp_path / "afile").write_text("keep")
+    for target in ("afile", "afile/sub"):
+        proc = subprocess.run([sys.executable, "-m", "sewtwin.cli", "check", "--plot",
+                               str(tmp_path / target)], capture_output=True, text=True,
+                              timeout=300)
+        _one_line_exit_2(proc, "--plot:", "afile")
+        assert proc.stdout == ""
+    assert (tmp_path / "afile").read_text() == "keep"

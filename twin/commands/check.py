@@ -48,6 +48,8 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < every < float("inf"):
         raise ConfigError(f"expected a positive, finite number of seconds, got {args.every!r}",
                           field="--every")
+    if args.plot is not None:
+        _check_plot_folder(args.plot)
     cell = load_cell(args.cell)
     from sewtwin.sim.coordinate import apply_positioner_option, summary_lines
 
@@ -66,7 +68,11 @@ def run(args: argparse.Namespace) -> int:
     if args.plot is not None:
         from sewtwin.check_plots import plot_check
 
-        print(f"figure      {plot_check(res, cell, args.plot)}")
+        try:
+            print(f"figure      {plot_check(res, cell, args.plot)}")
+        except OSError as e:
+            raise ConfigError(f"cannot write the figure into {str(args.plot)!r}: "
+                              f"{e.strerror or e}", field="--plot") from None
     dt = time.perf_counter() - t0
     if res.problems:
         print(f"sewtwin check: {len(res.problems)} problem(s) ({dt:.2f} s)", file=sys.stderr)
@@ -76,3 +82,19 @@ def run(args: argparse.Namespace) -> int:
           f"margin {res.limit_margin:.4f} rad; nearest singularity {sd:.3g} rad away "
           f"(node {sn}) ({dt:.2f} s)")
     return 0
+
+
+def _check_plot_folder(folder: Path) -> None:
+    """Refuse a ``--plot`` that cannot become a folder, before any work (it was found only
+    after the check had printed its results: "afile: File exists", exit 2)."""
+    import os
+
+    from sewtwin.errors import ConfigError
+
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError(f"expected a folder for the figure, {str(folder)!r} is a file",
+                          field="--plot")
+    parent = next((p for p in (folder, *folder.parents) if p.exists()), Path("."))
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"cannot write the figure into {str(folder)!r}: {str(parent)!r} is "
+                          f"not a writable folder", field="--plot")
