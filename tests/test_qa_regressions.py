@@ -532,3 +532,41 @@ def test_check_plot_into_a_file_is_refused_before_the_work(tmp_path):
         _one_line_exit_2(proc, "--plot:", "afile")
         assert proc.stdout == ""
     assert (tmp_path / "afile").read_text() == "keep"
+
+
+def _textured_obj(mesh) -> str:
+    """OBJ text of ``mesh`` with a texture coordinate per face corner (as DCC tools export
+    it: every vertex split along the UV seams) and per-corner normals."""
+    lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in mesh.vertices]
+    rng = np.random.default_rng(1234)
+    lines += [f"vt {u:.6f} {v:.6f}" for u, v in rng.uniform(0, 1, (3 * len(mesh.faces), 2))]
+    lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.face_normals]
+    for k, (a, b, c) in enumerate(mesh.faces + 1):
+        t = 3 * k + 1
+        lines.append(f"f {a}/{t}/{k + 1} {b}/{t + 1}/{k + 1} {c}/{t + 2}/{k + 1}")
+    return "\n".join(lines) + "\n"
+
+
+def test_textured_obj_is_a_closed_template(tmp_path):
+    """An OBJ with texture coordinates (pybullet_data's cube.obj, sphere_smooth.obj, most
+    exports) was "not a closed manifold surface: 24 edge(s) ...": trimesh keeps vertices
+    apart where their UVs differ. Now read as its shape: the same faces and normals as the
+    untextured mesh (trimesh's, and the analytic sphere's within the untextured bound)."""
+    from sewtwin.surface import load_mesh_surface
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    (tmp_path / "tex.obj").write_text(_textured_obj(sphere))
+    # the same numbers without texture coordinates or normals
+    (tmp_path / "plain.obj").write_text("".join(
+        ln + "\n" for ln in _textured_obj(sphere).splitlines() if ln.startswith("v ")) + "".join(
+        f"f {a} {b} {c}\n" for a, b, c in sphere.faces + 1))
+    plain = load_mesh_surface(tmp_path / "plain.obj")
+    tex = load_mesh_surface(tmp_path / "tex.obj")
+    assert len(tex.mesh.faces) == len(sphere.faces)
+    assert abs(tex.mesh.volume / sphere.volume - 1) < 1e-8   # 9 decimals written
+    P = np.random.default_rng(1234).normal(size=(500, 3))
+    P = 0.1 * P / np.linalg.norm(P, axis=1, keepdims=True)
+    n_tex, n_plain = tex.closest(P).normal, plain.closest(P).normal
+    assert np.abs(n_tex - n_plain).max() < 1e-12
+    err = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n_tex, P / 0.1), -1, 1)))
+    assert err.max() < 0.31

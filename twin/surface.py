@@ -321,6 +321,10 @@ def load_mesh_surface(path, unit: str = "m", *, cell_file=None,
         raise err(f"mesh {path.name!r} has {len(mesh.faces)} triangles; at most "
                   f"{MESH_MAX_FACES} are read (decimate it)")
     mesh.process()
+    # The shape alone: an OBJ's texture coordinates (and per-corner normals) split its
+    # vertices along UV seams, which then read as holes (pybullet_data's cube.obj: 24 open
+    # edges; most textured exports are refused otherwise).
+    mesh.merge_vertices(merge_tex=True, merge_norm=True)
     if len(mesh.faces) == 0:
         raise err(f"mesh {path.name!r} has no faces; expected a closed triangle surface")
     _, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
