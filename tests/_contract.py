@@ -25,6 +25,17 @@ def examples(default: int) -> int:
     return FUZZ_EXAMPLES or default
 
 
+def field_paths(node, prefix=()):
+    """Every key path of a YAML document's tree (dict keys and list indices), root first."""
+    yield prefix
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from field_paths(v, prefix + (k,))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from field_paths(v, prefix + (i,))
+
+
 class Hang(BaseException):
     """Raised by the alarm: not an Exception, so the CLI cannot swallow it."""
 

@@ -21,6 +21,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from _contract import field_paths
 from sewtwin.cli import main
 
 N = int(os.environ.get("SEWTWIN_FUZZ_EXAMPLES", "0")) or None
@@ -48,22 +49,12 @@ BAD_VALUES = [float("nan"), float("inf"), -float("inf"), -1.0, 0.0, 1e308, 10 **
               "abc", "pi/0", "", None, True, [], {}, [1.0], {"a": 1}, [[float("nan")]]]
 
 
-def _paths(node, prefix=()):
-    yield prefix
-    if isinstance(node, dict):
-        for k, v in node.items():
-            yield from _paths(v, prefix + (k,))
-    elif isinstance(node, list):
-        for i, v in enumerate(node):
-            yield from _paths(v, prefix + (i,))
-
-
 @st.composite
 def mutated(draw, base):
     """A mutated copy of ``base`` dumped to YAML text (sometimes with raw text damage)."""
     doc = copy.deepcopy(base)
     for _ in range(draw(st.integers(1, 3))):
-        paths = [p for p in _paths(doc) if p]
+        paths = [p for p in field_paths(doc) if p]
         if not paths:
             break
         path = draw(st.sampled_from(paths))

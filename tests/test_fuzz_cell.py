@@ -19,7 +19,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from _contract import assert_contract, examples, run_cli, written
+from _contract import assert_contract, examples, field_paths, run_cli, written
 from sewtwin.cell import BUILTIN_HAT
 
 HAT_TEXT = BUILTIN_HAT.read_text()
@@ -39,17 +39,7 @@ SETTINGS = settings(derandomize=True, database=None, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
-def _paths(node, prefix=()):
-    yield prefix
-    if isinstance(node, dict):
-        for k, v in node.items():
-            yield from _paths(v, prefix + (k,))
-    elif isinstance(node, list):
-        for i, v in enumerate(node):
-            yield from _paths(v, prefix + (i,))
-
-
-ALL_PATHS = [p for p in _paths(HAT) if p]
+ALL_PATHS = [p for p in field_paths(HAT) if p]
 
 
 def _copy(x):

@@ -7,6 +7,8 @@ import sys
 import time
 from pathlib import Path
 
+from sewtwin.commands import add_positioner_option
+
 __all__ = ["register", "run"]
 
 
@@ -28,12 +30,7 @@ def register(sub) -> None:
                         "DIR/check_cell.png")
     p.add_argument("--every", type=float, default=None, metavar="S",
                    help="spacing of the checked nodes between key poses, s (default 0.5)")
-    p.add_argument("--positioner", choices=("cell", "auto", "max-min"), default="cell",
-                   help="cell: the cell's positioner schedules (segments marked auto are "
-                        "chosen by sewtwin); auto: sewtwin chooses the positioner's motion "
-                        "everywhere and times every transition; max-min: auto, first "
-                        "maximising the worst-case distance to singularities "
-                        "(docs/positioner.md)")
+    add_positioner_option(p)
     p.set_defaults(func=run)
 
 

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from sewtwin.commands import add_positioner_option
 from sewtwin.errors import ConfigError
 
 __all__ = ["register", "run"]
@@ -31,12 +32,7 @@ def register(sub) -> None:
                    help="write PNG figures (feed methods, orientation methods, path) to DIR")
     p.add_argument("--joints", action="store_true",
                    help="solve IK in the twin and add q1..qN (rad) to the file")
-    p.add_argument("--positioner", choices=("cell", "auto", "max-min"), default="cell",
-                   help="cell: the cell's positioner schedules (segments marked auto are "
-                        "chosen by sewtwin); auto: sewtwin chooses the positioner's motion "
-                        "everywhere and times every transition as fast as the limits allow; "
-                        "max-min: auto, first maximising the worst-case distance to "
-                        "singularities while sewing (docs/positioner.md)")
+    add_positioner_option(p)
     p.set_defaults(func=run)
 
 

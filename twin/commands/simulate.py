@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from sewtwin.commands import add_positioner_option
+
 __all__ = ["register", "run"]
 
 _STAGES = ("plan", "ik", "timing", "clearance")
@@ -29,12 +31,7 @@ def register(sub) -> None:
                         "kinematic replay")
     p.add_argument("--trajectory", type=Path, metavar="FILE",
                    help="use this planned trajectory (.csv/.json) instead of planning")
-    p.add_argument("--positioner", choices=("cell", "auto", "max-min"), default="cell",
-                   help="cell: the cell's positioner schedules (segments marked auto are "
-                        "chosen by sewtwin); auto: sewtwin chooses the positioner's motion "
-                        "everywhere and times every transition as fast as the limits allow; "
-                        "max-min: auto, first maximising the worst-case distance to "
-                        "singularities while sewing (docs/positioner.md)")
+    add_positioner_option(p)
     p.add_argument("--gui", action="store_true", help="open the pybullet GUI (needs a display)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
