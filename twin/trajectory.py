@@ -336,25 +336,22 @@ def read_trajectory(path) -> Trajectory:
         i = int(np.flatnonzero((sewing != 0) & (sewing != 1))[0])
         raise TrajectoryFileError("expected 0 or 1", file=path,
                                   line=lines[i] if lines else None, field=f"sewing[{i}]")
-    q = np.column_stack([numeric(c) for c in ("qx", "qy", "qz", "qw")])
-    norms = np.linalg.norm(q, axis=1)
-    bad = np.flatnonzero(np.abs(norms - 1) > 1e-6)
-    if bad.size:
-        i = int(bad[0])
-        raise TrajectoryFileError(f"expected a unit quaternion, got norm {norms[i]:.6g}",
-                                  file=path, line=lines[i] if lines else None,
-                                  field=f"qx..qw[{i}]")
+    def unit_quaternions(columns, field: str) -> tuple[np.ndarray, np.ndarray]:
+        quat = np.column_stack([numeric(c) for c in columns])
+        norms = np.linalg.norm(quat, axis=1)
+        bad = np.flatnonzero(np.abs(norms - 1) > 1e-6)
+        if bad.size:
+            i = int(bad[0])
+            raise TrajectoryFileError(f"expected a unit quaternion, got norm {norms[i]:.6g}",
+                                      file=path, line=lines[i] if lines else None,
+                                      field=f"{field}[{i}]")
+        return quat, norms
+
+    q, norms = unit_quaternions(("qx", "qy", "qz", "qw"), "qx..qw")
     nq = count("q")
     q_pbase = None
     if all(c in raw for c in PBASE_QUATERNION_COLUMNS):
-        q_pbase = np.column_stack([numeric(c) for c in PBASE_QUATERNION_COLUMNS])
-        pn = np.linalg.norm(q_pbase, axis=1)
-        bad = np.flatnonzero(np.abs(pn - 1) > 1e-6)
-        if bad.size:
-            i = int(bad[0])
-            raise TrajectoryFileError(f"expected a unit quaternion, got norm {pn[i]:.6g}",
-                                      file=path, line=lines[i] if lines else None,
-                                      field=f"pqx..pqw[{i}]")
+        q_pbase, pn = unit_quaternions(PBASE_QUATERNION_COLUMNS, "pqx..pqw")
         q_pbase = q_pbase / pn[:, None]
     return Trajectory(
         t=t, u=numeric("u"), segment=np.asarray([str(s) for s in raw["segment"]]),
