@@ -257,7 +257,7 @@ class GridResult:
     sigma_floor: float
 
 
-def grid_search(cell, prog, model, arm, hint=None) -> GridResult:
+def grid_search(cell, prog, model, arm, hint=None, budgets=None) -> GridResult:
     """The cheapest positioner motion on the grid among those that stay far from
     singularities.
 
@@ -277,6 +277,10 @@ def grid_search(cell, prog, model, arm, hint=None) -> GridResult:
     hint : (N, m) ndarray, optional, rad
         The cell's own schedule at every node (feasible or not): where to seed the first
         IK solution of a stage that has no warm start.
+    budgets : dict of int to float, optional, s
+        Per retimed transition (segment index): the time its positioner may take (its steps
+        are limited as if the transition lasted this long instead of its reference
+        duration).
 
     Returns
     -------
@@ -295,7 +299,7 @@ def grid_search(cell, prog, model, arm, hint=None) -> GridResult:
     specs = {i: (s.schedule.auto or AutoSpec()) if s.schedule.kind == "auto" else AutoSpec()
              for i, s in enumerate(cell.segments)}
     _evaluate(cell, prog, arm, stages, specs, shape, hint)
-    steps = _step_sets(cell, prog, arm, stages, specs, shape, h)
+    steps = _step_sets(cell, prog, arm, stages, specs, shape, h, budgets or {})
     bottleneck = _bottleneck(prog, stages, steps)
     if bottleneck < 0:
         _unreachable(cell, stages)
@@ -337,13 +341,16 @@ def _evaluate(cell, prog, arm, stages, specs, shape, hint=None) -> None:
         prev = st
 
 
-def _step_sets(cell, prog, arm, stages, specs, shape, h) -> list:
+def _step_sets(cell, prog, arm, stages, specs, shape, h, budgets=None) -> list:
     """Per stage pair: the allowed steps as (dst, src, cost) arrays."""
     vmax = cell.positioner.max_velocity
+    budgets = budgets or {}
     out = []
     for k in range(1, len(stages)):
         a, b = stages[k - 1], stages[k]
         dt = prog.t[b.node] - prog.t[a.node]
+        for j in {a.seg, b.seg} & set(budgets):
+            dt *= budgets[j] / prog.durations[j]   # the transition on its budget's clock
         # in a retimed transition a step costs the time it needs at full joint speed
         w_cycle = max([specs[j].weights["cycle"] for j in range(a.seg, b.seg + 1)
                        if isinstance(cell.segments[j], TransitionSegment)

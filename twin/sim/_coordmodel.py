@@ -125,8 +125,16 @@ class ThetaModel:
                 M, b = self._seam(i, prog.local[idx], 0)
             else:
                 M, b = self._transition(i, prog.local[idx], 0)
-                self.transition_derivs[i] = (idx, self._transition(i, prog.local[idx], 1),
-                                             self._transition(i, prog.local[idx], 2))
+                (M1, b1), (M2, b2) = (self._transition(i, prog.local[idx], nu)
+                                      for nu in (1, 2))
+                if prog.rate is not None:
+                    # a time law: theta(tau(t)), so d/dt = tau' d/dtau and
+                    # d2/dt2 = tau'^2 d2/dtau2 + tau'' d/dtau
+                    r, rd = prog.rate[idx], prog.rate_d[idx]
+                    M2, b2 = (r ** 2)[:, None, None] * M2 + rd[:, None, None] * M1, \
+                        (r ** 2)[:, None] * b2 + rd[:, None] * b1
+                    M1, b1 = r[:, None, None] * M1, r[:, None] * b1
+                self.transition_derivs[i] = (idx, (M1, b1), (M2, b2))
             self.M[idx], self.b[idx] = M, b
 
     @property
@@ -215,7 +223,8 @@ class ThetaModel:
         return out
 
     # ---------------------------------------------------------------- constraints
-    def linear_constraints(self, retimed: set) -> tuple[tuple, tuple, list]:
+    def linear_constraints(self, retimed: set, transition_share: float = 1.0
+                           ) -> tuple[tuple, tuple, list]:
         """Inequalities ``A c + a >= 0``, equalities ``E c + e = 0`` and bounds on c.
 
         Parameters
@@ -223,6 +232,9 @@ class ThetaModel:
         retimed : set of int
             Transitions whose duration is auto: their speeds and accelerations are left to
             the retiming, only their positions are bounded here.
+        transition_share : float
+            Share of the speed and acceleration limits the other transitions' nodes may use
+            (their limits hold at the nodes only; a share below 1 leaves room between them).
         """
         pos = self.cell.positioner
         vmax, amax = pos.max_velocity, pos.acceleration_limits
@@ -253,7 +265,8 @@ class ThetaModel:
             Mt, bt = self.M[idx], self.b[idx]
             terms = [(Mt, bt, lo, hi)]
             if i not in retimed:
-                terms += [(M1, b1, -vmax, vmax), (M2, b2, -amax, amax)]
+                v_t, a_t = transition_share * vmax, transition_share * amax
+                terms += [(M1, b1, -v_t, v_t), (M2, b2, -a_t, a_t)]
             for Mx, bx, lx, hx in terms:
                 if not np.any(Mx):
                     continue

@@ -223,7 +223,7 @@ class BatchArm:
     # ------------------------------------------------------------------ inverse kinematics
     def solve(self, T_world_target, q0, *, tol_pos: float = 1e-11, tol_rot: float = 1e-11,
               max_iter: int = 30, max_dq: float = 0.3, damping: float = 0.0,
-              patience: int | None = 6):
+              patience: int | None = 6, with_jacobian: bool = False):
         """Newton (or damped least squares) IK on a batch, each started at its own ``q0``.
 
         Parameters
@@ -250,6 +250,10 @@ class BatchArm:
             Converged to the tolerances.
         err : (N, 2) ndarray
             Position (m) and rotation (rad) error left.
+        jac : tuple, only with ``with_jacobian``
+            ``(J, T, z)`` at the returned joints: Jacobians (N, 6, k), needle poses
+            (N, 4, 4) and joint axes (N, k, 3), as :meth:`jacobian` gives them (the last
+            Newton iteration computed them already).
         """
         Tt = np.asarray(T_world_target, float)
         q = np.array(q0, float)
@@ -257,8 +261,13 @@ class BatchArm:
         ok = np.zeros(N, bool)
         err = np.full((N, 2), np.inf)
         active = np.arange(N)
+        if with_jacobian:
+            J_out, T_out = np.empty((N, 6, self.n)), np.empty((N, 4, 4))
+            z_out = np.empty((N, self.n, 3))
         for it in range(max_iter + 1):
-            J, T, _ = self.jacobian(q[active])
+            J, T, (z, _) = self.jacobian(q[active])
+            if with_jacobian:
+                J_out[active], T_out[active], z_out[active] = J, T, z
             e_p = Tt[active, :3, 3] - T[:, :3, 3]
             R_err = np.einsum("nij,nkj->nik", Tt[active, :3, :3], T[:, :3, :3])
             e_r = Rotation.from_matrix(R_err, assume_valid=True).as_rotvec()
@@ -282,6 +291,10 @@ class BatchArm:
             big = np.abs(dq).max(axis=1)
             dq *= np.minimum(1.0, max_dq / np.maximum(big, 1e-300))[:, None]
             q[active] += dq
+        if with_jacobian:
+            if len(active):                  # rows left unconverged moved after their J
+                J_out[active], T_out[active], (z_out[active], _) = self.jacobian(q[active])
+            return q, ok, err, (J_out, T_out, z_out)
         return q, ok, err
 
     @staticmethod

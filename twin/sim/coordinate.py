@@ -54,10 +54,12 @@ __all__ = ["coordinate_cell", "Coordination", "make_auto", "needs_coordination",
            "DEFAULT_ARM_ACCELERATION", "KNOT_SPACING_S", "SPEED_REF", "ACCEL_REF",
            "NORMAL_REF_RAD", "singularity_cost"]
 
-#: Arm joint acceleration limit (rad/s^2) when the cell gives none
-#: (``arm.max_acceleration_rad_per_s2``): half the streamer's default check (10 rad/s^2),
-#: leaving room for the resampling spline at the controller's rate.
-DEFAULT_ARM_ACCELERATION = 5.0
+#: Arm joint acceleration limit (rad/s^2) for retimed transitions when the cell gives none
+#: (``arm.max_acceleration_rad_per_s2``): a cobot controller's default joint acceleration
+#: (Universal Robots' movej, 1.4 rad/s^2). A sewing head with fabric under it gains little
+#: from its arm's hardware limit: on the hat the transition takes 2.09 s at 1.4 rad/s^2
+#: (bound by the positioner as much as the arm) against 1.64 s at 5 rad/s^2.
+DEFAULT_ARM_ACCELERATION = 1.4
 #: Cost scales (docs/positioner.md): a joint speed of SPEED_REF costs 1 per second, and so
 #: do an acceleration of ACCEL_REF and the fabric normal NORMAL_REF_RAD outside its cone.
 SPEED_REF = 1.0
@@ -65,6 +67,26 @@ ACCEL_REF = 1.0
 NORMAL_REF_RAD = 0.1
 #: An IK step this large (rad) between two cost evaluations at one node is a branch change.
 _BRANCH_JUMP = 1.0
+
+
+def arm_acceleration_limits(cell: Cell, k: int) -> np.ndarray:
+    """The arm's joint acceleration limits (k,) rad/s^2 for retimed transitions:
+    ``arm.max_acceleration_rad_per_s2`` (one for every joint or one per joint), else
+    :data:`DEFAULT_ARM_ACCELERATION`.
+
+    Raises
+    ------
+    PlanningError
+        The cell gives neither 1 nor k values.
+    """
+    a = cell.arm.max_acceleration
+    if a is None:
+        return np.full(k, DEFAULT_ARM_ACCELERATION)
+    a = np.asarray(a, float).ravel()
+    if len(a) not in (1, k):
+        raise PlanningError(f"expected 1 or {k} arm acceleration limits, got {len(a)}",
+                            file=cell.path, field="arm.max_acceleration_rad_per_s2")
+    return np.broadcast_to(a, (k,)).copy()
 
 
 def singularity_cost(sigma, sigma_best):
@@ -194,35 +216,47 @@ def summary_lines(report: dict) -> list[str]:
 # --------------------------------------------------------------------------- program
 @dataclass
 class _Program:
-    """The program's nodes with the needle on the fabric fixed (step 1)."""
+    """The program's nodes with the needle on the fabric fixed (step 1).
 
-    t: np.ndarray                   # (N,) s, global (transitions at reference timing)
+    Without time laws every transition runs at its reference timing and ``local`` is the
+    node's time in its segment. With the laws of retimed transitions kept (``laws``), a
+    transition's nodes sit at its law's times and ``local`` is the *reference* time
+    ``tau(t)`` there, the clock its positioner schedule runs on; ``rate`` and ``rate_d`` are
+    ``dtau/dt`` and ``d2tau/dt2`` (1 and 0 elsewhere) for the chain rule.
+    """
+
+    t: np.ndarray                   # (N,) s, global
     seg: np.ndarray                 # (N,) segment index
-    local: np.ndarray               # (N,) s, local time in the segment (reference)
+    local: np.ndarray               # (N,) s, the segment's schedule clock (reference)
     T_pbase_needle: np.ndarray      # (N, 4, 4)
     n_pbase: np.ndarray             # (N, 3) outward fabric normal at the needle
     sewing: np.ndarray              # (N,) bool
-    durations: list                 # per segment (reference for transitions), s
+    durations: list                 # per segment, s: what its schedule runs over (reference)
     plan: object                    # the placeholder Plan
     weights: np.ndarray             # (N,) s, trapezoid weights of the time integral
+    rate: np.ndarray = None         # (N,) dtau/dt
+    rate_d: np.ndarray = None       # (N,) d2tau/dt2, 1/s
+    clock: list = None              # per segment, s: its duration on the program's clock
 
 
-def _placeholder(cell: Cell) -> Cell:
-    """The cell with every schedule held at zero and auto durations at their reference."""
+def _placeholder(cell: Cell, laws: bool = False) -> Cell:
+    """The cell with every schedule held at zero and auto durations at their reference
+    (their time laws kept with ``laws``)."""
     zero = np.zeros(cell.positioner.n_joints)
     segs = []
     for s in cell.segments:
         s = replace(s, schedule=Schedule("hold", zero))
         if isinstance(s, TransitionSegment):
-            s = replace(s, duration_auto=False, time_law=None)
+            s = replace(s, duration_auto=False,
+                        time_law=s.time_law if laws else None)
         segs.append(s)
     return replace(cell, segments=tuple(segs))
 
 
-def _program(cell: Cell) -> _Program:
+def _program(cell: Cell, laws: bool = False) -> _Program:
     from sewtwin.plan import make_plan
 
-    plan = make_plan(_placeholder(cell))
+    plan = make_plan(_placeholder(cell, laws))
     traj = plan.trajectory
     pos = cell.positioner
     zero = np.zeros((1, pos.n_joints))
@@ -230,16 +264,26 @@ def _program(cell: Cell) -> _Program:
     T_pn = invert_transform(T_world_pbase0) @ traj.T_world_needle
     index = {s.name: i for i, s in enumerate(cell.segments)}
     seg = np.array([index[str(n)] for n in traj.segment])
-    durations = [sp.duration for sp in plan.segments]
-    starts = np.concatenate([[0.0], np.cumsum(durations)[:-1]])
+    clock = [sp.duration for sp in plan.segments]
+    durations = list(clock)
+    starts = np.concatenate([[0.0], np.cumsum(clock)[:-1]])
     local = traj.t - starts[seg]
+    rate, rate_d = np.ones(len(traj.t)), np.zeros(len(traj.t))
+    for i, sp in enumerate(plan.segments):
+        law = cell.segments[i].time_law if laws and sp.kind == "transition" else None
+        if law is None:
+            continue
+        idx = seg == i
+        durations[i] = sp.path.duration
+        rate[idx], rate_d[idx] = law(local[idx], 1), law(local[idx], 2)
+        local[idx] = law(local[idx])
     w = np.zeros(len(traj.t))
     dt = np.diff(traj.t)
     w[:-1] += dt / 2
     w[1:] += dt / 2
     return _Program(t=traj.t, seg=seg, local=local, T_pbase_needle=T_pn,
                     n_pbase=-T_pn[:, :3, 2], sewing=traj.sewing, durations=durations,
-                    plan=plan, weights=w)
+                    plan=plan, weights=w, rate=rate, rate_d=rate_d, clock=clock)
 
 
 # --------------------------------------------------------------------------- cost
@@ -256,6 +300,13 @@ class _Terms:
     sigma_min_sewing: float
     normal_max_deg: float
     transition_estimate_s: list
+
+
+def _needle_targets(cell: Cell, prog: _Program, theta: np.ndarray) -> np.ndarray:
+    """``T_world_needle`` (N, 4, 4) at every node for positioner angles theta (N, m)."""
+    pos = cell.positioner
+    T_wp = cell.T_world_temp @ forward_kinematics(pos.dh, theta, pos.T_last_pbase)
+    return T_wp @ prog.T_pbase_needle
 
 
 class _Cost:
@@ -287,6 +338,8 @@ class _Cost:
         # retimed transitions: their estimated duration is a cost (the cycle time)
         pos = cell.positioner
         self.v_all = np.concatenate([arm.velocity, pos.max_velocity])
+        self.a_all = np.concatenate([arm_acceleration_limits(cell, arm.n),
+                                     pos.acceleration_limits])
         self.retimed = []
         for i, s in enumerate(cell.segments):
             if isinstance(s, TransitionSegment) and s.duration_auto:
@@ -298,9 +351,7 @@ class _Cost:
 
     # -------------------------------------------------------------- kinematics
     def targets(self, theta: np.ndarray) -> np.ndarray:
-        pos = self.cell.positioner
-        T_wp = self.cell.T_world_temp @ forward_kinematics(pos.dh, theta, pos.T_last_pbase)
-        return T_wp @ self.prog.T_pbase_needle
+        return _needle_targets(self.cell, self.prog, theta)
 
     def twists(self, theta: np.ndarray, p_needle: np.ndarray) -> np.ndarray:
         """Needle twist per unit positioner angle, world, (N, 6, m)."""
@@ -315,11 +366,13 @@ class _Cost:
         X[:, 3:, :] = np.swapaxes(z, 1, 2)
         return X
 
-    def solve(self, theta: np.ndarray) -> tuple[np.ndarray, bool]:
+    def solve(self, theta: np.ndarray):
+        """IK at every node from the last accepted joints: (q, good, (J, T, z))."""
         T = self.targets(theta)
-        q, ok, _ = self.arm.solve(T, self.q, max_iter=25, tol_pos=1e-10, tol_rot=1e-10)
+        q, ok, _, jac = self.arm.solve(T, self.q, max_iter=25, tol_pos=1e-10, tol_rot=1e-10,
+                                       with_jacobian=True)
         good = bool(ok.all()) and float(np.abs(q - self.q).max()) < _BRANCH_JUMP
-        return q, good
+        return q, good, jac
 
     # -------------------------------------------------------------- the cost
     def terms(self, q: np.ndarray, theta: np.ndarray, *, gradient: bool, jac=None):
@@ -368,20 +421,26 @@ class _Cost:
         return terms, gq, gth
 
     def _cycle(self, q, theta, gq, gth, p: float = 8.0, eps: float = 1e-4):
-        """Estimated duration of each retimed transition: the p-norm over the joints of
-        their path length over their speed limit (a smooth lower bound of the time at full
-        speed); adds its gradient to gq, gth in place."""
+        """Estimated duration of each retimed transition; adds its gradient to gq, gth in
+        place.
+
+        Per joint, its path length L over the transition moved at its speed and
+        acceleration limits, ``T_j = sqrt((L/v)^2 + 4 L/a)`` (s): ``2 sqrt(L/a)`` for a
+        short move that never reaches full speed, about ``L/v`` for a long one; the
+        transition's estimate is the p-norm over the joints (a smooth maximum)."""
         total, times = 0.0, []
         k = q.shape[1]
+        v, acc = self.v_all, self.a_all
         for idx, w_c in self.retimed:
             X = np.column_stack([q[idx], theta[idx]])
             d = np.diff(X, axis=0)
             a = np.sqrt(d ** 2 + eps ** 2)                   # smooth |d|
-            L = a.sum(axis=0) / self.v_all                   # (k + m,) s at full speed
-            T = float(np.sum(L ** p) ** (1.0 / p))
+            L = a.sum(axis=0)                                # (k + m,) rad
+            Tj = np.sqrt((L / v) ** 2 + 4.0 * L / acc)
+            T = float(np.sum(Tj ** p) ** (1.0 / p))
             total += w_c * T
             times.append(T)
-            dT_dL = (L / T) ** (p - 1) / self.v_all
+            dT_dL = (Tj / T) ** (p - 1) * (L / v ** 2 + 2.0 / acc) / Tj
             g = dT_dL[None, :] * d / a                       # d T / d (X[i+1] - X[i])
             gX = np.zeros_like(X)
             gX[1:] += g
@@ -428,7 +487,7 @@ class _Cost:
             return self._out
         self.evaluations += 1
         theta = self.model.theta(c)
-        q, good = self.solve(theta)
+        q, good, (J, T, z) = self.solve(theta)
         sew = self.prog.sewing
         if not good:
             self.failures += 1
@@ -437,11 +496,11 @@ class _Cost:
             out = (1e6 + 1e3 * float(d @ d), 2e3 * d, np.full(int(sew.sum()), -1.0),
                    np.zeros((int(sew.sum()), len(c))))
         else:
-            J, T, (z, _) = self.arm.jacobian(q)
             terms, gq, gth = self.terms(q, theta, gradient=True, jac=(J, z))
             self.q, self._c_last, self.last = q, c.copy(), terms
             X = self.twists(theta, T[:, :3, 3])
             G = np.linalg.solve(J, X) if J.shape[2] == 6 else np.linalg.pinv(J) @ X
+            self.G = G                       # dq/dtheta (N, k, m) at the accepted point
             gth = gth + np.einsum("nkm,nk->nm", G, gq)
             grad = np.einsum("nmc,nm->c", self.model.M, gth)
             dsig = np.einsum("nk,nkm,nmc->nc", self._dsig[sew], G[sew], self.model.M[sew])
@@ -489,11 +548,31 @@ def _arm(cell: Cell):
     return BatchArm(chain, cell.arm.T_world_base, cell.arm.T_flange_needle)
 
 
-def _follow(arm, T_world_needle: np.ndarray, q_first: np.ndarray) -> tuple[np.ndarray, int]:
-    """IK node by node from q_first, each node warm-started by the previous two.
+def _follow(arm, T_world_needle: np.ndarray, q_first: np.ndarray,
+            stride: int = 4) -> tuple[np.ndarray, int]:
+    """IK along the nodes from q_first, on one branch.
+
+    Every ``stride``-th node is solved in turn (each warm-started by the previous two), then
+    the nodes between in one batch from the interpolated key nodes; where the batch loses a
+    node or jumps branch, node by node instead.
 
     Returns the joints (N, k) and the number of nodes solved before the first failure.
     """
+    N = len(T_world_needle)
+    if stride > 1 and N > 2 * stride:
+        key = np.unique(np.append(np.arange(0, N, stride), N - 1))
+        Qk, solved = _follow_nodes(arm, T_world_needle[key], q_first)
+        if solved == len(key):
+            q0 = CubicSpline(key, Qk, axis=0)(np.arange(N))
+            Q, ok, _ = arm.solve(T_world_needle, q0, tol_pos=1e-10, tol_rot=1e-10)
+            if ok.all() and np.abs(Q - q0).max() < 0.3 and \
+                    np.abs(np.diff(Q, axis=0)).max() < 0.5:
+                return Q, N
+    return _follow_nodes(arm, T_world_needle, q_first)
+
+
+def _follow_nodes(arm, T_world_needle: np.ndarray, q_first: np.ndarray):
+    """IK node by node from q_first, each node warm-started by the previous two."""
     N = len(T_world_needle)
     Q = np.empty((N, arm.n))
     prev = np.asarray(q_first, float)
@@ -538,7 +617,8 @@ def _first_solution(arm, cell: Cell, T: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- main
 def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
-                    start: str = "auto") -> Coordination:
+                    start: str = "auto", lift: bool = True,
+                    transition_budget_s: float | None = None) -> Coordination:
     """Resolve a cell's ``auto`` positioner schedules and ``auto`` transition durations.
 
     Parameters
@@ -581,7 +661,10 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     tick("program")
     if start not in ("auto", "grid", "own"):
         raise ValueError(f"Expected start 'auto', 'grid' or 'own', got {start!r}")
-    c, q, floor = _start(cell, original, prog, model, arm, report, start)
+    budgets = None if transition_budget_s is None else {
+        i: float(transition_budget_s) for i, s in enumerate(cell.segments)
+        if isinstance(s, TransitionSegment) and s.duration_auto}
+    c, q, floor = _start(cell, original, prog, model, arm, report, start, budgets)
     report["timings_s"]["start"] = time.perf_counter() - t0
     tick("start")
     c, q = _optimise(cell, prog, model, arm, c, q, report, floor)
@@ -591,9 +674,90 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     paths: dict = {}
     resolved = _retime(resolved, arm, q, model.theta(c), prog, report, paths)
     report["timings_s"]["retime"] = time.perf_counter() - t0
-    report["timings_s"]["total"] = time.perf_counter() - t0
     tick("retime")
+    if lift:
+        resolved = _lift(cell, resolved, arm, c, q, prog, report, paths)
+        report["timings_s"]["lift"] = time.perf_counter() - t0
+    report["timings_s"]["total"] = time.perf_counter() - t0
+    tick("lift")
     return Coordination(cell=resolved, report=report, paths=paths)
+
+
+def _lift(cell, resolved, arm, c, q, prog, report, paths) -> Cell:
+    """Step 6: the worst sewing posture lifted at the transitions' fixed timing
+    (:mod:`._coordlift`), the transitions retimed for the lifted path; the lifted motion is
+    kept only when its cycle is no longer (within 0.5 %)."""
+    from sewtwin.sim._coordlift import lift_worst_posture
+
+    laws = {i: s.time_law for i, s in enumerate(resolved.segments)
+            if isinstance(s, TransitionSegment) and s.time_law is not None
+            and s.schedule.kind != "auto"}
+    fixed = replace(cell, segments=tuple(
+        replace(s, duration_auto=False, time_law=laws.get(i), duration=prog.durations[i])
+        if isinstance(s, TransitionSegment) else s for i, s in enumerate(cell.segments)))
+    prog2 = _program(fixed, laws=True)
+    model2 = ThetaModel(fixed, prog2)
+    if model2.n_c != len(c):
+        return resolved                       # another layout: nothing to start from
+    q2 = _transfer_joints(arm, model2, c, q, prog, prog2)
+    if q2 is None:
+        report["lift"] = {"skipped": "the arm's joints did not carry over to the timed nodes"}
+        return resolved
+    v_arm = arm.velocity
+    # the limits the retiming kept (raised where the seams' own ends need more)
+    a_arm = np.max([arm_acceleration_limits(cell, arm.n)] +
+                   [p[3][:arm.n] for p in paths.values()], axis=0)
+    margin = min(min(s.schedule.auto.margin_rad if s.schedule.kind == "auto" and
+                     s.schedule.auto is not None else AutoSpec().margin_rad
+                     for s in cell.segments), float(arm.margins(q2).min()))
+    c2, q2, info = lift_worst_posture(fixed, prog2, model2, arm, c, q2, v_arm=v_arm,
+                                      a_arm=a_arm, margin_floor=max(margin, 1e-3))
+    report["lift"] = info
+    if info["sigma_after"] <= info["sigma_before"] + 1e-6:
+        info["kept"] = False
+        return resolved
+    before = {tr["name"]: tr["duration_s"] for tr in report.get("transitions", [])}
+    rep2: dict = {}
+    paths2: dict = {}
+    lifted = _resolve(cell, prog2, model2, c2, q2)
+    try:
+        lifted = _retime(lifted, arm, q2, model2.theta(c2), prog2, rep2, paths2)
+    except (PlanningError, ReachabilityError) as e:
+        info.update(kept=False, reason=str(e))
+        return resolved
+    slower = [tr for tr in rep2.get("transitions", [])
+              if tr["duration_s"] > before.get(tr["name"], np.inf) * 1.005]
+    info["kept"] = not slower
+    if slower:
+        info["reason"] = "retimed longer: " + ", ".join(
+            f"{tr['name']} {tr['duration_s']:.3f} s" for tr in slower)
+        return resolved
+    report["transitions"] = rep2.get("transitions", [])
+    paths.clear()
+    paths.update(paths2)
+    return lifted
+
+
+def _transfer_joints(arm, model2, c, q, prog, prog2):
+    """The arm's joints at the timed program's nodes (N2, k) from those at the reference
+    nodes: seams' nodes are the same, transitions' are interpolated on their reference
+    clock and solved again. None when a node loses the arm or changes branch."""
+    N2 = len(prog2.t)
+    x1 = prog.t.copy()
+    x2 = prog2.t.copy()
+    # one clock on which both programs agree: seams' own times, transitions' reference
+    for p_, x in ((prog, x1), (prog2, x2)):
+        start = 0.0
+        for i, D in enumerate(p_.durations):
+            idx = p_.seg == i
+            x[idx] = start + p_.local[idx]
+            start += D
+    q0 = CubicSpline(x1, q, axis=0)(x2)
+    T = _needle_targets(model2.cell, prog2, model2.theta(c))
+    Q, ok, _ = arm.solve(T, q0, tol_pos=1e-10, tol_rot=1e-10)
+    if not ok.all() or np.abs(Q - q0).max() > _BRANCH_JUMP or len(Q) != N2:
+        return None
+    return Q
 
 
 def _resolve_previous(cell: Cell, prog: _Program) -> Cell:
@@ -611,7 +775,7 @@ def _resolve_previous(cell: Cell, prog: _Program) -> Cell:
     return replace(cell, segments=tuple(segs))
 
 
-def _start(cell, original, prog, model, arm, report, start="auto"):
+def _start(cell, original, prog, model, arm, report, start="auto", budgets=None):
     """A feasible start: the cell's own schedules where they are feasible, else the grid."""
     from sewtwin.sim import _coordgrid
 
@@ -631,7 +795,7 @@ def _start(cell, original, prog, model, arm, report, start="auto"):
     if start == "own":
         raise PlanningError("the cell's own positioner schedule gives no feasible start",
                             file=cell.path, field="segments")
-    grid = _coordgrid.grid_search(cell, prog, model, arm, hint)
+    grid = _coordgrid.grid_search(cell, prog, model, arm, hint, budgets)
     report["grid"] = {"bottleneck_sigma": grid.bottleneck, "sigma_floor": grid.sigma_floor}
     c = model.fit(grid.theta)
     T = _Cost(cell, prog, model, arm).targets(model.theta(c))
@@ -724,7 +888,7 @@ def _slsqp(cell, prog, model, arm, c0, q0, sigma_floor):
 
     fun(x0)
     res = minimize(fun, x0, jac=True, method="SLSQP", bounds=bounds, constraints=cons,
-                   options={"maxiter": 200, "ftol": 1e-9})
+                   options={"maxiter": 200, "ftol": 1e-7})
     if best["x"] is None:
         return None
     c, q = best["x"], best["q"]
@@ -755,9 +919,12 @@ def _retime(cell, arm, q, theta, prog, report, paths=None) -> Cell:
     and a controller execute is a spline through the samples every T, which can pass a
     limit between them (measured on the hat: 6.2 rad/s^2 against 5). So the samples' spline
     (:func:`sewtwin.sim.feasibility.joint_spline`, with the seams' nodes on both sides) is
-    checked too, and the limits tightened by what it passes, until it holds."""
-    from sewtwin.sim.timeopt import time_optimal_law
+    checked too, and the limits tightened by what it passes, until it holds.
 
+    A transition joins its seams at their own speeds and accelerations; where a seam's end
+    already accelerates a joint harder than its limit, no timing can keep the limit there,
+    and that joint's limit is raised to what the ends need (reported as
+    ``limits_raised``)."""
     if not any(isinstance(s, TransitionSegment) and s.duration_auto for s in cell.segments):
         return cell
     # the transitions' lifted paths do not depend on theta: the program's placeholder plan
@@ -766,47 +933,90 @@ def _retime(cell, arm, q, theta, prog, report, paths=None) -> Cell:
     plan = prog.plan
     segs = list(cell.segments)
     pos = cell.positioner
-    a_arm = cell.arm.max_acceleration
-    a_arm = np.full(arm.n, DEFAULT_ARM_ACCELERATION) if a_arm is None else \
-        np.broadcast_to(np.asarray(a_arm, float), (arm.n,)) if len(a_arm) in (1, arm.n) \
-        else None
-    if a_arm is None:
-        raise PlanningError(f"expected 1 or {arm.n} arm acceleration limits, got "
-                            f"{len(cell.arm.max_acceleration)}", file=cell.path,
-                            field="arm.max_acceleration_rad_per_s2")
+    a_arm = arm_acceleration_limits(cell, arm.n)
     vmax = np.concatenate([arm.velocity, pos.max_velocity])
     amax = np.concatenate([a_arm, pos.acceleration_limits])
+    names = list(arm.names) + [f"positioner {j + 1}" for j in range(pos.n_joints)]
     report["transitions"] = []
     for i, s in enumerate(segs):
         if not (isinstance(s, TransitionSegment) and s.duration_auto):
             continue
-        sp = plan.segments[i]
-        D = sp.path.duration
+        D = plan.segments[i].path.duration
         near = np.flatnonzero((prog.seg >= i - 1) & (prog.seg <= i + 1))
         path = _joint_path(cell, arm, plan, i, prog, q, near)
-        v_eff, a_eff = vmax.copy(), amax.copy()
-        for _ in range(8):
+        a_lim, a_ends = _feasible_accelerations(path, D, vmax, amax, cell, i)
+        sol = _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, a_lim, a_ends)
+        segs[i] = replace(s, time_law=sol.law)
+        if paths is not None:
+            paths[i] = (path, D, vmax, a_lim)
+        kind, col = sol.binding.split()
+        entry = {"name": s.name, "reference_duration_s": D, "duration_s": sol.duration,
+                 "binding": f"{names[int(col)]} {kind}", "limit_ratio": sol.ratio}
+        raised = {names[j]: float(a_lim[j]) for j in np.flatnonzero(a_lim > amax)}
+        if raised:
+            entry["limits_raised"] = raised
+        report["transitions"].append(entry)
+    return replace(cell, segments=tuple(segs))
+
+
+def _feasible_accelerations(path, D, vmax, amax, cell, i):
+    """The acceleration limits (d,) a timing of the path can keep: ``amax``, raised for a
+    joint whose seams already need more at the transition's ends (there the timing is
+    pinned to the seams' speed and acceleration); and what the ends need (d,)."""
+    from sewtwin.sim.timeopt import time_optimal_law
+
+    ends = np.concatenate([np.linspace(0.0, 0.1 * D, 41), np.linspace(0.9 * D, D, 41)])
+    need = np.abs(np.asarray(path(ends, 2))).max(axis=0)
+    if np.all(need <= amax):
+        return amax, need
+    # a quarter above what the ends need: room for the samples' spline to be tightened
+    a = np.where(need > amax, 1.25 * need, amax)
+    for _ in range(6):
+        try:
+            time_optimal_law(path, D, vmax, a)
+            return a, need
+        except ValueError:
+            a = np.where(a > amax, a * 1.25, a) if np.any(a > amax) else a * 1.25
+    raise PlanningError(f"transition '{cell.segments[i].name}': no timing keeps the joints "
+                        f"within their speed and acceleration limits, even with the limits "
+                        f"raised to what the seams' ends need ({np.round(a, 3).tolist()} "
+                        f"rad/s^2)", file=cell.path, field=f"segments[{i}].duration_s")
+
+
+def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends):
+    """The time-optimal law, tightened until the spline through its samples (and the seams'
+    nodes either side) keeps the limits too; never below what the ends need (``a_ends``),
+    where no timing can help."""
+    from sewtwin.sim.timeopt import time_optimal_law
+
+    v_eff, a_eff = vmax.copy(), amax.copy()
+    last = np.inf
+    for _ in range(10):
+        try:
             sol = time_optimal_law(path, D, v_eff, a_eff)
-            rv, ra = _sampled_ratios(cell, prog, i, path, sol.law, q, theta, vmax, amax)
-            if max(rv.max(), ra.max()) <= 1.0 + 1e-6:
-                break
+        except ValueError as e:
+            raise PlanningError(f"transition '{cell.segments[i].name}': {e}", file=cell.path,
+                                field=f"segments[{i}].duration_s") from e
+        rv, ra = _sampled_ratios(cell, prog, i, path, sol.law, q, theta, vmax, amax)
+        worst = max(rv.max(), ra.max())
+        pinned = (ra > 1.0 + 1e-6) & (a_eff <= 1.01 * a_ends * (1 + 1e-9))
+        if worst <= 1.0 + 1e-6 or (pinned.any() and rv.max() <= 1.0 + 1e-6 and
+                                   np.all(pinned | (ra <= 1.0 + 1e-6))):
+            # within the limits, or past them only where the seams' ends pin the timing
+            return sol
+        if worst > last - 1e-4:
+            # the column passing its limit does not bind the law (the samples' spline
+            # bends between them on its own): slow every joint instead
+            v_eff, a_eff = v_eff / (worst * 1.002), a_eff / (worst * 1.002) ** 2
+        else:
             # tighten what the samples' spline passes, by a little more than it passes
             v_eff = v_eff / np.where(rv > 1.0, rv * 1.002, 1.0)
             a_eff = a_eff / np.where(ra > 1.0, ra * 1.002, 1.0)
-        else:
-            raise PlanningError(f"transition '{s.name}': its sampled spline keeps passing the "
-                                f"joint limits ({max(rv.max(), ra.max()):.3g} of a limit)",
-                                file=cell.path, field=f"segments[{i}].duration_s")
-        segs[i] = replace(s, time_law=sol.law)
-        if paths is not None:
-            paths[i] = (path, D, vmax, amax)
-        names = list(arm.names) + [f"positioner {j + 1}" for j in range(pos.n_joints)]
-        kind, col = sol.binding.split()
-        report["transitions"].append({"name": s.name, "reference_duration_s": D,
-                                      "duration_s": sol.duration,
-                                      "binding": f"{names[int(col)]} {kind}",
-                                      "limit_ratio": sol.ratio})
-    return replace(cell, segments=tuple(segs))
+        a_eff = np.maximum(a_eff, 1.01 * a_ends)
+        last = worst
+    raise PlanningError(f"transition '{cell.segments[i].name}': its sampled spline keeps "
+                        f"passing the joint limits ({worst:.4f} of a limit)", file=cell.path,
+                        field=f"segments[{i}].duration_s")
 
 
 def _sampled_ratios(cell, prog, i, path, law, q, theta, vmax, amax):
@@ -846,13 +1056,20 @@ def _joint_path(cell, arm, plan, i, prog, q, near, per_second: int = 50):
     D = sp.path.duration
     n = max(20, int(math.ceil(D * per_second)))
     tau = np.linspace(0.0, D, n + 1)
-    sched = resolve_schedules(cell, [p.duration for p in plan.segments])[i]
+    # every schedule on its own (reference) clock
+    unlawed = replace(cell, segments=tuple(
+        replace(s, time_law=None) if isinstance(s, TransitionSegment) else s
+        for s in cell.segments))
+    sched = resolve_schedules(unlawed, prog.durations)[i]
     theta = sched.at(tau, D)
     pos = cell.positioner
     T_pn = transforms_from_poses(sp.path.position(tau), sp.path.orientation(tau))
     T = cell.T_world_temp @ forward_kinematics(pos.dh, theta, pos.T_last_pbase) @ T_pn
-    t0 = prog.t[prog.seg == i - 1][-1]          # the transition's start on the program clock
-    q0 = CubicSpline(prog.t[near], q[near], axis=0)(t0 + tau)
+    # the nodes around it on the reference clock of the transition (0 at its start)
+    t0 = prog.t[prog.seg == i - 1][-1]
+    x = np.where(prog.seg[near] == i - 1, prog.t[near] - t0,
+                 np.where(prog.seg[near] == i, prog.local[near], D + prog.local[near]))
+    q0 = CubicSpline(x, q[near], axis=0)(tau)
     Q, ok, _ = arm.solve(T, q0, tol_pos=1e-10, tol_rot=1e-10)
     if not ok.all() or np.abs(np.diff(Q, axis=0)).max() > 0.5:
         Q, solved = _follow(arm, T, q0[0])

@@ -144,13 +144,15 @@ def time_optimal_law(path, S: float, vmax, amax, *, sd_start: float = 1.0,
     # the limits hold at the collocation points; between them a binding limit may be
     # passed by a little: tighten what the dense check finds over and solve again
     v_eff, a_eff = vmax.copy(), amax.copy()
-    for _ in range(4):
+    for _ in range(8):
         sol = _solve(path, S, v_eff, a_eff, sd_start, sd_end, n_spans, per_span)
         rv, ra = _ratios(path, sol.law, vmax, amax)
         if max(rv.max(), ra.max()) <= 1.0 + 1e-9:
             break
-        v_eff = v_eff / np.maximum(rv, 1.0) ** 1.02
-        a_eff = a_eff / np.maximum(ra, 1.0) ** 1.02
+        # twice the overshoot and a hair more: the new profile moves the peak between
+        # other collocation points, so tightening by the overshoot alone creeps up on it
+        v_eff = v_eff / np.where(rv > 1.0, rv ** 2 * 1.0005, 1.0)
+        a_eff = a_eff / np.where(ra > 1.0, ra ** 2 * 1.0005, 1.0)
     ratio, binding = path_limits_ratio(path, sol.law, vmax, amax)
     if ratio > 1.0 + 1e-6:
         raise ValueError(f"no timing keeps the path within its limits ({binding} at "
