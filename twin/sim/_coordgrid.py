@@ -257,7 +257,7 @@ class GridResult:
     sigma_floor: float
 
 
-def grid_search(cell, prog, model, arm, hint=None, budgets=None) -> GridResult:
+def grid_search(cell, prog, model, arm, hint=None, budgets=None, keep=None) -> GridResult:
     """The cheapest positioner motion on the grid among those that stay far from
     singularities.
 
@@ -303,10 +303,11 @@ def grid_search(cell, prog, model, arm, hint=None, budgets=None) -> GridResult:
     bottleneck = _bottleneck(prog, stages, steps)
     if bottleneck < 0:
         _unreachable(cell, stages)
-    floor = KEEP * bottleneck
-    for st in stages:
-        if prog.sewing[st.node]:
-            st.cost = np.where(st.sigma >= floor, st.cost, np.inf)
+    floor = (KEEP if keep is None else keep) * bottleneck
+    if floor > 0:
+        for st in stages:
+            if prog.sewing[st.node]:
+                st.cost = np.where(st.sigma >= floor, st.cost, np.inf)
     path = _cheapest(stages, steps)
     theta_st = np.array([st.cands[j] for st, j in zip(stages, path)])
     theta = model.theta(np.zeros(model.n_c)).copy()

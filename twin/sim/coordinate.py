@@ -188,7 +188,7 @@ def apply_positioner_option(cell: Cell, option: str | None, progress=None):
     if not every and not needs_coordination(cell):
         return cell, None
     co = coordinate_cell(cell, every_segment=every, progress=progress,
-                         start="grid" if option == "max-min" else "auto")
+                         start="max-min" if option == "max-min" else "grid")
     return co.cell, co.report
 
 
@@ -617,7 +617,7 @@ def _first_solution(arm, cell: Cell, T: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- main
 def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
-                    start: str = "auto", lift: bool = True,
+                    start: str = "grid", lift: bool = True,
                     transition_budget_s: float | None = None) -> Coordination:
     """Resolve a cell's ``auto`` positioner schedules and ``auto`` transition durations.
 
@@ -629,10 +629,17 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
         (:func:`make_auto`).
     progress : callable(str), optional
         Called with the name of each finished step.
-    start : {"auto", "grid", "own"}
-        The optimiser's start: ``auto`` the cell's own schedules where they give a feasible
-        start, else the grid search; ``grid`` always the grid search; ``own`` only the
-        cell's schedules (for comparisons).
+    start : {"grid", "max-min", "own"}
+        The optimiser's start: ``grid`` the grid search's cheapest motion (``auto``);
+        ``max-min`` its cheapest among the motions keeping every sewing stage within 95 %
+        of the best worst-case singular value, which the optimiser then keeps as a floor
+        (``--positioner max-min``); ``own`` the cell's own schedules (for comparisons).
+    lift : bool
+        Finally lift the worst sewing posture at the transitions' fixed timing
+        (:mod:`._coordlift`).
+    transition_budget_s : float, optional
+        The grid search limits every retimed transition's positioner steps to what this
+        many seconds allow (``bench/bench_pareto.py`` sweeps it).
 
     Returns
     -------
@@ -659,8 +666,8 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     model = ThetaModel(cell, prog)
     report["timings_s"]["program"] = time.perf_counter() - t0
     tick("program")
-    if start not in ("auto", "grid", "own"):
-        raise ValueError(f"Expected start 'auto', 'grid' or 'own', got {start!r}")
+    if start not in ("grid", "max-min", "own"):
+        raise ValueError(f"Expected start 'grid', 'max-min' or 'own', got {start!r}")
     budgets = None if transition_budget_s is None else {
         i: float(transition_budget_s) for i, s in enumerate(cell.segments)
         if isinstance(s, TransitionSegment) and s.duration_auto}
@@ -775,38 +782,41 @@ def _resolve_previous(cell: Cell, prog: _Program) -> Cell:
     return replace(cell, segments=tuple(segs))
 
 
-def _start(cell, original, prog, model, arm, report, start="auto", budgets=None):
-    """A feasible start: the cell's own schedules where they are feasible, else the grid."""
+def _start(cell, original, prog, model, arm, report, start="grid", budgets=None):
+    """A feasible start (coefficients, joints) and the singular-value floor to keep.
+
+    ``grid``: the grid search's cheapest motion; ``max-min``: its cheapest among those that
+    keep every sewing stage within ``KEEP`` of the best worst case (that floor is kept);
+    ``own``: the cell's own schedules."""
     from sewtwin.sim import _coordgrid
 
     hint = _own_theta(original, prog)
-    theta_own = hint if start != "grid" else None
-    if theta_own is not None:
-        c = model.fit(theta_own)
-        T = _Cost(cell, prog, model, arm).targets(model.theta(c))
-        try:
-            q0 = _first_solution(arm, cell, T[0])
-            Q, solved = _follow(arm, T, q0)
-        except ReachabilityError:
-            solved = 0
-        if solved == len(T) and np.all((Q >= arm.lower) & (Q <= arm.upper)):
-            report["start"] = "the cell's own schedule"
-            return c, Q, None
     if start == "own":
+        if hint is not None:
+            c = model.fit(hint)
+            T = _needle_targets(cell, prog, model.theta(c))
+            try:
+                Q, solved = _follow(arm, T, _first_solution(arm, cell, T[0]))
+            except ReachabilityError:
+                solved = 0
+            if solved == len(T) and np.all((Q >= arm.lower) & (Q <= arm.upper)):
+                report["start"] = "the cell's own schedule"
+                return c, Q, None
         raise PlanningError("the cell's own positioner schedule gives no feasible start",
                             file=cell.path, field="segments")
-    grid = _coordgrid.grid_search(cell, prog, model, arm, hint, budgets)
+    floor_share = _coordgrid.KEEP if start == "max-min" else 0.0
+    grid = _coordgrid.grid_search(cell, prog, model, arm, hint, budgets, floor_share)
     report["grid"] = {"bottleneck_sigma": grid.bottleneck, "sigma_floor": grid.sigma_floor}
     c = model.fit(grid.theta)
-    T = _Cost(cell, prog, model, arm).targets(model.theta(c))
+    T = _needle_targets(cell, prog, model.theta(c))
     Q2, solved = _follow(arm, T, grid.q_first)
     if solved < len(T):
         raise ReachabilityError(
             f"no positioner motion found that keeps the arm on its path: after the grid "
             f"search the spline loses the arm at node {solved} (segment "
             f"'{cell.segments[prog.seg[solved]].name}')", file=cell.path, field="segments")
-    report["start"] = "grid search"
-    return c, Q2, grid.sigma_floor
+    report["start"] = "grid search" + (" (max-min)" if floor_share else "")
+    return c, Q2, (grid.sigma_floor if floor_share else None)
 
 
 def _own_theta(cell: Cell, prog: _Program) -> np.ndarray | None:
