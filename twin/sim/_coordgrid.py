@@ -31,7 +31,7 @@ from sewtwin.positioner import forward_kinematics
 __all__ = ["grid_search", "GridResult", "MAX_STATES", "STAGE_SPACING_S", "KEEP"]
 
 #: Candidate positioner states per stage (the grid over the positioner's range).
-MAX_STATES = 1200
+MAX_STATES = 1400
 #: Time between two stages along a segment (s).
 STAGE_SPACING_S = 0.5
 #: Fraction of the positioner's speed limit a step between stages may use (the rest is
@@ -40,18 +40,65 @@ SPEED_SHARE = 0.8
 #: The cheapest sequence keeps every sewing stage's sigma at least this share of the best
 #: worst case (the bottleneck).
 KEEP = 0.95
-_TOL = 1e-8
+_TOL = 1e-7
 
 
 def _grid(lower, upper, max_states: int) -> tuple[list[np.ndarray], np.ndarray]:
-    r = np.asarray(upper, float) - np.asarray(lower, float)
+    """Grid axes over the positioner's ranges and their mesh (S, m), rad.
+
+    Points per joint in proportion to its range, their product about ``max_states``. A
+    joint whose range spans more than a turn gets a step dividing 2 pi, aligned to 0, so
+    that its angles a turn apart are grid points alike (the positioner's pose repeats every
+    turn: :func:`_turn_keys` solves the arm once for them)."""
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    r = upper - lower
     m = len(r)
-    # points per joint in proportion to its range, their product about max_states
     scale = (max_states / np.prod(r)) ** (1.0 / m)
     n = np.maximum(3, np.floor(r * scale)).astype(int)
-    axes = [np.linspace(lo, hi, k) for lo, hi, k in zip(lower, upper, n)]
+    axes = []
+    for lo, hi, k in zip(lower, upper, n):
+        if hi - lo > 2.0 * math.pi + 1e-9:
+            h = 2.0 * math.pi / max(3, round(2.0 * math.pi * (k - 1) / (hi - lo)))
+            axes.append(h * np.arange(math.ceil(lo / h - 1e-9), math.floor(hi / h + 1e-9) + 1))
+        else:
+            axes.append(np.linspace(lo, hi, k))
     mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, m)
     return axes, mesh
+
+
+def _turn_keys(axes, mesh) -> np.ndarray:
+    """Per grid point (S,): the index of its pose class, the same for points a whole turn
+    apart on a joint of more than a turn (their positioner poses are one)."""
+    cols = []
+    for j, a in enumerate(axes):
+        h = a[1] - a[0]
+        if a[-1] - a[0] >= 2.0 * math.pi - 1e-9 and \
+                abs(2.0 * math.pi / h - round(2.0 * math.pi / h)) < 1e-6:
+            per = int(round(2.0 * math.pi / h))
+            cols.append(np.mod(np.round(mesh[:, j] / h).astype(int), per))
+        else:
+            cols.append(np.round((mesh[:, j] - a[0]) / h).astype(int))
+    return np.unique(np.column_stack(cols), axis=0, return_inverse=True)[1].ravel()
+
+
+class _Turns:
+    """The grid's pose classes: solve one point of a class, copy to the others."""
+
+    def __init__(self, key: np.ndarray) -> None:
+        self.key = key
+        _, self.rep, self.inv = np.unique(key, return_index=True, return_inverse=True)
+        self.inv = self.inv.ravel()
+
+    def spread(self, idx: np.ndarray, q: np.ndarray, ok: np.ndarray, tried: np.ndarray):
+        """Copy the solutions at ``idx`` to the untried points of their classes (in place)."""
+        if not len(idx):
+            return
+        n_keys = len(self.rep)
+        src = np.full(n_keys, -1)
+        src[self.key[idx]] = idx
+        to = np.flatnonzero(~tried & (src[self.key] >= 0))
+        q[to], ok[to] = q[src[self.key[to]]], ok[src[self.key[to]]]
+        tried[to] = True
 
 
 def _shift(shape, offset) -> tuple[np.ndarray, np.ndarray]:
@@ -138,15 +185,23 @@ def _seed(arm, cell, T: np.ndarray, order: np.ndarray, q_from) -> tuple[int, np.
 
 
 def _solve_stage(arm, cell, prog, st: _Stage, prev: _Stage | None, shape,
-                 hint=None) -> None:
-    """IK for every candidate of a stage, each kept on the branch of its warm start."""
+                 hint=None, turns: _Turns | None = None) -> None:
+    """IK for every candidate of a stage, each kept on the branch of its warm start (one
+    solve per pose class of ``turns``, copied to the class)."""
     T = _targets(cell, prog, st.node, st.cands)
     S = len(st.cands)
     q = np.zeros((S, arm.n))
     ok = np.zeros(S, bool)
+    tried = np.zeros(S, bool)
+    turns = turns if st.grid else None
     if prev is not None and prev.grid and st.grid:
-        q, ok, _ = arm.solve(T, prev.q, tol_pos=_TOL, tol_rot=_TOL, max_iter=15)
-        ok &= prev.ok & (np.abs(q - prev.q).max(axis=1) < 0.5)
+        idx = np.arange(S) if turns is None else turns.rep
+        qi, oki, _ = arm.solve(T[idx], prev.q[idx], tol_pos=_TOL, tol_rot=_TOL, max_iter=15)
+        q[idx] = qi
+        ok[idx] = oki & prev.ok[idx] & (np.abs(qi - prev.q[idx]).max(axis=1) < 0.5)
+        tried[idx] = True
+        if turns is not None:
+            turns.spread(idx, q, ok, tried)
     if not ok.any():
         if prev is not None and prev.ok.any():
             best = int(np.argmin(np.where(prev.ok, prev.cost, np.inf)))
@@ -158,17 +213,20 @@ def _solve_stage(arm, cell, prog, st: _Stage, prev: _Stage | None, shape,
         # the nearest candidates first, then a spread over the whole grid
         order = np.concatenate([near[:24], near[24::max(1, len(near) // 48)]])
         c0, q0 = _seed(arm, cell, T, order, q_from)
+        tried[:] = False
         if c0 >= 0:
             q[c0], ok[c0] = q0, True
     if st.grid:
-        _flood(arm, T, q, ok, shape)
+        _flood(arm, T, q, ok, shape, turns)
     st.q, st.ok = q, ok
 
 
-def _flood(arm, T, q, ok, shape) -> None:
+def _flood(arm, T, q, ok, shape, turns: _Turns | None = None) -> None:
     """Solve unsolved grid points from solved axis neighbours, wave by wave (in place)."""
     m = len(shape)
     tried = ok.copy()
+    if turns is not None:
+        turns.spread(np.flatnonzero(ok), q, ok, tried)
     offsets = [tuple(d if a == ax else 0 for a in range(m)) for ax in range(m) for d in (-1, 1)]
     pairs = [_shift(shape, o) for o in offsets]
     while True:
@@ -179,11 +237,15 @@ def _flood(arm, T, q, ok, shape) -> None:
         front = np.flatnonzero(src >= 0)
         if not len(front):
             return
+        if turns is not None:                         # one point per pose class
+            front = front[np.unique(turns.key[front], return_index=True)[1]]
         qf, okf, _ = arm.solve(T[front], q[src[front]], tol_pos=_TOL, tol_rot=_TOL,
                                max_iter=15)
         okf &= np.abs(qf - q[src[front]]).max(axis=1) < 0.5
         q[front], ok[front] = qf, okf
         tried[front] = True
+        if turns is not None:
+            turns.spread(front, q, ok, tried)
 
 
 def _node_cost(arm, st: _Stage, spec: AutoSpec, weight: float, n_world):
@@ -298,7 +360,7 @@ def grid_search(cell, prog, model, arm, hint=None, budgets=None, keep=None) -> G
     stages = _stages(cell, prog, mesh)
     specs = {i: (s.schedule.auto or AutoSpec()) if s.schedule.kind == "auto" else AutoSpec()
              for i, s in enumerate(cell.segments)}
-    _evaluate(cell, prog, arm, stages, specs, shape, hint)
+    _evaluate(cell, prog, arm, stages, specs, shape, hint, _Turns(_turn_keys(axes, mesh)))
     steps = _step_sets(cell, prog, arm, stages, specs, shape, h, budgets or {})
     bottleneck = _bottleneck(prog, stages, steps)
     if bottleneck < 0:
@@ -324,13 +386,13 @@ def grid_search(cell, prog, model, arm, hint=None, budgets=None, keep=None) -> G
                       sigma_floor=float(floor))
 
 
-def _evaluate(cell, prog, arm, stages, specs, shape, hint=None) -> None:
+def _evaluate(cell, prog, arm, stages, specs, shape, hint=None, turns=None) -> None:
     """IK, node costs and singular values of every candidate of every stage (in place)."""
     pos = cell.positioner
     prev = None
     for k, st in enumerate(stages):
         _solve_stage(arm, cell, prog, st, prev, shape,
-                     None if hint is None else hint[st.node])
+                     None if hint is None else hint[st.node], turns)
         t = prog.t[st.node]
         span = 0.5 * ((prog.t[stages[k + 1].node] - t if k + 1 < len(stages) else 0.0)
                       + (t - prog.t[stages[k - 1].node] if k else 0.0))

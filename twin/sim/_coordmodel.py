@@ -31,6 +31,10 @@ __all__ = ["ThetaModel", "KNOT_SPACING_S", "TRANSITION_KNOT_SPACING_S", "SumCurv
 KNOT_SPACING_S = 1.0
 #: Knot spacing (s, reference time) of an auto transition's interior bumps.
 TRANSITION_KNOT_SPACING_S = 0.5
+#: A transition's positions are bounded at its nodes this far inside the positioner's
+#: range (rad): between nodes (0.1 s apart, more of the reference clock once retimed) the
+#: curve can bulge by about a (dt/2)^2 / 2, a few thousandths at 2 rad/s^2.
+TRANSITION_ROOM_RAD = 0.02
 
 
 def _clamped_knots(duration: float, spacing: float) -> np.ndarray:
@@ -263,7 +267,8 @@ class ThetaModel:
                     rhs.extend([np.full(len(Dk), lim)] * 2)
         for i, (idx, (M1, b1), (M2, b2)) in self.transition_derivs.items():
             Mt, bt = self.M[idx], self.b[idx]
-            terms = [(Mt, bt, lo, hi)]
+            # bounded at the nodes, with room for the curve between them
+            terms = [(Mt, bt, lo + TRANSITION_ROOM_RAD, hi - TRANSITION_ROOM_RAD)]
             if i not in retimed:
                 v_t, a_t = transition_share * vmax, transition_share * amax
                 terms += [(M1, b1, -v_t, v_t), (M2, b2, -a_t, a_t)]

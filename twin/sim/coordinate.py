@@ -67,6 +67,9 @@ ACCEL_REF = 1.0
 NORMAL_REF_RAD = 0.1
 #: An IK step this large (rad) between two cost evaluations at one node is a branch change.
 _BRANCH_JUMP = 1.0
+#: SLSQP iterations on the posture cost (it converges in 55-65 on the example cells; 30
+#: left the tilt-rotate transition 2 % longer).
+COST_ITERATIONS = 80
 
 
 def arm_acceleration_limits(cell: Cell, k: int) -> np.ndarray:
@@ -898,7 +901,7 @@ def _slsqp(cell, prog, model, arm, c0, q0, sigma_floor):
 
     fun(x0)
     res = minimize(fun, x0, jac=True, method="SLSQP", bounds=bounds, constraints=cons,
-                   options={"maxiter": 200, "ftol": 1e-7})
+                   options={"maxiter": COST_ITERATIONS, "ftol": 1e-7})
     if best["x"] is None:
         return None
     c, q = best["x"], best["q"]
