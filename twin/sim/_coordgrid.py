@@ -195,10 +195,14 @@ def _solve_stage(arm, cell, prog, st: _Stage, prev: _Stage | None, shape,
     tried = np.zeros(S, bool)
     turns = turns if st.grid else None
     if prev is not None and prev.grid and st.grid:
+        # warm starts only where the previous stage had a solution; the flood tries the
+        # rest from their neighbours
         idx = np.arange(S) if turns is None else turns.rep
-        qi, oki, _ = arm.solve(T[idx], prev.q[idx], tol_pos=_TOL, tol_rot=_TOL, max_iter=15)
+        idx = idx[prev.ok[idx]]
+        qi, oki, _ = arm.solve(T[idx], prev.q[idx], tol_pos=_TOL, tol_rot=_TOL, max_iter=12,
+                               patience=4)
         q[idx] = qi
-        ok[idx] = oki & prev.ok[idx] & (np.abs(qi - prev.q[idx]).max(axis=1) < 0.5)
+        ok[idx] = oki & (np.abs(qi - prev.q[idx]).max(axis=1) < 0.5)
         tried[idx] = True
         if turns is not None:
             turns.spread(idx, q, ok, tried)
@@ -240,7 +244,7 @@ def _flood(arm, T, q, ok, shape, turns: _Turns | None = None) -> None:
         if turns is not None:                         # one point per pose class
             front = front[np.unique(turns.key[front], return_index=True)[1]]
         qf, okf, _ = arm.solve(T[front], q[src[front]], tol_pos=_TOL, tol_rot=_TOL,
-                               max_iter=15)
+                               max_iter=12, patience=4)
         okf &= np.abs(qf - q[src[front]]).max(axis=1) < 0.5
         q[front], ok[front] = qf, okf
         tried[front] = True
@@ -273,6 +277,9 @@ def _edges(a: _Stage, b: _Stage, dt: float, shape, h, vmax, v_arm, w_speed: floa
            w_cycle: float):
     """Yield (dst, src, cost) arrays of the allowed steps from stage a to stage b."""
     def cost(src, dst):
+        # only between candidates that both have a solution
+        live = np.isfinite(a.cost[src]) & np.isfinite(b.cost[dst])
+        src, dst = src[live], dst[live]
         dth = b.cands[dst] - a.cands[src]
         dq = b.q[dst] - a.q[src]
         ok = np.all(np.abs(dth) <= SPEED_SHARE * vmax * dt + 1e-12, axis=1)
@@ -281,17 +288,17 @@ def _edges(a: _Stage, b: _Stage, dt: float, shape, h, vmax, v_arm, w_speed: floa
         if w_cycle:
             c = c + w_cycle * np.maximum(np.max(np.abs(dth) / vmax, axis=1),
                                          np.max(np.abs(dq) / v_arm, axis=1))
-        return np.where(ok, c, np.inf)
+        return dst[ok], src[ok], c[ok]
 
     if a.grid and b.grid:
         reach = np.floor(SPEED_SHARE * vmax * dt / h + 1e-9).astype(int)
         for off in itertools.product(*[range(-r, r + 1) for r in reach]):
             dst, src = _shift(shape, off)
-            yield dst, src, cost(src, dst)
+            yield cost(src, dst)
     else:
         Sa, Sb = len(a.cands), len(b.cands)
         src, dst = np.repeat(np.arange(Sa), Sb), np.tile(np.arange(Sb), Sa)
-        yield dst, src, cost(src, dst)
+        yield cost(src, dst)
 
 
 @dataclass
@@ -421,11 +428,7 @@ def _step_sets(cell, prog, arm, stages, specs, shape, h, budgets=None) -> list:
         w_speed = specs[b.seg].weights["speed"]
         steps = [(d, s_, c) for d, s_, c in _edges(a, b, dt, shape, h, vmax, arm.velocity,
                                                    w_speed, w_cycle)]
-        dst = np.concatenate([x[0] for x in steps])
-        src = np.concatenate([x[1] for x in steps])
-        cost = np.concatenate([x[2] for x in steps])
-        keep = np.isfinite(cost)
-        out.append((dst[keep], src[keep], cost[keep]))
+        out.append(tuple(np.concatenate([x[j] for x in steps]) for j in range(3)))
     return out
 
 
