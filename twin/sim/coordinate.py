@@ -372,7 +372,7 @@ class _Cost:
     def solve(self, theta: np.ndarray):
         """IK at every node from the last accepted joints: (q, good, (J, T, z))."""
         T = self.targets(theta)
-        q, ok, _, jac = self.arm.solve(T, self.q, max_iter=25, tol_pos=1e-10, tol_rot=1e-10,
+        q, ok, _, jac = self.arm.solve(T, self.q, max_iter=25, tol_pos=1e-9, tol_rot=1e-9,
                                        with_jacobian=True)
         good = bool(ok.all()) and float(np.abs(q - self.q).max()) < _BRANCH_JUMP
         return q, good, jac
@@ -824,8 +824,9 @@ def _start(cell, original, prog, model, arm, report, start="grid", budgets=None)
 
 def _own_theta(cell: Cell, prog: _Program) -> np.ndarray | None:
     """theta (N, m) at every node from the cell's hand-written schedules (None when a
-    segment has none)."""
-    from sewtwin.plan import make_plan
+    segment has none): the planner's own schedules on the program's clock (the nodes do not
+    depend on theta)."""
+    from sewtwin.plan import resolve_schedules
 
     if any(s.schedule.kind == "auto" for s in cell.segments):
         return None
@@ -833,10 +834,14 @@ def _own_theta(cell: Cell, prog: _Program) -> np.ndarray | None:
         replace(s, duration_auto=False, time_law=None) if isinstance(s, TransitionSegment)
         else s for s in cell.segments))
     try:
-        theta = make_plan(fixed).trajectory.theta
+        scheds = resolve_schedules(fixed, prog.durations)
     except PlanningError:
         return None
-    return theta if theta.shape == (len(prog.t), cell.positioner.n_joints) else None
+    theta = np.empty((len(prog.t), cell.positioner.n_joints))
+    for i, sched in enumerate(scheds):
+        idx = prog.seg == i
+        theta[idx] = sched.at(prog.local[idx], prog.durations[i])
+    return theta
 
 
 def _optimise(cell, prog, model, arm, c0, q0, report, sigma_floor=None):
@@ -901,7 +906,7 @@ def _slsqp(cell, prog, model, arm, c0, q0, sigma_floor):
 
     fun(x0)
     res = minimize(fun, x0, jac=True, method="SLSQP", bounds=bounds, constraints=cons,
-                   options={"maxiter": COST_ITERATIONS, "ftol": 1e-7})
+                   options={"maxiter": COST_ITERATIONS, "ftol": 1e-5})
     if best["x"] is None:
         return None
     c, q = best["x"], best["q"]
