@@ -2,24 +2,34 @@
 
 Order of work, and why:
 
-1. :meth:`Streamer.prepare` resamples the trajectory to the controller period (PCHIP, no
-   overshoot), checks every command against the joint position, velocity and acceleration
-   limits and the bus load against ``max_bus_load`` -- all before the bus is touched, so a
-   refused plan sends nothing.
+1. :meth:`Streamer.prepare` builds one value per axis of the protocol (arm joints, positioner
+   joints, the needle shaft from :mod:`sewtwin.drivers.needle`; :func:`stream_values`),
+   refuses samples outside the position limits and plans longer than ``max_commands`` before
+   allocating, resamples to the controller period (PCHIP, no overshoot; the needle shaft
+   evaluated exactly), checks every command against every axis's position, velocity and
+   acceleration limits and what its frame can carry, and the bus load against
+   ``max_bus_load`` -- all before the bus is touched, so a refused plan sends nothing.
 2. :meth:`Streamer.run` brings the controller up (protocol set-up), checks that it stands at
-   the first command, then sends one command per period on absolute deadlines
-   (``t0 + i * period``; sleep until ``spin_s`` before the deadline, then spin, releasing the
-   GIL so an in-process mock keeps running). Each period it first drains the receive queue and
-   evaluates every watchdog: E2E errors, feedback acknowledgement lag, heartbeat timeout,
-   following error, actual joint limits, controller fault/e-stop/reboot, send errors, bus-off.
+   the first command, then works period by period on absolute deadlines
+   (``t0 + i * period``, on a :mod:`sewtwin.drivers.clock` clock: real, or simulated in
+   tests). Each period it first drains the receive queue and evaluates every watchdog: E2E
+   errors, the log writer, feedback acknowledgement lag, heartbeat timeout, following error,
+   actual limits, controller fault/e-stop/reboot, send errors, bus-off. Then the deadline
+   policy: a period reached more than ``miss_fraction`` late is missed -- skipped
+   (unbuffered: its sample is never sent, the next one carries its own time) or absorbed
+   (a controller-side buffer of K samples, dbc); more than ``max_misses`` (+ K) in a row is
+   a controlled stop. Frames are never sent late back to back; with a buffer the host keeps
+   K samples ahead and catches up by at most one extra set every second period.
 3. On a fault it sends nothing but the hold/stop sequence: a synchronised deceleration ramp
-   within the acceleration limits (when the controller still follows and the bus works) and
-   the protocol's stop frames. :class:`StreamResult` gives the reason and the last sample the
-   controller acknowledged; :meth:`Streamer.resume` continues from there with a quintic move
-   from the held position into the plan's own state (position, velocity, acceleration), so
-   there is no jump.
+   within the acceleration limits (when the controller still follows and the bus works;
+   buffered, only for a user stop -- a fault stop flushes the controller's buffer) and the
+   protocol's stop frames on the next period boundary. :class:`StreamResult` gives the
+   reason and the last sample the controller acknowledged; :meth:`Streamer.resume` continues
+   from there with a quintic move from the held position into the plan's own state
+   (position, velocity, acceleration), so there is no jump.
 
-Every frame sent and received goes to the :class:`sewtwin.drivers.framelog.FrameLog`.
+Every frame sent and received goes to the log (:class:`sewtwin.drivers.framelog.FrameLog`, or
+the hot loop's log pipe, :mod:`sewtwin.drivers.hotloop`), a sent one before it leaves.
 """
 
 from __future__ import annotations
@@ -37,7 +47,8 @@ import numpy as np
 from sewtwin.drivers.bus import bus_load
 from sewtwin.drivers.clock import Clock, RealClock
 from sewtwin.drivers.framelog import FrameLog
-from sewtwin.drivers.protocols import Feedback, Protocol, ProtocolFault, ProtocolWarning, Status
+from sewtwin.drivers.protocols import (BufferStatus, Feedback, Protocol, ProtocolFault,
+                                       ProtocolWarning, Status)
 from sewtwin.drivers.safety import (JointLimits, approach, check_limits, resample, resample_poses,
                             stop_ramp)
 from sewtwin.drivers.safety import retime as retime_fn
@@ -54,7 +65,7 @@ POSE_LIMITS = JointLimits(np.r_[[-5.0] * 3, [-1.0001] * 4], np.r_[[5.0] * 3, [1.
 
 # Faults after which the controller still follows and the bus still works: ramp down.
 _RAMP_KINDS = {"e2e", "feedback-timeout", "heartbeat-loss", "following-error",
-               "limit-violation", "user"}
+               "limit-violation", "user", "deadline"}
 
 
 @dataclass
@@ -88,6 +99,11 @@ class StreamConfig:
         Try SCHED_FIFO for the streaming thread (never required).
     spin_s : float, s
         Spin (instead of sleep) for the last ``spin_s`` before each deadline.
+    max_misses : int
+        Missed periods in a row tolerated before a controlled stop (fault ``deadline``); with a
+        controller-side buffer of K samples, ``max_misses + K``.
+    miss_fraction : float
+        A period is missed when the loop reaches it later than this fraction of a period.
     max_commands : int
         Refuse a plan of more commands than this before allocating it (5 million: 5.5 h at
         250 Hz, 1.4 h at 1 kHz; about 360 MB for nine axes).
@@ -108,6 +124,8 @@ class StreamConfig:
     realtime: bool = False
     spin_s: float = 0.0008
     max_commands: int = 5_000_000
+    max_misses: int = 3
+    miss_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.rate_hz <= 2000.0:
@@ -187,6 +205,15 @@ class StreamResult:
     feedback_log : list of (seq, values, velocities or None)
         Every complete feedback set during the run and the command it acknowledged (for a
         digital shadow).
+    warnings : list of str
+        Warnings received (EMCY warnings...), in order.
+    missed, max_missed_in_a_row : int
+        Periods the loop reached later than ``miss_fraction`` of a period (deadline policy),
+        and the longest run of them.
+    buffer_depth : int
+        Controller-side buffer (dbc buffered mode; 0 otherwise).
+    buffer_min_level, underruns : int or None, int
+        Lowest buffer level the controller reported while streaming, and its underrun count.
     """
 
     completed: bool = False
@@ -207,6 +234,12 @@ class StreamResult:
     realtime: str = "SCHED_OTHER"
     start_feedback: np.ndarray | None = None
     feedback_log: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+    missed: int = 0
+    max_missed_in_a_row: int = 0
+    buffer_depth: int = 0
+    buffer_min_level: int | None = None
+    underruns: int = 0
 
 
 def stream_values(trajectory, protocol: Protocol) -> tuple[np.ndarray, dict]:
@@ -312,7 +345,7 @@ class Streamer:
         else:
             self.limits = POSE_LIMITS
         self._seq = 0
-        self._sent_hist: collections.deque = collections.deque(maxlen=64)
+        self._sent_hist: collections.deque = collections.deque(maxlen=512)
         self._frames_sent = 0
         self._frames_received = 0
         #: Frames logged whose ``send`` raised (they never left).
@@ -321,6 +354,9 @@ class Streamer:
         #: Called as ``sink(seq, actual, command, previous_command)`` for every feedback set
         #: while streaming (from the streaming thread: keep it quick, e.g. a queue put).
         self.feedback_sink: Callable | None = None
+        #: Optional ``() -> None or a signal name``, asked every period (another process's
+        #: stop request, see :mod:`sewtwin.drivers.hotloop`).
+        self.stop_source: Callable | None = None
         #: Called with each warning line (EMCY warnings...) as it arrives.
         self.warning_sink: Callable | None = None
         #: Every warning of this streamer's runs, in order.
@@ -472,6 +508,8 @@ class Streamer:
     def received(self, msg: can.Message) -> list:
         """Log, count and decode one received frame; return its events."""
         self._frames_received += 1
+        if self.clock.simulated:
+            msg.timestamp = self.clock.wall()      # one time base in the log
         if self.log is not None:
             self.log.rx(msg)
         events = self.protocol.decode(msg)
@@ -500,19 +538,22 @@ class Streamer:
         self._boot_id = None
         self._pending: list[_Fault] = []
         self._fb_log: list | None = None
+        self._res: StreamResult | None = None
+        self._feeding = False
+        self._fb_wait: Feedback | None = None
 
     def _absorb(self, ev) -> None:
         """Update the watch state from one event (faults are queued, raised by _check)."""
         if isinstance(ev, Feedback):
             self._last_fb = ev
+            if getattr(self.protocol, "buffer_depth", 0):
+                # Buffered: the 4-bit ACK is ambiguous with many sets in flight; the
+                # STREAM_STATUS that follows names the applied sample (16-bit PLAYED).
+                self._fb_wait = ev
+                return
             seq = self._seq_of_ack(ev.ack)
             if seq is not None:
-                self._last_acked_seq = max(self._last_acked_seq, seq)
-                if self._fb_log is not None:
-                    self._fb_log.append((seq, ev.values, ev.velocities))
-                if self.feedback_sink is not None and self._fb_log is not None:
-                    self.feedback_sink(seq, ev.values, self._command_of(seq),
-                                       self._command_of(seq - 1))
+                self._acked(seq, ev)
         elif isinstance(ev, Status):
             if ev.heartbeat:
                 self._last_hb[ev.source] = self.clock.now()
@@ -531,6 +572,16 @@ class Streamer:
                                                   f"{ev.fault}{axis}"))
         elif isinstance(ev, ProtocolFault):
             self._pending.append(_Fault(ev.kind, ev.detail))
+        elif isinstance(ev, BufferStatus):
+            seq = self._seq_of_played(ev.played)
+            fb, self._fb_wait = self._fb_wait, None
+            if seq is not None and fb is not None:
+                self._acked(seq, fb)
+            if self._res is not None and self._last_acked_seq >= 0 and self._feeding:
+                r = self._res
+                r.buffer_min_level = (ev.level if r.buffer_min_level is None
+                                      else min(r.buffer_min_level, ev.level))
+                r.underruns = ev.underruns
         elif isinstance(ev, ProtocolWarning):
             self.warnings.append(ev.detail)
             if self.warning_sink is not None:
@@ -541,6 +592,21 @@ class Streamer:
             if s == seq:
                 return v
         return None
+
+    def _acked(self, seq: int, ev: Feedback) -> None:
+        self._last_acked_seq = max(self._last_acked_seq, seq)
+        if self._fb_log is not None:
+            self._fb_log.append((seq, ev.values, ev.velocities))
+        if self.feedback_sink is not None and self._fb_log is not None:
+            self.feedback_sink(seq, ev.values, self._command_of(seq), self._command_of(seq - 1))
+
+    def _seq_of_played(self, played: int) -> int | None:
+        """The stream sequence number a 16-bit PLAYED index names (the latest such, sent)."""
+        last = self._seq - 1
+        if last < 0:
+            return None
+        seq = last - ((last - played) % 65536)
+        return seq if seq >= 0 else None
 
     def _seq_of_ack(self, ack: int) -> int | None:
         for seq, _, _ in reversed(self._sent_hist):
@@ -579,7 +645,8 @@ class Streamer:
             missing = self.protocol.missing_feedback()
             if missing:
                 raise _Fault("feedback-timeout", missing)
-        allowed = cfg.max_ack_lag + cfg.feedback_divider - 1
+        K = int(getattr(self.protocol, "buffer_depth", 0) or 0)
+        allowed = cfg.max_ack_lag + cfg.feedback_divider - 1 + (K + 1 if K else 0)
         lag = (self._seq - 1) - self._last_acked_seq
         if lag > allowed:
             self._drain(cfg.period, until=lambda: bool(self._pending) or
@@ -719,69 +786,118 @@ class Streamer:
         f0 = self._frames_sent
         r0 = self._frames_received
         w0 = len(self.warnings)
-        lateness = np.zeros(len(items) + cfg.max_ack_lag + cfg.feedback_divider + 2)
+        lateness: list[float] = []
         self._fb_log = res.feedback_log
+        self._res = res
         res.realtime = self._enter_realtime()
         t0 = self.clock.now() + P
         c = 0
         last_values = None
         prev_values = None
+        K = int(getattr(self.protocol, "buffer_depth", 0) or 0)
+        late_limit = cfg.miss_fraction * P
+        pos = 0
+        in_a_row = 0
+        res.buffer_depth = K
+        self._feeding = True
         try:
             try:
-                for idx, values in items:
+                while pos < len(items):
                     deadline = t0 + c * P
                     self._wait_until(deadline)
                     now = self.clock.now()
-                    lateness[c] = now - deadline
+                    late = now - deadline
+                    lateness.append(late)
                     c += 1
                     self._drain()
+                    if not self.stop_requested and self.stop_source is not None:
+                        self.stop_requested = self.stop_source() or False
                     if self.stop_requested:
                         why = (self.stop_requested if isinstance(self.stop_requested, str)
                                else "SIGINT")
                         raise _Fault("user", f"stop requested ({'Ctrl-C' if why == 'SIGINT' else why})")
                     self._check(now, streaming=True)
-                    frames = self.protocol.command_frames(self._seq, values)
-                    frames += self.protocol.keepalive_frames(now)
-                    try:
-                        for f in frames:
-                            self._send(f)
-                    except can.CanError as e:
-                        if getattr(self.bus, "state", None) == can.BusState.ERROR:
-                            raise _Fault("bus-off", f"send failed and the CAN controller "
-                                                    f"reports bus-off ({e})") from e
-                        raise _Fault("send-error", f"{e.__class__.__name__}: {e}") from e
-                    res.sent.append((self._seq, idx, values, False))
-                    self._sent_hist.append((self._seq, idx, values))
-                    self._seq += 1
-                    prev_values, last_values = last_values, values
-                    if idx >= 0:
-                        res.next_index = idx + 1
+                    if late > late_limit:
+                        # Deadline policy: a missed period is never made up by late frames
+                        # back to back. Unbuffered (cia402 SYNC, dbc version 1): it is
+                        # skipped, its sample never sent (the next SYNC carries the sample of
+                        # its own time). Buffered (dbc): the controller's buffer absorbs it.
+                        missed = 1 + int((late - late_limit) // P)
+                        res.missed += missed
+                        in_a_row += missed
+                        res.max_missed_in_a_row = max(res.max_missed_in_a_row, in_a_row)
+                        c += missed - 1
+                        # Buffered, the controller's K samples cover K more of them.
+                        allowed = cfg.max_misses + K
+                        if in_a_row > allowed:
+                            raise _Fault("deadline", f"{in_a_row} periods missed in a row "
+                                                     f"(allowed {allowed}; the host was "
+                                                     f"{1e3 * late:.1f} ms late)")
+                        if not K:
+                            pos += missed
+                            continue
+                    else:
+                        in_a_row = 0
+                    n_send = 1
+                    if K:
+                        # Keep the controller K samples ahead: one extra set when short (at
+                        # most every second period), none when ahead.
+                        lead = (self._seq - 1) - self._last_acked_seq
+                        if lead < K - 1 and not (c % 2 and self._last_acked_seq >= 0):
+                            n_send = 2
+                        elif lead > K + 1:
+                            n_send = 0
+                    keep = self.protocol.keepalive_frames(now)
+                    for k in range(n_send):
+                        if pos >= len(items):
+                            break
+                        idx, values = items[pos]
+                        pos += 1
+                        frames = self.protocol.command_frames(self._seq, values)
+                        self._send_all(frames + (keep if k == 0 else []))
+                        res.sent.append((self._seq, idx, values, False))
+                        self._sent_hist.append((self._seq, idx, values))
+                        self._seq += 1
+                        prev_values, last_values = last_values, values
+                        if idx >= 0:
+                            res.next_index = idx + 1
+                    if n_send == 0 and keep:
+                        self._send_all(keep)
                     if progress is not None and c % 25 == 0:
-                        progress(idx, len(plan), float(lateness[c - 1]))
+                        progress(items[max(min(pos, len(items)) - 1, 0)][0], len(plan),
+                                 float(lateness[-1]))
+                self._feeding = False      # the buffer drains from here: not a low level
                 # Wait for the last acknowledgement (wall time: the loop may run late). With
                 # feedback every d commands, the last one answered may be up to d - 1 earlier.
                 last_fb = self._seq - cfg.feedback_divider
-                self._drain((cfg.max_ack_lag + cfg.feedback_divider + 1) * P,
+                self._drain((cfg.max_ack_lag + cfg.feedback_divider + 1 + 2 * K) * P,
                             until=lambda: bool(self._pending) or
                             self._last_acked_seq >= last_fb)
                 self._check(self.clock.now(), streaming=False)
                 if self._last_acked_seq < last_fb:
                     raise _Fault("feedback-timeout", "last command never acknowledged")
+                self._wait_slot(t0)
                 self._send_stop(res, "end")
                 res.completed = True
             except _Fault as fault:
                 res.fault_kind = fault.kind
                 res.reason = f"{fault.kind}: {fault.detail}"
                 res.fault_seq = self._seq
-                if fault.kind in _RAMP_KINDS and last_values is not None:
+                # Buffered: a fault stop flushes the controller's buffer and it brakes at once
+                # (STOP REASON fault); a user stop ramps after the buffered samples.
+                ramp = fault.kind in _RAMP_KINDS and (not K or fault.kind == "user")
+                if ramp and last_values is not None:
                     c = self._ramp(res, t0, c, last_values, prev_values)
+                self._wait_slot(t0)
                 self._send_stop(res, "user" if fault.kind == "user" else "fault")
             # Collect what the controller says after the stop (logged), a few periods.
             self._drain(3 * P)
         finally:
             self._leave_realtime()
             self._fb_log = None
-        res.lateness = lateness[:c]
+            self._res = None
+            self._feeding = False
+        res.lateness = np.asarray(lateness)
         res.frames_sent = self._frames_sent - f0
         res.frames_received = self._frames_received - r0
         res.hold = None if last_values is None else np.array(last_values, dtype=float)
@@ -792,6 +908,23 @@ class Streamer:
         acked = [idx for seq, idx, _, hold in res.sent if seq <= self._last_acked_seq and idx >= 0]
         res.last_acked = max(acked) if acked else -1
         return res
+
+    def _wait_slot(self, t0: float) -> None:
+        """Wait for the next period boundary: stop frames (a SYNC for cia402) keep the rhythm
+        instead of following the last command back to back."""
+        P = self.config.period
+        now = self.clock.now()
+        self._wait_until(t0 + (math.floor((now - t0) / P + 1e-9) + 1) * P)
+
+    def _send_all(self, frames) -> None:
+        try:
+            for f in frames:
+                self._send(f)
+        except can.CanError as e:
+            if getattr(self.bus, "state", None) == can.BusState.ERROR:
+                raise _Fault("bus-off", f"send failed and the CAN controller "
+                                        f"reports bus-off ({e})") from e
+            raise _Fault("send-error", f"{e.__class__.__name__}: {e}") from e
 
     def _ramp(self, res: StreamResult, t0: float, c: int, last, prev) -> int:
         P = self.config.period

@@ -141,7 +141,8 @@ def test_cli_fault_names_are_the_mock_faults():
     assert set(_FAULT_NAMES) == set(FAULTS)
 
 
-def test_cli_bad_input_exits_2_and_sends_nothing(tmp_path, capsys):
+def test_cli_bad_input_exits_2_and_sends_nothing(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)                # the default log of a real-bus stream goes here
     good = tmp_path / "t.csv"
     sine_trajectory(1.0, amplitude=0.05).write(good)
     bad = tmp_path / "bad.csv"
@@ -167,6 +168,7 @@ def test_cli_bad_input_exits_2_and_sends_nothing(tmp_path, capsys):
 
 
 def test_cli_load_check_uses_python_can_configured_bitrate(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     good = tmp_path / "t.csv"
     sine_trajectory(1.0, amplitude=0.05).write(good)
     monkeypatch.setenv("CAN_BITRATE", "125000")
@@ -174,8 +176,8 @@ def test_cli_load_check_uses_python_can_configured_bitrate(tmp_path, capsys, mon
         assert main(["stream", str(good), "--interface", "virtual", "--channel", "cli-rate",
                      "--no-progress"]) == 2
         err = capsys.readouterr().err
-        # nine axes (the hat bus file: arm, positioner, needle) on the dbc stream
-        assert "bus load 274.3 %" in err and "125000 bit/s" in err and "--retime" not in err
+        # nine axes (the hat bus file: arm, positioner, needle) on the buffered dbc stream
+        assert "bus load 368.8 %" in err and "125000 bit/s" in err and "--retime" not in err
         assert ear.recv(timeout=0.05) is None
 
 
