@@ -76,7 +76,7 @@ def soft_max(x: np.ndarray, rho: float = KS_RHO) -> tuple[float, np.ndarray]:
 
 
 def lift_worst_posture(cell, prog, model, arm, c0, q0, *, v_arm, a_arm, margin_floor,
-                       max_iter: int = 30):
+                       max_iter: int = 15):
     """Maximise the smallest sewing singular value at fixed transition timing.
 
     Parameters

@@ -68,6 +68,7 @@ class BatchArm:
         self.T_tip_tool = np.asarray(T_tip_tool, float)
         # fixed origins pre-multiplied: origin[i] takes the previous moving frame to joint i
         self._oR, self._op, self._axes, self._K, self._K2 = [], [], [], [], []
+        self._step = []
         acc = self.T_world_base.copy()
         for j in chain.joints:
             acc = acc @ j.T_parent_joint
@@ -80,6 +81,9 @@ class BatchArm:
             self._axes.append(a)
             self._K.append(K)
             self._K2.append(K @ K)
+            oR = acc[:3, :3]
+            # one (3, 11) product per joint: [oR | oR K | oR K^2 | oR a | op]
+            self._step.append(np.column_stack([oR, oR @ K, oR @ K @ K, oR @ a, acc[:3, 3]]))
             acc = np.eye(4)
         self._tail = acc @ self.T_tip_tool
 
@@ -110,12 +114,13 @@ class BatchArm:
         o = np.empty((N, self.n, 3))
         s, c = np.repeat(np.sin(q), 3, axis=0), np.repeat(1.0 - np.cos(q), 3, axis=0)
         for i in range(self.n):
-            p = p + (R @ self._op[i]).reshape(N, 3)
-            R = R @ self._oR[i]
-            z[:, i] = (R @ self._axes[i]).reshape(N, 3)
+            # R oR Rot(axis, q) by Rodrigues: R oR (I + sin q K + (1 - cos q) K^2), with
+            # every product with the fixed matrices in one BLAS call
+            P = R @ self._step[i]                       # (3N, 11)
+            p = p + P[:, 10].reshape(N, 3)
+            z[:, i] = P[:, 9].reshape(N, 3)
             o[:, i] = p
-            # R Rot(axis, q) by Rodrigues: R + sin q (R K) + (1 - cos q) (R K^2)
-            R = R + s[:, i, None] * (R @ self._K[i]) + c[:, i, None] * (R @ self._K2[i])
+            R = P[:, 0:3] + s[:, i, None] * P[:, 3:6] + c[:, i, None] * P[:, 6:9]
         T = np.empty((N, 4, 4))
         T[:, :3, :3] = (R @ self._tail[:3, :3]).reshape(N, 3, 3)
         T[:, :3, 3] = p + (R @ self._tail[:3, 3]).reshape(N, 3)

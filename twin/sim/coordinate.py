@@ -67,9 +67,12 @@ ACCEL_REF = 1.0
 NORMAL_REF_RAD = 0.1
 #: An IK step this large (rad) between two cost evaluations at one node is a branch change.
 _BRANCH_JUMP = 1.0
-#: SLSQP iterations on the posture cost (it converges in 55-65 on the example cells; 30
-#: left the tilt-rotate transition 2 % longer).
-COST_ITERATIONS = 80
+#: SLSQP iterations on the posture cost (it converges in 55-60 on the example cells; at 30
+#: the hat's and the tilt-rotate cell's cycle, margin and sigma are within 0.3 % of the
+#: converged run's after the lift, at half the time: bench/bench_coordinate.py).
+COST_ITERATIONS = 30
+#: The grid search and the posture optimiser run on every THIN_STRIDE-th node (:func:`_thin`).
+THIN_STRIDE = 2
 
 
 def arm_acceleration_limits(cell: Cell, k: int) -> np.ndarray:
@@ -287,6 +290,56 @@ def _program(cell: Cell, laws: bool = False) -> _Program:
     return _Program(t=traj.t, seg=seg, local=local, T_pbase_needle=T_pn,
                     n_pbase=-T_pn[:, :3, 2], sewing=traj.sewing, durations=durations,
                     plan=plan, weights=w, rate=rate, rate_d=rate_d, clock=clock)
+
+
+def _thin_index(prog: _Program, stride: int) -> np.ndarray:
+    """Indices of the nodes :func:`_thin` keeps (every ``stride``-th, every segment's ends)."""
+    keep = np.zeros(len(prog.t), bool)
+    keep[::stride] = True
+    edge = np.flatnonzero(np.diff(prog.seg))
+    keep[edge] = keep[edge + 1] = True
+    keep[[0, -1]] = True
+    return np.flatnonzero(keep)
+
+
+def _thin(prog: _Program, stride: int) -> _Program:
+    """The program on every ``stride``-th node (and every segment's first and last): what
+    the grid search and the posture optimiser evaluate. theta is a spline with knots 0.5-1 s
+    apart and the arm's posture changes smoothly, so nodes 0.2 s apart cost the same to a
+    few per mille at half the IK work; everything after the optimiser (the retiming, the
+    lift, the twin) runs on every node."""
+    if stride <= 1:
+        return prog
+    idx = _thin_index(prog, stride)
+    t = prog.t[idx]
+    w = np.zeros(len(t))
+    w[:-1] += np.diff(t) / 2
+    w[1:] += np.diff(t) / 2
+    return replace(prog, t=t, seg=prog.seg[idx], local=prog.local[idx],
+                   T_pbase_needle=prog.T_pbase_needle[idx], n_pbase=prog.n_pbase[idx],
+                   sewing=prog.sewing[idx], weights=w,
+                   rate=None if prog.rate is None else prog.rate[idx],
+                   rate_d=None if prog.rate_d is None else prog.rate_d[idx])
+
+
+def _densify(arm, cell, prog_thin, prog, model, c, q_thin) -> np.ndarray:
+    """The arm's joints (N, k) at every node of ``prog`` from the optimiser's at the thinned
+    nodes: interpolated, then solved at the full program's targets (one batch; node by node
+    where the batch loses a node)."""
+    if len(prog_thin.t) == len(prog.t):
+        return q_thin
+    theta = model.theta(c)
+    T = _needle_targets(cell, prog, theta)
+    q0 = CubicSpline(prog_thin.t, q_thin, axis=0)(prog.t)
+    Q, ok, _ = arm.solve(T, q0, tol_pos=1e-10, tol_rot=1e-10)
+    if ok.all() and np.abs(Q - q0).max() < 0.3:
+        return Q
+    Q, solved = _follow(arm, T, q_thin[0])
+    if solved < len(T):
+        raise ReachabilityError(f"the chosen positioner motion loses the arm at node {solved} "
+                                f"(segment '{cell.segments[prog.seg[solved]].name}')",
+                                file=cell.path, field="segments")
+    return Q
 
 
 # --------------------------------------------------------------------------- cost
@@ -655,19 +708,25 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     PlanningError, ConfigError
         From planning the needle's path or reading the arm's URDF.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     original = cell
     if every_segment:
         cell = make_auto(cell)
-    report: dict = {"segments": [], "timings_s": {}}
+    report: dict = {"segments": [], "timings_s": {}, "cpu_s": {}}
+
+    def stamp(step):
+        report["timings_s"][step] = time.perf_counter() - t0
+        report["cpu_s"][step] = time.process_time() - c0
+
     if not needs_coordination(cell):
         return Coordination(cell=cell, report=report)
     tick = (lambda s: None) if progress is None else progress
-    prog = _program(cell)
-    cell = _resolve_previous(cell, prog)
+    prog_full = _program(cell)
+    cell = _resolve_previous(cell, prog_full)
     arm = _arm(cell)
+    prog = _thin(prog_full, THIN_STRIDE)
     model = ThetaModel(cell, prog)
-    report["timings_s"]["program"] = time.perf_counter() - t0
+    stamp("program")
     tick("program")
     if start not in ("grid", "max-min", "own"):
         raise ValueError(f"Expected start 'grid', 'max-min' or 'own', got {start!r}")
@@ -675,20 +734,23 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
         i: float(transition_budget_s) for i, s in enumerate(cell.segments)
         if isinstance(s, TransitionSegment) and s.duration_auto}
     c, q, floor = _start(cell, original, prog, model, arm, report, start, budgets)
-    report["timings_s"]["start"] = time.perf_counter() - t0
+    stamp("start")
     tick("start")
     c, q = _optimise(cell, prog, model, arm, c, q, report, floor)
-    report["timings_s"]["optimise"] = time.perf_counter() - t0
+    model_full = ThetaModel(cell, prog_full)
+    q = _densify(arm, cell, prog, prog_full, model_full, c, q)
+    prog, model = prog_full, model_full
+    stamp("optimise")
     tick("optimise")
     resolved = _resolve(cell, prog, model, c, q)
     paths: dict = {}
     resolved = _retime(resolved, arm, q, model.theta(c), prog, report, paths)
-    report["timings_s"]["retime"] = time.perf_counter() - t0
+    stamp("retime")
     tick("retime")
     if lift:
         resolved = _lift(cell, resolved, arm, c, q, prog, report, paths)
-        report["timings_s"]["lift"] = time.perf_counter() - t0
-    report["timings_s"]["total"] = time.perf_counter() - t0
+        stamp("lift")
+    stamp("total")
     tick("lift")
     return Coordination(cell=resolved, report=report, paths=paths)
 
@@ -720,8 +782,18 @@ def _lift(cell, resolved, arm, c, q, prog, report, paths) -> Cell:
     margin = min(min(s.schedule.auto.margin_rad if s.schedule.kind == "auto" and
                      s.schedule.auto is not None else AutoSpec().margin_rad
                      for s in cell.segments), float(arm.margins(q2).min()))
-    c2, q2, info = lift_worst_posture(fixed, prog2, model2, arm, c, q2, v_arm=v_arm,
-                                      a_arm=a_arm, margin_floor=max(margin, 1e-3))
+    # on the thinned nodes, as the optimiser (the retiming below and the twin check every node)
+    prog2t = _thin(prog2, THIN_STRIDE)
+    model2t = ThetaModel(fixed, prog2t)
+    c2, q2t, info = lift_worst_posture(fixed, prog2t, model2t, arm, c,
+                                       q2[_thin_index(prog2, THIN_STRIDE)], v_arm=v_arm,
+                                       a_arm=a_arm, margin_floor=max(margin, 1e-3))
+    try:
+        q2 = _densify(arm, fixed, prog2t, prog2, model2, c2, q2t)
+    except ReachabilityError as e:
+        info.update(kept=False, reason=str(e))
+        report["lift"] = info
+        return resolved
     report["lift"] = info
     if info["sigma_after"] <= info["sigma_before"] + 1e-6:
         info["kept"] = False
