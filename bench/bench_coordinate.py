@@ -10,7 +10,10 @@ the third column ``max-min`` (the grid search's start with its singular-value fl
 ``--positioner max-min`` does). Writes the figure of theta(t) beside the paper's to
 ``--figure`` (default docs/img/positioner_auto.png).
 
-    python bench/bench_coordinate.py [--kinematic] [--figure PATH]
+Last, per cell, issue 13's targets: each figure of auto against the paper's, its ratio, what
+the issue asks and whether it is met (and the optimisation's CPU time against 5 s).
+
+    python bench/bench_coordinate.py [--kinematic] [--figure PATH] [--cells hat tilt_rotate]
 """
 
 from __future__ import annotations
@@ -81,6 +84,40 @@ def table(name: str, cols: dict, mode: str) -> None:
                                                 for c in cols.values()) + " |")
 
 
+#: Issue 13's targets for auto against the paper's schedule: (label, key, bound on the
+#: ratio auto / paper, "<=" or ">="); the joint-limit margin is also asked >= 0.3 rad.
+TARGETS = (("cycle time", "cycle", 0.9, "<="),
+           ("smallest joint-limit margin", "margin", None, ">="),
+           ("smallest singular value of J, sewing", "sigma", 2.0, ">="),
+           ("arm joint travel", "travel", 1.0, "<="),
+           ("peak joint speed, whole program", "qd", 1.0, "<="),
+           ("peak joint acceleration, whole program", "qdd", 1.0, "<="))
+MARGIN_TARGET_RAD = 0.3
+CPU_TARGET_S = 5.0
+
+
+def targets(name: str, paper: dict, auto: dict, cpu: float) -> None:
+    """Each of issue 13's targets: the paper's figure, auto's, their ratio, met or not."""
+    print(f"\n### {name}: issue 13's targets, auto against the paper's schedule")
+    print("| target | paper's schedule | auto | auto / paper | asked | met |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for label, key, bound, sense in TARGETS:
+        p, a = float(paper[key]), float(auto[key])
+        ratio = a / p
+        if bound is None:
+            asked, ok = f">= {MARGIN_TARGET_RAD} rad", a >= MARGIN_TARGET_RAD
+        else:
+            asked = f"{sense} {bound:g}x ({bound * p:.4g})"
+            ok = ratio <= bound + 1e-12 if sense == "<=" else ratio >= bound - 1e-12
+        print(f"| {label} | {p:.4g} | {a:.4g} | {ratio:.3f} | {asked} | "
+              f"{'met' if ok else 'NOT met'} |")
+    print(f"| optimisation CPU time (auto) | - | {cpu:.2f} s | - | < {CPU_TARGET_S:g} s | "
+          f"{'met' if cpu < CPU_TARGET_S else 'NOT met'} |")
+    print(f"| twin checks passed | {paper['passed']}/{paper['total']} | "
+          f"{auto['passed']}/{auto['total']} | - | all | "
+          f"{'met' if auto['passed'] == auto['total'] else 'NOT met'} |")
+
+
 def figure(results: dict, path: Path) -> Path:
     import matplotlib
 
@@ -113,18 +150,22 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kinematic", action="store_true", help="kinematic replay (faster)")
     ap.add_argument("--figure", type=Path, default=Path("docs/img/positioner_auto.png"))
+    ap.add_argument("--cells", nargs="*", choices=list(CELLS), default=list(CELLS),
+                    help="cells to run (default both)")
     args = ap.parse_args()
     mode = "kinematic" if args.kinematic else "physics"
     print(f"cpus {os.cpu_count()}, load average at start {os.getloadavg()[0]:.2f}")
     trajs = {}
-    for name, path in CELLS.items():
-        cell = load_cell(path)
+    for name in args.cells:
+        cell = load_cell(CELLS[name])
         resolved = {}
-        for label, start in (("auto", "auto"), ("max-min", "grid")):
+        cpu_s = {}
+        for label, start in (("auto", "auto"), ("max-min", "max-min")):
             load0 = os.getloadavg()[0]
             t0, c0 = time.perf_counter(), time.process_time()
             co = coordinate_cell(cell, every_segment=True, start=start)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            cpu_s[label] = cpu
             rep = co.report
             print(f"\n{name} {label}: optimisation {wall:.2f} s wall, {cpu:.2f} s CPU (load "
                   f"average {load0:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores), "
@@ -140,7 +181,9 @@ def main() -> None:
         runs = {"paper's schedule": simulate(cell, mode=mode)}
         for label, c in resolved.items():
             runs[label] = simulate(c, mode=mode)
-        table(name, {k: row_values(r) for k, r in runs.items()}, mode)
+        values = {k: row_values(r) for k, r in runs.items()}
+        table(name, values, mode)
+        targets(name, values["paper's schedule"], values["auto"], cpu_s["auto"])
         trajs[name] = (runs["paper's schedule"].trajectory, runs["auto"].trajectory,
                        runs["max-min"].trajectory)
     print(f"\nwrote {figure(trajs, args.figure)}")

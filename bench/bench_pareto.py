@@ -185,8 +185,9 @@ def realised(cell, budgets) -> list[dict]:
     from sewtwin.sim.simulate import simulate
 
     out = []
-    runs = [("paper's schedule", None, None)] + [("auto", "auto", None), ("max-min", "grid", None)]
-    runs += [(f"budget {b:g} s", "grid", b) for b in budgets]
+    runs = [("paper's schedule", None, None)] + [("auto", "auto", None),
+                                                 ("max-min", "max-min", None)]
+    runs += [(f"max-min, transition budget {b:g} s", "max-min", b) for b in budgets]
     for label, start, budget in runs:
         c = cell if start is None else coordinate_cell(
             cell, every_segment=True, start=start, transition_budget_s=budget).cell

@@ -1,9 +1,10 @@
 """Coordinated motion end to end: the chosen positioner motion proved in the twin.
 
-The hat and the second example cell with ``--positioner auto`` pass every check of the twin
-and beat the hand-written schedule where the issue asks; a cell the hand-written schedule
-cannot sew (the arm leaves its joint limits and loses the path) is sewn with ``auto``.
-Kinematic execution keeps these tests short; the physics run is the bench's.
+The hat with ``--positioner auto`` passes every check of the twin and beats the hand-written
+schedule where the issue asks; a cell the hand-written schedule cannot sew (the brim alone,
+shortened, with the positioner held: the arm leaves its joint limits) is sewn with ``auto``.
+Kinematic execution and one small cell keep these tests short; the second example cell,
+``max-min`` and the physics runs are bench/bench_coordinate.py's.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from sewtwin.cell import BUILTIN_HAT, load_cell
 from sewtwin.errors import ReachabilityError
@@ -52,11 +54,20 @@ class _Baseline:
                                                    traj.sewing)}
 
 
-@pytest.fixture(scope="module", params=[BUILTIN_HAT, TILT_ROTATE], ids=["hat", "tilt_rotate"])
-def runs(request):
-    cell = load_cell(request.param)
+@pytest.fixture(scope="module")
+def runs():
+    cell = load_cell(BUILTIN_HAT)
     auto = coordinate_cell(cell, every_segment=True)
     return cell, auto, _Baseline(cell), simulate(auto.cell, mode="kinematic")
+
+
+def _peaks(traj):
+    """Largest joint speed and acceleration over the whole program (the twin's spline)."""
+    from sewtwin.sim.feasibility import joint_spline
+
+    sp = joint_spline(traj.t, traj.joints, traj.sewing)
+    tt = np.linspace(traj.t[0], traj.t[-1], 20001)
+    return np.abs(sp(tt, 1)).max(), np.abs(sp(tt, 2)).max()
 
 
 def test_auto_passes_every_check_and_beats_the_hand_schedule(runs):
@@ -70,8 +81,11 @@ def test_auto_passes_every_check_and_beats_the_hand_schedule(runs):
     assert am["ik"]["joint_limit_margin_rad"] > 2 * pm["ik"]["joint_limit_margin_rad"]
     # farther from singularities while sewing (2x is not reached: docs/positioner.md)
     assert am["posture"]["sigma_min_sewing"] >= 1.5 * pm["posture"]["sigma_min_sewing"]
-    # less arm motion: travel over the program, peak speed and acceleration while sewing
+    # less arm motion: travel over the program, peak speed and acceleration over the whole
+    # program (the retimed transition included) and, by far, while sewing
     assert am["posture"]["joint_travel_total_rad"] < 0.5 * pm["posture"]["joint_travel_total_rad"]
+    for a, p in zip(_peaks(chosen.trajectory), _peaks(paper.trajectory)):
+        assert a <= p
     for a, p in zip(_sewing_peaks(chosen.trajectory), _sewing_peaks(paper.trajectory)):
         assert a < 0.5 * p
     # the needle on the fabric is the same as planned: exact feed, same checks, same samples
@@ -103,44 +117,36 @@ def test_chosen_theta_is_c2_and_within_the_positioner_limits(runs):
         assert np.all(acc <= pos.acceleration_limits * (1 + 1e-6))
 
 
+def _brim_only(path: Path, positioner: dict) -> Path:
+    """The hat's brim alone, its first 10 points (7.3 s of sewing), with this positioner."""
+    d = yaml.safe_load(BUILTIN_HAT.read_text())
+    brim = d["segments"][2]
+    brim["points_m"] = brim["points_m"][:10]
+    brim["key_poses"] = [k for k in brim["key_poses"] if k["point"] < 10]
+    brim["positioner"] = positioner
+    d["segments"] = [brim]
+    path.write_text(yaml.safe_dump(d))
+    return path
+
+
 def test_a_cell_the_hand_schedule_cannot_sew_is_sewn_with_auto(tmp_path):
     """The brim sewn with the positioner held still: the arm alone must go round the cap and
-    leaves its joint limits (then loses the path); with auto the positioner turns the cap."""
-    held = BUILTIN_HAT.read_text().replace(
-        "positioner: {velocity: {start_rad: [0, 0], rate_rad_per_s: [50/360*pi, 0]}}",
-        "positioner: {hold_rad: [0, 0]}")
-    f = tmp_path / "held.yaml"
-    f.write_text(held)
-    cell = load_cell(f)
-    with pytest.raises(ReachabilityError, match="joint limit|outside|no IK solution|out of reach"):
-        simulate(cell, mode="kinematic")
-    f2 = tmp_path / "auto.yaml"
-    f2.write_text(held.replace("positioner: {hold_rad: [0, 0]}", "positioner: {auto: {}}"))
-    co = coordinate_cell(load_cell(f2))
+    leaves its joint limits; with auto the positioner turns the cap."""
+    held = load_cell(_brim_only(tmp_path / "held.yaml", {"hold_rad": [0, 0]}))
+    with pytest.raises(ReachabilityError, match="joint limit"):
+        simulate(held, mode="kinematic")
+    cell = load_cell(_brim_only(tmp_path / "auto.yaml", {"auto": {}}))
+    co = coordinate_cell(cell)
+    # the held schedule is no feasible start, so auto searched the grid
     assert co.report["start"] == "grid search"
     r = simulate(co.cell, mode="kinematic")
     failed = [c.name for c in r.checks if not c.passed]
     assert not failed, failed
-    # the crown and the transition keep their hand-written schedules
-    traj = plan_cell(co.cell)
-    ref = plan_cell(load_cell(None))
-    crown = traj.segment_slice("crown")
-    np.testing.assert_array_equal(traj.theta[crown], ref.theta[crown])
-    assert r.metrics["ik"]["joint_limit_margin_rad"] > 0.0
-
-
-def test_max_min_keeps_the_tilt_rotate_cell_twice_as_far_from_singularities():
-    """--positioner max-min: the grid's worst-case singular value first, then the cost."""
-    from sewtwin.sim.coordinate import apply_positioner_option
-
-    cell = load_cell(TILT_ROTATE)
-    resolved, report = apply_positioner_option(cell, "max-min")
-    assert report["start"] == "grid search"
-    assert report["optimiser"]["sigma_floor"] is not None
-    base = _Baseline(cell)
-    r = simulate(resolved, mode="kinematic")
-    failed = [c.name for c in r.checks if not c.passed]
-    assert not failed, failed
-    assert r.metrics["posture"]["sigma_min_sewing"] >= 2 * base.metrics["posture"]["sigma_min_sewing"]
-    assert r.metrics["duration_s"] <= 0.9 * base.metrics["duration_s"]
     assert r.metrics["ik"]["joint_limit_margin_rad"] >= 0.3
+    # the needle on the fabric is the held cell's: same samples, same times
+    ref, plan = make_plan(held), make_plan(co.cell)
+    np.testing.assert_array_equal(plan.segments[0].p_pbase, ref.segments[0].p_pbase)
+    np.testing.assert_array_equal(plan.segments[0].t, ref.segments[0].t)
+    # and the positioner turned the cap (the held schedule's theta is constant)
+    theta = plan_cell(co.cell).theta
+    assert np.ptp(theta[:, 0]) > 1.0

@@ -42,6 +42,7 @@ import numpy as np
 from scipy import sparse
 from scipy.interpolate import CubicSpline
 from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
 
 from sewtwin.cell import AutoSpec, Cell, Schedule, SewSegment, TransitionSegment
 from sewtwin.errors import PlanningError, ReachabilityError
@@ -194,7 +195,7 @@ def apply_positioner_option(cell: Cell, option: str | None, progress=None):
     if not every and not needs_coordination(cell):
         return cell, None
     co = coordinate_cell(cell, every_segment=every, progress=progress,
-                         start="max-min" if option == "max-min" else "grid")
+                         start="max-min" if option == "max-min" else "auto")
     return co.cell, co.report
 
 
@@ -673,7 +674,7 @@ def _first_solution(arm, cell: Cell, T: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- main
 def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
-                    start: str = "grid", lift: bool = True,
+                    start: str = "auto", lift: bool = True,
                     transition_budget_s: float | None = None) -> Coordination:
     """Resolve a cell's ``auto`` positioner schedules and ``auto`` transition durations.
 
@@ -685,9 +686,11 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
         (:func:`make_auto`).
     progress : callable(str), optional
         Called with the name of each finished step.
-    start : {"grid", "max-min", "own"}
-        The optimiser's start: ``grid`` the grid search's cheapest motion (``auto``);
-        ``max-min`` its cheapest among the motions keeping every sewing stage within 95 %
+    start : {"auto", "grid", "max-min", "own"}
+        The optimiser's start: ``auto`` (``--positioner auto``) the cell's own schedules
+        when the arm follows them within its limits (no grid search: the hat's optimum is
+        the same from both starts, at half the time), else ``grid``, the grid search's
+        cheapest motion; ``max-min`` its cheapest among the motions keeping every sewing stage within 95 %
         of the best worst-case singular value, which the optimiser then keeps as a floor
         (``--positioner max-min``); ``own`` the cell's own schedules (for comparisons).
     lift : bool
@@ -708,6 +711,13 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     PlanningError, ConfigError
         From planning the needle's path or reading the arm's URDF.
     """
+    # hundreds of 3x3 and 6x6 products per call: BLAS threads only spin (on the hat 9.1 s
+    # of CPU for 6.9 s of wall with two threads, 5.3 s for 5.8 s with one)
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _coordinate(cell, every_segment, progress, start, lift, transition_budget_s)
+
+
+def _coordinate(cell, every_segment, progress, start, lift, transition_budget_s):
     t0, c0 = time.perf_counter(), time.process_time()
     original = cell
     if every_segment:
@@ -728,8 +738,8 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     model = ThetaModel(cell, prog)
     stamp("program")
     tick("program")
-    if start not in ("grid", "max-min", "own"):
-        raise ValueError(f"Expected start 'grid', 'max-min' or 'own', got {start!r}")
+    if start not in ("auto", "grid", "max-min", "own"):
+        raise ValueError(f"Expected start 'auto', 'grid', 'max-min' or 'own', got {start!r}")
     budgets = None if transition_budget_s is None else {
         i: float(transition_budget_s) for i, s in enumerate(cell.segments)
         if isinstance(s, TransitionSegment) and s.duration_auto}
@@ -857,26 +867,27 @@ def _resolve_previous(cell: Cell, prog: _Program) -> Cell:
     return replace(cell, segments=tuple(segs))
 
 
-def _start(cell, original, prog, model, arm, report, start="grid", budgets=None):
+def _start(cell, original, prog, model, arm, report, start="auto", budgets=None):
     """A feasible start (coefficients, joints) and the singular-value floor to keep.
 
-    ``grid``: the grid search's cheapest motion; ``max-min``: its cheapest among those that
-    keep every sewing stage within ``KEEP`` of the best worst case (that floor is kept);
-    ``own``: the cell's own schedules."""
+    ``auto``: the cell's own schedules when the arm follows them within its limits, else
+    ``grid``: the grid search's cheapest motion; ``max-min``: the grid's cheapest among
+    those that keep every sewing stage within ``KEEP`` of the best worst case (that floor is
+    kept); ``own``: the cell's own schedules."""
     from sewtwin.sim import _coordgrid
 
     hint = _own_theta(original, prog)
+    if start in ("own", "auto") and hint is not None:
+        c = model.fit(hint)
+        T = _needle_targets(cell, prog, model.theta(c))
+        try:
+            Q, solved = _follow(arm, T, _first_solution(arm, cell, T[0]))
+        except ReachabilityError:
+            solved = 0
+        if solved == len(T) and np.all((Q >= arm.lower) & (Q <= arm.upper)):
+            report["start"] = "the cell's own schedule"
+            return c, Q, None
     if start == "own":
-        if hint is not None:
-            c = model.fit(hint)
-            T = _needle_targets(cell, prog, model.theta(c))
-            try:
-                Q, solved = _follow(arm, T, _first_solution(arm, cell, T[0]))
-            except ReachabilityError:
-                solved = 0
-            if solved == len(T) and np.all((Q >= arm.lower) & (Q <= arm.upper)):
-                report["start"] = "the cell's own schedule"
-                return c, Q, None
         raise PlanningError("the cell's own positioner schedule gives no feasible start",
                             file=cell.path, field="segments")
     floor_share = _coordgrid.KEEP if start == "max-min" else 0.0
