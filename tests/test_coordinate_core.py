@@ -321,3 +321,35 @@ def test_cost_gradient_matches_finite_differences(hat, arm, auto_setup):
         cost._key = None
         fm, _ = cost(c0 - h * d)
         assert (fp - fm) / (2 * h) == pytest.approx(float(g @ d), rel=2e-3, abs=1e-5)
+
+
+def test_thinned_program_keeps_segment_ends_and_densified_joints_reach_every_node(hat, arm,
+                                                                                 auto_setup):
+    """The optimiser's every-2nd-node program: the same theta model (coefficients carry
+    over), every segment's first and last node kept; joints densified from it put the needle
+    on every node's target (FK, independent of the IK) on the same branch."""
+    from sewtwin.sim import coordinate as C
+    from sewtwin.sim._coordmodel import ThetaModel
+
+    cell, prog, model = auto_setup
+    thin = C._thin(prog, 2)
+    idx = C._thin_index(prog, 2)
+    assert len(thin.t) < 0.6 * len(prog.t)
+    for i in range(len(cell.segments)):
+        nodes = np.flatnonzero(prog.seg == i)
+        assert {nodes[0], nodes[-1]} <= set(idx)
+    np.testing.assert_allclose(thin.weights.sum(), prog.weights.sum(), rtol=1e-12)
+    model_t = ThetaModel(cell, thin)
+    assert model_t.n_c == model.n_c
+    c = model.fit(C._own_theta(hat, prog))            # near the paper's schedule
+    np.testing.assert_allclose(model_t.theta(c), model.theta(c)[idx], atol=1e-12)
+    T_thin = C._needle_targets(cell, thin, model_t.theta(c))
+    q_thin, solved = C._follow(arm, T_thin, C._first_solution(arm, cell, T_thin[0]))
+    assert solved == len(T_thin)
+    Q = C._densify(arm, cell, thin, prog, model, c, q_thin)
+    T = C._needle_targets(cell, prog, model.theta(c))
+    T_fk = arm.forward(Q)
+    np.testing.assert_allclose(T_fk[:, :3, 3], T[:, :3, 3], atol=1e-8)
+    np.testing.assert_allclose(T_fk[:, :3, :3], T[:, :3, :3], atol=1e-8)
+    np.testing.assert_allclose(Q[idx], q_thin, atol=1e-6)
+    assert np.abs(np.diff(Q, axis=0)).max() < 0.3
