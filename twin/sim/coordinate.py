@@ -58,7 +58,7 @@ __all__ = ["coordinate_cell", "Coordination", "make_auto", "needs_coordination",
 #: Arm joint acceleration limit (rad/s^2) for retimed transitions when the cell gives none
 #: (``arm.max_acceleration_rad_per_s2``): a cobot controller's default joint acceleration
 #: (Universal Robots' movej, 1.4 rad/s^2). A sewing head with fabric under it gains little
-#: from its arm's hardware limit: on the hat the transition takes 2.09 s at 1.4 rad/s^2
+#: from its arm's hardware limit: on the hat the transition takes 2.1 s at 1.4 rad/s^2
 #: (bound by the positioner as much as the arm) against 1.64 s at 5 rad/s^2.
 DEFAULT_ARM_ACCELERATION = 1.4
 #: Cost scales (docs/positioner.md): a joint speed of SPEED_REF costs 1 per second, and so
