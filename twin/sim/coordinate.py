@@ -213,6 +213,12 @@ def summary_lines(report: dict) -> list[str]:
         out.append(f"            limit margin {before['margin']:.3f} -> {after['margin']:.3f} rad, "
                    f"sigma_min sewing {before['sigma_min_sewing']:.3f} -> "
                    f"{after['sigma_min_sewing']:.3f}")
+    lift = report.get("lift") or {}
+    if "sigma_after" in lift:
+        out.append(f"            worst posture lifted: sigma_min sewing "
+                   f"{lift['sigma_before']:.3f} -> {lift['sigma_after']:.3f} "
+                   f"({'kept' if lift.get('kept') else 'not kept'}"
+                   f"{': ' + lift['reason'] if 'reason' in lift else ''})")
     for tr in report.get("transitions", []):
         out.append(f"transition  {tr['name']}: {tr['reference_duration_s']:.3f} s -> "
                    f"{tr['duration_s']:.3f} s (shortest within the limits; bound by "
