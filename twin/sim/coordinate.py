@@ -883,16 +883,10 @@ def _start(cell, original, prog, model, arm, report, start="auto", budgets=None)
     from sewtwin.sim import _coordgrid
 
     hint = _own_theta(original, prog)
-    if start in ("own", "auto") and hint is not None:
-        c = model.fit(hint)
-        T = _needle_targets(cell, prog, model.theta(c))
-        try:
-            Q, solved = _follow(arm, T, _first_solution(arm, cell, T[0]))
-        except ReachabilityError:
-            solved = 0
-        if solved == len(T) and np.all((Q >= arm.lower) & (Q <= arm.upper)):
-            report["start"] = "the cell's own schedule"
-            return c, Q, None
+    own = _own_start(cell, prog, model, arm, hint) if start in ("own", "auto") else None
+    if own is not None:
+        report["start"] = "the cell's own schedule"
+        return own + (None,)
     if start == "own":
         raise PlanningError("the cell's own positioner schedule gives no feasible start",
                             file=cell.path, field="segments")
@@ -903,12 +897,35 @@ def _start(cell, original, prog, model, arm, report, start="auto", budgets=None)
     T = _needle_targets(cell, prog, model.theta(c))
     Q2, solved = _follow(arm, T, grid.q_first)
     if solved < len(T):
+        # the spline through the grid's piecewise-linear path can cut a corner the arm
+        # cannot follow: the cell's own schedule, when feasible, is still a start
+        own = _own_start(cell, prog, model, arm, hint)
+        if own is not None:
+            report["start"] = (f"the cell's own schedule (the grid's path, fitted, lost the "
+                               f"arm at node {solved})")
+            return own + (None,)
         raise ReachabilityError(
             f"no positioner motion found that keeps the arm on its path: after the grid "
             f"search the spline loses the arm at node {solved} (segment "
             f"'{cell.segments[prog.seg[solved]].name}')", file=cell.path, field="segments")
     report["start"] = "grid search" + (" (max-min)" if floor_share else "")
     return c, Q2, (grid.sigma_floor if floor_share else None)
+
+
+def _own_start(cell, prog, model, arm, hint):
+    """(coefficients, joints (N, k)) fitted to the cell's own schedule ``hint`` (N, m) when
+    the arm follows it within its limits, else None."""
+    if hint is None:
+        return None
+    c = model.fit(hint)
+    T = _needle_targets(cell, prog, model.theta(c))
+    try:
+        Q, solved = _follow(arm, T, _first_solution(arm, cell, T[0]))
+    except ReachabilityError:
+        return None
+    if solved == len(T) and np.all((Q >= arm.lower) & (Q <= arm.upper)):
+        return c, Q
+    return None
 
 
 def _own_theta(cell: Cell, prog: _Program) -> np.ndarray | None:
