@@ -21,7 +21,6 @@ from sewtwin.plan import make_plan, plan_cell
 from sewtwin.sim.coordinate import coordinate_cell
 from sewtwin.sim.simulate import simulate
 
-TILT_ROTATE = BUILTIN_HAT.with_name("tilt_rotate.yaml")
 
 
 def _sewing_peaks(traj):
