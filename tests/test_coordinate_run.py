@@ -22,7 +22,6 @@ from sewtwin.sim.coordinate import coordinate_cell
 from sewtwin.sim.simulate import simulate
 
 
-
 def _sewing_peaks(traj):
     """Largest joint speed and acceleration while sewing, from the twin's joint spline."""
     from sewtwin.sim.feasibility import joint_spline
