@@ -31,6 +31,10 @@ __all__ = ["ThetaModel", "KNOT_SPACING_S", "TRANSITION_KNOT_SPACING_S", "SumCurv
 KNOT_SPACING_S = 1.0
 #: Knot spacing (s, reference time) of an auto transition's interior bumps.
 TRANSITION_KNOT_SPACING_S = 0.5
+#: A transition's positions are bounded at its nodes this far inside the positioner's
+#: range (rad): between nodes (0.1 s apart, more of the reference clock once retimed) the
+#: curve can bulge by about a (dt/2)^2 / 2, a few thousandths at 2 rad/s^2.
+TRANSITION_ROOM_RAD = 0.02
 
 
 def _clamped_knots(duration: float, spacing: float) -> np.ndarray:
@@ -125,8 +129,16 @@ class ThetaModel:
                 M, b = self._seam(i, prog.local[idx], 0)
             else:
                 M, b = self._transition(i, prog.local[idx], 0)
-                self.transition_derivs[i] = (idx, self._transition(i, prog.local[idx], 1),
-                                             self._transition(i, prog.local[idx], 2))
+                (M1, b1), (M2, b2) = (self._transition(i, prog.local[idx], nu)
+                                      for nu in (1, 2))
+                if prog.rate is not None:
+                    # a time law: theta(tau(t)), so d/dt = tau' d/dtau and
+                    # d2/dt2 = tau'^2 d2/dtau2 + tau'' d/dtau
+                    r, rd = prog.rate[idx], prog.rate_d[idx]
+                    M2, b2 = (r ** 2)[:, None, None] * M2 + rd[:, None, None] * M1, \
+                        (r ** 2)[:, None] * b2 + rd[:, None] * b1
+                    M1, b1 = r[:, None, None] * M1, r[:, None] * b1
+                self.transition_derivs[i] = (idx, (M1, b1), (M2, b2))
             self.M[idx], self.b[idx] = M, b
 
     @property
@@ -215,7 +227,8 @@ class ThetaModel:
         return out
 
     # ---------------------------------------------------------------- constraints
-    def linear_constraints(self, retimed: set) -> tuple[tuple, tuple, list]:
+    def linear_constraints(self, retimed: set, transition_share: float = 1.0
+                           ) -> tuple[tuple, tuple, list]:
         """Inequalities ``A c + a >= 0``, equalities ``E c + e = 0`` and bounds on c.
 
         Parameters
@@ -223,6 +236,9 @@ class ThetaModel:
         retimed : set of int
             Transitions whose duration is auto: their speeds and accelerations are left to
             the retiming, only their positions are bounded here.
+        transition_share : float
+            Share of the speed and acceleration limits the other transitions' nodes may use
+            (their limits hold at the nodes only; a share below 1 leaves room between them).
         """
         pos = self.cell.positioner
         vmax, amax = pos.max_velocity, pos.acceleration_limits
@@ -251,9 +267,11 @@ class ThetaModel:
                     rhs.extend([np.full(len(Dk), lim)] * 2)
         for i, (idx, (M1, b1), (M2, b2)) in self.transition_derivs.items():
             Mt, bt = self.M[idx], self.b[idx]
-            terms = [(Mt, bt, lo, hi)]
+            # bounded at the nodes, with room for the curve between them
+            terms = [(Mt, bt, lo + TRANSITION_ROOM_RAD, hi - TRANSITION_ROOM_RAD)]
             if i not in retimed:
-                terms += [(M1, b1, -vmax, vmax), (M2, b2, -amax, amax)]
+                v_t, a_t = transition_share * vmax, transition_share * amax
+                terms += [(M1, b1, -v_t, v_t), (M2, b2, -a_t, a_t)]
             for Mx, bx, lx, hx in terms:
                 if not np.any(Mx):
                     continue

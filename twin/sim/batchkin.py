@@ -68,6 +68,7 @@ class BatchArm:
         self.T_tip_tool = np.asarray(T_tip_tool, float)
         # fixed origins pre-multiplied: origin[i] takes the previous moving frame to joint i
         self._oR, self._op, self._axes, self._K, self._K2 = [], [], [], [], []
+        self._step = []
         acc = self.T_world_base.copy()
         for j in chain.joints:
             acc = acc @ j.T_parent_joint
@@ -80,6 +81,9 @@ class BatchArm:
             self._axes.append(a)
             self._K.append(K)
             self._K2.append(K @ K)
+            oR = acc[:3, :3]
+            # one (3, 11) product per joint: [oR | oR K | oR K^2 | oR a | op]
+            self._step.append(np.column_stack([oR, oR @ K, oR @ K @ K, oR @ a, acc[:3, 3]]))
             acc = np.eye(4)
         self._tail = acc @ self.T_tip_tool
 
@@ -110,12 +114,13 @@ class BatchArm:
         o = np.empty((N, self.n, 3))
         s, c = np.repeat(np.sin(q), 3, axis=0), np.repeat(1.0 - np.cos(q), 3, axis=0)
         for i in range(self.n):
-            p = p + (R @ self._op[i]).reshape(N, 3)
-            R = R @ self._oR[i]
-            z[:, i] = (R @ self._axes[i]).reshape(N, 3)
+            # R oR Rot(axis, q) by Rodrigues: R oR (I + sin q K + (1 - cos q) K^2), with
+            # every product with the fixed matrices in one BLAS call
+            P = R @ self._step[i]                       # (3N, 11)
+            p = p + P[:, 10].reshape(N, 3)
+            z[:, i] = P[:, 9].reshape(N, 3)
             o[:, i] = p
-            # R Rot(axis, q) by Rodrigues: R + sin q (R K) + (1 - cos q) (R K^2)
-            R = R + s[:, i, None] * (R @ self._K[i]) + c[:, i, None] * (R @ self._K2[i])
+            R = P[:, 0:3] + s[:, i, None] * P[:, 3:6] + c[:, i, None] * P[:, 6:9]
         T = np.empty((N, 4, 4))
         T[:, :3, :3] = (R @ self._tail[:3, :3]).reshape(N, 3, 3)
         T[:, :3, 3] = p + (R @ self._tail[:3, 3]).reshape(N, 3)
@@ -223,7 +228,7 @@ class BatchArm:
     # ------------------------------------------------------------------ inverse kinematics
     def solve(self, T_world_target, q0, *, tol_pos: float = 1e-11, tol_rot: float = 1e-11,
               max_iter: int = 30, max_dq: float = 0.3, damping: float = 0.0,
-              patience: int | None = 6):
+              patience: int | None = 6, with_jacobian: bool = False):
         """Newton (or damped least squares) IK on a batch, each started at its own ``q0``.
 
         Parameters
@@ -250,6 +255,10 @@ class BatchArm:
             Converged to the tolerances.
         err : (N, 2) ndarray
             Position (m) and rotation (rad) error left.
+        jac : tuple, only with ``with_jacobian``
+            ``(J, T, z)`` at the returned joints: Jacobians (N, 6, k), needle poses
+            (N, 4, 4) and joint axes (N, k, 3), as :meth:`jacobian` gives them (the last
+            Newton iteration computed them already).
         """
         Tt = np.asarray(T_world_target, float)
         q = np.array(q0, float)
@@ -257,8 +266,13 @@ class BatchArm:
         ok = np.zeros(N, bool)
         err = np.full((N, 2), np.inf)
         active = np.arange(N)
+        if with_jacobian:
+            J_out, T_out = np.empty((N, 6, self.n)), np.empty((N, 4, 4))
+            z_out = np.empty((N, self.n, 3))
         for it in range(max_iter + 1):
-            J, T, _ = self.jacobian(q[active])
+            J, T, (z, _) = self.jacobian(q[active])
+            if with_jacobian:
+                J_out[active], T_out[active], z_out[active] = J, T, z
             e_p = Tt[active, :3, 3] - T[:, :3, 3]
             R_err = np.einsum("nij,nkj->nik", Tt[active, :3, :3], T[:, :3, :3])
             e_r = Rotation.from_matrix(R_err, assume_valid=True).as_rotvec()
@@ -282,6 +296,10 @@ class BatchArm:
             big = np.abs(dq).max(axis=1)
             dq *= np.minimum(1.0, max_dq / np.maximum(big, 1e-300))[:, None]
             q[active] += dq
+        if with_jacobian:
+            if len(active):                  # rows left unconverged moved after their J
+                J_out[active], T_out[active], (z_out[active], _) = self.jacobian(q[active])
+            return q, ok, err, (J_out, T_out, z_out)
         return q, ok, err
 
     @staticmethod
