@@ -570,3 +570,29 @@ def test_textured_obj_is_a_closed_template(tmp_path):
     assert np.abs(n_tex - n_plain).max() < 1e-12
     err = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", n_tex, P / 0.1), -1, 1)))
     assert err.max() < 0.31
+
+
+def test_auto_transition_timing_without_any_auto_positioner_segment(tmp_path):
+    """`duration_s: auto` on the hat's transition, every positioner schedule written by hand:
+    nothing to optimise, only the transition is timed (was exit 3, a reshape of an empty
+    coefficient vector). The retimed transition is shorter than the hand-written 4 s and the
+    seams are sampled exactly as before."""
+    from importlib.resources import files
+
+    from sewtwin.cli import main
+    from sewtwin.trajectory import read_trajectory
+
+    text = (files("sewtwin") / "examples" / "hat.yaml").read_text()
+    assert text.count("duration_s: 4.0") == 1
+    cell = tmp_path / "hat_auto.yaml"
+    cell.write_text(text.replace("duration_s: 4.0", "duration_s: auto"))
+    hand, auto = tmp_path / "hand.csv", tmp_path / "auto.csv"
+    assert main(["plan", str(files("sewtwin") / "examples" / "hat.yaml"), "--out", str(hand)]) == 0
+    assert main(["plan", str(cell), "--out", str(auto)]) == 0
+    a, h = read_trajectory(auto), read_trajectory(hand)
+    ta = np.ptp(a.t[a.segment == "crown-to-brim"])
+    th = np.ptp(h.t[h.segment == "crown-to-brim"])
+    assert ta < th - 0.1, (ta, th)
+    for seg in ("crown", "brim"):
+        np.testing.assert_allclose(a.p_pbase[a.segment == seg], h.p_pbase[h.segment == seg],
+                                   atol=1e-12)

@@ -316,6 +316,8 @@ class ThetaModel:
     def fit(self, theta_nodes: np.ndarray) -> np.ndarray:
         """Least-squares coefficients whose auto segments pass near ``theta_nodes`` (N, m),
         meeting the joins exactly (:meth:`linear_constraints`' equalities)."""
+        if self.n_c == 0:
+            return np.zeros(0)             # no auto segment: only transitions are retimed
         rows = np.isin(self.prog.seg, list(self.blocks))
         A = self.M[rows].reshape(-1, self.n_c)
         y = (theta_nodes[rows] - self.b[rows]).ravel()

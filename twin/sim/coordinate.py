@@ -953,6 +953,10 @@ def _own_theta(cell: Cell, prog: _Program) -> np.ndarray | None:
 def _optimise(cell, prog, model, arm, c0, q0, report, sigma_floor=None):
     """SLSQP from a feasible start; with a singular-value floor that it cannot keep, again
     without it."""
+    if model.n_c == 0:
+        # no auto segment (only `duration_s: auto` transitions): nothing to optimise
+        report["optimiser"] = {"method": "none", "variables": 0}
+        return c0, q0
     floors = [] if sigma_floor is None else [sigma_floor]
     for floor in floors + [None]:
         out = _slsqp(cell, prog, model, arm, c0, q0, floor)
