@@ -500,17 +500,17 @@ class FollowingNormal:
         s, scalar = _check_s(s)
         a, b = self.s_range
         h = 1e-6 * max(b - a, 1e-9)
-        w = np.empty((s.size, 3))
-        for i, si in enumerate(s):
-            if si - h < a:
-                pts, coef = np.array([si, si + h, si + 2 * h]), (-3.0, 4.0, -1.0)
-            elif si + h > b:
-                pts, coef = np.array([si - 2 * h, si - h, si]), (1.0, -4.0, 3.0)
-            else:
-                pts, coef = np.array([si - h, si, si + h]), (-1.0, 0.0, 1.0)
-            R = Rotation.from_quat(self(pts))
-            ref = R[1]
-            r = (R * ref.inv()).as_rotvec()
-            w[i] = (coef[0] * r[0] + coef[1] * r[1] + coef[2] * r[2]) / (2 * h)
+        # every sample's three-point stencil at once: one evaluation of the surface normal
+        offsets = np.where((s - h < a)[:, None], [0.0, 1.0, 2.0],
+                           np.where((s + h > b)[:, None], [-2.0, -1.0, 0.0], [-1.0, 0.0, 1.0]))
+        coef = np.where((s - h < a)[:, None], [-3.0, 4.0, -1.0],
+                        np.where((s + h > b)[:, None], [1.0, -4.0, 3.0], [-1.0, 0.0, 1.0]))
+        pts = s[:, None] + h * offsets                                 # (n, 3)
+        R = Rotation.from_quat(self(pts.ravel()))
+        ref = R[1::3]
+        w = np.zeros((s.size, 3))
+        for k in range(3):
+            w += coef[:, k, None] * (R[k::3] * ref.inv()).as_rotvec()
+        w /= 2 * h
         w *= np.broadcast_to(np.asarray(ds_dt, float), s.shape)[:, None]
         return w[0] if scalar else w
