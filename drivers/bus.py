@@ -21,7 +21,12 @@ from typing import Iterable
 
 import can
 
+from sewtwin.drivers import unixbus as _unixbus
 from sewtwin.errors import HardwareInitError
+
+# ``interface="sewtwin_unix"`` (the loopback bus between processes) without relying on the
+# package's entry point being installed.
+_unixbus.register()
 
 __all__ = ["open_bus", "FrameSpec", "frame_bits", "frame_time", "bus_load",
            "CAN_FD_LENGTHS"]

@@ -1,7 +1,9 @@
 """Clocks for the streamer and the mock controllers: the real one, and one a test controls.
 
 :class:`RealClock` is wall time: ``now()`` is ``time.perf_counter()``, ``sleep_until`` sleeps
-and then spins for the last ``spin_s``. :class:`SimClock` is simulated time: ``sleep_until``
+to the deadline (by default it never spins: a spinning task is CPU-bound to the scheduler and
+loses to the other CPU-bound work of a shared host; see :func:`tune_thread` for the timer
+slack and scheduler slice that make sleeping precise). :class:`SimClock` is simulated time: ``sleep_until``
 advances it in small steps and, at each step, lets every registered participant (a mock
 controller's ``poll``) run synchronously. With a SimClock the whole exchange -- streamer,
 virtual bus, mock -- is deterministic and independent of how busy the machine is, so the
@@ -11,10 +13,85 @@ the test controls. Timing itself belongs in ``bench/``.
 
 from __future__ import annotations
 
+import ctypes
+import os
+import platform
+import struct
 import time
 from typing import Callable
 
-__all__ = ["Clock", "RealClock", "SimClock"]
+__all__ = ["Clock", "RealClock", "SimClock", "tune_thread", "SLICE_NS", "TIMER_SLACK_NS"]
+
+#: Timer slack asked for the hot loop's thread (PR_SET_TIMERSLACK; the default is 50 us).
+TIMER_SLACK_NS = 1
+#: Scheduler slice asked for the hot loop's thread (EEVDF custom slice, sched_setattr's
+#: sched_runtime for SCHED_OTHER; 0: leave the default). See docs/drivers.md for the figures
+#: behind the choice.
+SLICE_NS = 100_000
+_PR_SET_TIMERSLACK = 29
+#: sched_setattr's system call number per machine (absent: not attempted).
+_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274, "riscv64": 274, "armv7l": 380, "i686": 351}
+
+
+def _libc():
+    return ctypes.CDLL(None, use_errno=True)
+
+
+def tune_thread(slack_ns: int = TIMER_SLACK_NS, slice_ns: int = SLICE_NS) -> str:
+    """Make the calling thread's sleeps wake on time, without privileges; what was done.
+
+    Lowers its timer slack to ``slack_ns`` (``prctl(PR_SET_TIMERSLACK)``: the kernel may
+    otherwise defer a sleeping thread's wake-up by 50 us to batch timers) and asks the EEVDF
+    scheduler (Linux 6.6+; custom slices 6.12+) for a ``slice_ns`` slice (``sched_setattr``
+    with SCHED_OTHER and ``sched_runtime``): a short slice gives a waking task an earlier
+    virtual deadline, so it preempts a CPU-bound task sooner. Neither needs a capability;
+    where one is not supported (another OS, an older kernel) it is skipped and the returned
+    phrase says so. Both act on the calling thread only.
+
+    Parameters
+    ----------
+    slack_ns : int, ns
+        Timer slack (0 or less: leave it).
+    slice_ns : int, ns
+        Scheduler slice, 100 us .. 100 ms (0: leave it).
+
+    Returns
+    -------
+    str
+        e.g. ``"timer slack 1 ns, scheduler slice 0.1 ms"`` or with ``(not supported: ...)``.
+    """
+    parts = []
+    if slack_ns > 0:
+        try:
+            ok = _libc().prctl(_PR_SET_TIMERSLACK, int(slack_ns), 0, 0, 0) == 0
+            parts.append(f"timer slack {int(slack_ns)} ns" if ok else
+                         f"timer slack default (prctl: {os.strerror(ctypes.get_errno())})")
+        except (OSError, AttributeError) as e:
+            parts.append(f"timer slack default (not supported: {e})")
+    if slice_ns > 0:
+        # The kernel clamps a custom slice to 0.1 .. 100 ms: report what it uses.
+        parts.append(_set_slice(min(max(int(slice_ns), 100_000), 100_000_000)))
+    return ", ".join(parts) or "default timer slack and scheduler slice"
+
+
+def _set_slice(slice_ns: int) -> str:
+    nr = _SCHED_SETATTR.get(platform.machine())
+    if nr is None or not hasattr(os, "sched_getscheduler"):
+        return f"scheduler slice default (sched_setattr not supported on {platform.machine()})"
+    if os.sched_getscheduler(0) != getattr(os, "SCHED_OTHER", 0):
+        return "scheduler slice default (not SCHED_OTHER)"
+    # struct sched_attr (VER1, 56 bytes): size, policy, flags, nice, priority, runtime,
+    # deadline, period, util_min, util_max.
+    nice = os.getpriority(os.PRIO_PROCESS, 0)
+    attr = ctypes.create_string_buffer(struct.pack("IIQiIQQQII", 56, 0, 0, nice, 0,
+                                                   slice_ns, 0, 0, 0, 0))
+    try:
+        r = _libc().syscall(nr, 0, attr, 0)
+    except (OSError, AttributeError) as e:
+        return f"scheduler slice default (not supported: {e})"
+    if r != 0:
+        return f"scheduler slice default (sched_setattr: {os.strerror(ctypes.get_errno())})"
+    return f"scheduler slice {slice_ns / 1e6:g} ms"
 
 
 class Clock:
@@ -39,13 +116,15 @@ class Clock:
 
 
 class RealClock(Clock):
-    """Wall time; ``sleep_until`` sleeps, then spins for the last ``spin_s`` seconds.
+    """Wall time; ``sleep_until`` sleeps to the deadline (then spins ``spin_s``, default 0).
 
-    The spin calls ``time.sleep(0)``, which releases the GIL, so threads of the same process
-    keep running.
+    A spin (``time.sleep(0)``, which releases the GIL) makes wake-ups a little sharper on an
+    idle machine, but costs a CPU (80 % of one at 1 kHz with 0.8 ms) and makes the task
+    CPU-bound to the scheduler, which then lets the host's other work run first: on a
+    shared host sleeping is better (figures in docs/drivers.md).
     """
 
-    def __init__(self, spin_s: float = 0.0008) -> None:
+    def __init__(self, spin_s: float = 0.0) -> None:
         self.spin_s = float(spin_s)
 
     def now(self) -> float:

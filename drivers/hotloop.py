@@ -35,39 +35,10 @@ from dataclasses import dataclass, field
 
 import can
 
+# One frame record format for the log pipe and the sewtwin_unix bus.
+from sewtwin.drivers.unixbus import RECORD, pack_frame, unpack_frames
+
 __all__ = ["HotLoopSpec", "HotLoop", "start", "RECORD", "pack_frame", "unpack_frames"]
-
-#: Header of one frame record: timestamp (s), identifier, flags, data length.
-RECORD = struct.Struct("<dIBB")
-_RX, _EXT, _FD, _BRS, _ERR, _RTR = 1, 2, 4, 8, 16, 32
-
-
-def pack_frame(msg: can.Message, rx: bool, timestamp: float) -> bytes:
-    """One log record for ``msg``."""
-    flags = ((_RX if rx else 0) | (_EXT if msg.is_extended_id else 0) |
-             (_FD if msg.is_fd else 0) | (_BRS if msg.bitrate_switch else 0) |
-             (_ERR if msg.is_error_frame else 0) | (_RTR if msg.is_remote_frame else 0))
-    data = bytes(msg.data)
-    return RECORD.pack(timestamp, msg.arbitration_id, flags, len(data)) + data
-
-
-def unpack_frames(buf: bytearray) -> list[can.Message]:
-    """Complete records at the front of ``buf`` as messages (consumed from ``buf``)."""
-    out = []
-    pos = 0
-    while len(buf) - pos >= RECORD.size:
-        ts, fid, flags, n = RECORD.unpack_from(buf, pos)
-        if len(buf) - pos < RECORD.size + n:
-            break
-        data = bytes(buf[pos + RECORD.size: pos + RECORD.size + n])
-        pos += RECORD.size + n
-        out.append(can.Message(timestamp=ts, arbitration_id=fid, data=data,
-                               is_extended_id=bool(flags & _EXT), is_fd=bool(flags & _FD),
-                               bitrate_switch=bool(flags & _BRS),
-                               is_error_frame=bool(flags & _ERR),
-                               is_remote_frame=bool(flags & _RTR), is_rx=bool(flags & _RX)))
-    del buf[:pos]
-    return out
 
 
 class _PipeLog:
@@ -188,16 +159,21 @@ def _child(spec: HotLoopSpec, log_fd: int, ui_fd: int, result_conn, stop, *paren
     os.set_blocking(log_fd, False)
     os.set_blocking(ui_fd, False)
     from sewtwin.drivers.bus import open_bus
-    from sewtwin.drivers.clock import RealClock, SimClock
+    from sewtwin.drivers.clock import RealClock, SimClock, tune_thread
     from sewtwin.drivers.streamer import Streamer
 
     log = _PipeLog(log_fd)
     ui = _UiPipe(ui_fd)
-    out: dict = {"results": [], "error": None, "mock": None, "memory": "", "host_loss": []}
+    out: dict = {"results": [], "error": None, "mock": None, "memory": "", "host_loss": [],
+                 "tuning": ""}
     mock = bus = None
     try:
         clock = (SimClock() if spec.mock and spec.mock.get("clock") == "sim"
                  else RealClock(spec.config.spin_s))
+        if not isinstance(clock, SimClock):
+            # Timer slack and scheduler slice for this thread and every thread started from
+            # here (the mock's, the bus's): inherited at thread creation.
+            out["tuning"] = tune_thread()
         if spec.realtime:
             out["memory"] = _lock_memory()
             try:                                   # threads started from here inherit it

@@ -98,7 +98,9 @@ class StreamConfig:
     realtime : bool
         Try SCHED_FIFO for the streaming thread (never required).
     spin_s : float, s
-        Spin (instead of sleep) for the last ``spin_s`` before each deadline.
+        Spin (instead of sleep) for the last ``spin_s`` before each deadline (default 0:
+        sleep; a spinning loop is CPU-bound to the scheduler and loses to the host's other
+        work, see :mod:`sewtwin.drivers.clock`).
     max_misses : int
         Missed periods in a row tolerated before a controlled stop (fault ``deadline``); with a
         controller-side buffer of K samples, ``max_misses + K``.
@@ -122,7 +124,7 @@ class StreamConfig:
     max_stop_periods: int = 100
     bringup_timeout: float = 2.0
     realtime: bool = False
-    spin_s: float = 0.0008
+    spin_s: float = 0.0
     max_commands: int = 5_000_000
     max_misses: int = 3
     miss_fraction: float = 0.5

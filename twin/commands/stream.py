@@ -439,7 +439,8 @@ def _run_stream(args, plan, protocol, limits, cfg, cell, space, n_axes) -> int:
     for k, res in enumerate(results):
         if k:
             print(f"resume        from acknowledged sample {results[k - 1].last_acked}")
-        _print_result(res, plan, k > 0, cfg, out.get("memory", ""))
+        _print_result(res, plan, k > 0, cfg, ", ".join(
+            x for x in (out.get("memory", ""), out.get("tuning", "")) if x))
     if out["host_loss"]:
         print(f"host loss     {out['host_loss'][0]}"
               + (f" (and {len(out['host_loss']) - 1} more drives alike)"
