@@ -207,6 +207,9 @@ class MockController(threading.Thread):
         self.stops: list[int] = []
         #: Controller time (s) at which each received set was applied (timing benches).
         self.applied_at: list[float] = []
+        #: Sender's timestamp (s, the bus's ``msg.timestamp``) of the frame that completed
+        #: each received command set: when it went out on the wire (timing benches).
+        self.wire_at: list[float] = []
         self.events: list[str] = []
         self.state = "BOOT"
         self.fault_code = "NONE"
@@ -231,6 +234,8 @@ class MockController(threading.Thread):
         self.velocity_fb = False
         #: Buffered play-out depth from HOST_CONTROL (0: apply on arrival).
         self.depth = 0
+        #: CAN FD layout (JOINT_CMD_FD / JOINT_FB_FD), from HOST_CONTROL's FD flag.
+        self.fd = False
         self.underruns = 0
         self._ss_counter = 0
 
@@ -270,6 +275,8 @@ class MockController(threading.Thread):
 
     @property
     def command_ids(self) -> set[int]:
+        if self.fd and self.space == "joint":
+            return {D.JOINT_CMD_FD}
         n = ((min(self.n_axes, 8) + 1) // 2 + (self.n_axes == D.WIDE_SLOT)
              if self.space == "joint" else 3)
         base = D.JOINT_CMD if self.space == "joint" else D.POSE_CMD
@@ -288,8 +295,10 @@ class MockController(threading.Thread):
 
     # ------------------------------------------------------------------ frames out
     def _send(self, fid: int, data: bytes) -> None:
+        fd = len(data) > 8
         try:
-            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False,
+                                      is_fd=fd, bitrate_switch=fd))
         except can.CanError:
             pass
 
@@ -330,9 +339,11 @@ class MockController(threading.Thread):
             frames += self._pack_set(D.JOINT_VEL, rv, c, ack)
         return frames
 
-    @staticmethod
-    def _pack_set(base: int, raw: list, c: int, ack: int) -> list[tuple[int, bytes]]:
+    def _pack_set(self, base: int, raw: list, c: int, ack: int) -> list[tuple[int, bytes]]:
         raw = list(raw)
+        if self.fd and self.space == "joint":
+            fid = D.JOINT_FB_FD if base == D.JOINT_FB else D.JOINT_VEL_FD
+            return [(fid, D.pack_fd(fid, raw, c, ack))]
         out = []
         for k in range((min(len(raw), 8) + 1) // 2):
             a = raw[2 * k]
@@ -379,6 +390,21 @@ class MockController(threading.Thread):
             return
         if self.state not in ("READY", "TRACKING"):
             return
+        if fid == D.JOINT_CMD_FD:
+            raw, counter, mode, ok = D.unpack_fd(fid, data)
+            if not ok:
+                self._set_state("FAULT", "COMMAND_E2E")
+                return
+            exp = self._expect.get(fid)
+            if exp is not None and counter != exp:
+                self.events.append(f"e2e 0x{fid:03X} counter {counter} expected {exp}")
+                self._set_state("FAULT", "COMMAND_E2E")
+                return
+            self._expect[fid] = (counter + 1) & 0xF
+            self.wire_at.append(float(msg.timestamp))
+            self._complete(np.asarray(raw[: self.n_axes], dtype=float) * D.JOINT_SCALE,
+                           counter, mode)
+            return
         if len(data) != 8 or not D.check_crc(fid, data):
             self._set_state("FAULT", "COMMAND_E2E")
             return
@@ -398,6 +424,7 @@ class MockController(threading.Thread):
             return
         parts = [self._partial[i] for i in sorted(self._partial)]
         self._partial = {}
+        self.wire_at.append(float(msg.timestamp))
         if len({(p[2], p[3]) for p in parts}) != 1:
             self._set_state("FAULT", "COMMAND_E2E")
             return
@@ -407,6 +434,10 @@ class MockController(threading.Thread):
         else:
             values = D.raw3_to_pose(raw[:6], mode >> 2)
             mode &= 0x3
+        self._complete(values, counter, mode)
+
+    def _complete(self, values: np.ndarray, counter: int, mode: int) -> None:
+        """A complete command set arrived: buffer it (buffered mode) or apply it."""
         if self.depth:
             # Buffered: keep it for the controller's own clock (played in _play).
             self._buf.append((values, counter, mode))
@@ -499,6 +530,11 @@ class MockController(threading.Thread):
         depth = flags >> 1
         if depth != self.depth and self.state != "TRACKING":
             self.depth = depth
+        fd = bool(data[6] & 0x10) and self.space == "joint"
+        if fd != self.fd and self.state != "TRACKING":
+            self.fd = fd
+            self._partial = {}
+            self._expect = {}
         if command == 1 and self.state in ("READY", "HOLDING"):
             self._reset_stream()
             self._prev_cmd = None
@@ -565,7 +601,11 @@ class MockController(threading.Thread):
     def run(self) -> None:
         self._begin()
         while not self._quit.is_set():
-            msg = self.bus.recv(timeout=0.001)
+            # Wake for the next play-out tick on time (buffered mode), else within 1 ms.
+            wait = 0.001
+            if self.depth and self._playing:
+                wait = min(wait, max(0.0, self._next_tick - self.clock.now()))
+            msg = self.bus.recv(timeout=wait)
             now = self.clock.now()
             with self._lock:
                 self._on_frame(msg)

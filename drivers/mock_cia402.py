@@ -112,6 +112,8 @@ class MockCia402Controller:
         self.stops: list[int] = []
         #: Time (s) of each SYNC that applied a command set (timing benches).
         self.applied_at: list[float] = []
+        #: Sender's timestamp (s, ``msg.timestamp``) of each SYNC: when it went out.
+        self.wire_at: list[float] = []
         self._offset = np.zeros(self.n_axes)
         #: (node id, 0x6007 code) of every host-loss reaction taken.
         self.host_loss_reactions: list[tuple[int, int]] = []
@@ -347,6 +349,7 @@ class MockCia402Controller:
                 self.events.append(f"drive {d.node.id}: RPDO timeout at SYNC {counter}")
             if any(d.state == "OPERATION ENABLED" for d in self.drives):
                 self.applied_at.append(self._last_sync)
+                self.wire_at.append(float(timestamp))
                 self.received.append((s, counter, 1, np.array(
                     [np.nan if t is None else t for t in targets], dtype=float) / self.counts_per_rad))
 

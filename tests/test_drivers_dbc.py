@@ -25,7 +25,15 @@ def test_dbc_identifiers_match_the_codec(db):
         assert names[f"POSE_FB_{k + 1}"] == D.POSE_FB + k
     assert (names["ESTOP"], names["STOP"], names["STATUS"], names["HOST_CONTROL"]) == \
         (D.ESTOP, D.STOP, D.STATUS, D.HOST_CONTROL)
-    assert all(m.length == 8 and not m.is_extended_frame for m in db.messages)
+    fd = {"JOINT_CMD_FD": D.JOINT_CMD_FD, "JOINT_FB_FD": D.JOINT_FB_FD,
+          "JOINT_VEL_FD": D.JOINT_VEL_FD}
+    assert {k: names[k] for k in fd} == fd
+    for m in db.messages:
+        assert not m.is_extended_frame
+        if m.name in fd:
+            assert m.is_fd and m.length == D.FD_LENGTH
+        else:
+            assert not m.is_fd and m.length == 8
 
 
 def test_crc8_autosar_check_value_and_library_agreement():

@@ -69,8 +69,9 @@ def test_stream_to_a_controller_in_another_process(relay, protocol):
     # The drives' host-heartbeat consumer gets 1 s: the relay's own jitter is not a lost host.
     bus_cfg = dataclasses.replace(bus_cfg, axes=tuple(
         dataclasses.replace(a, host_loss=HostLoss("quick_stop", 2000)) for a in bus_cfg.axes))
-    ctrl = subprocess.Popen([sys.executable, "-m", "sewtwin.drivers.mockserve", "--channel",
-                             relay, "--protocol", protocol, "--axes", "9",
+    ctrl = subprocess.Popen([sys.executable, "-m", "sewtwin.drivers.mockserve",
+                             "--interface", "remote", "--channel", relay,
+                             "--protocol", protocol, "--axes", "9",
                              "--watchdog-periods", "100", "--rate", "100"],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:

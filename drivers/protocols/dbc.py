@@ -43,13 +43,19 @@ __all__ = [
     "JOINT_CMD", "JOINT_FB", "POSE_CMD", "POSE_FB", "JOINT_VEL", "VELOCITY_SCALE", "ESTOP", "STOP", "STATUS", "HOST_CONTROL",
     "STATES", "FAULTS", "STREAM_STATUS", "MAX_BUFFER", "COMMANDS", "STOP_REASONS", "MODE_TRACK", "MODE_HOLD",
     "JOINT_SCALE", "POSE_SCALES", "MAX_AXES", "DBC_VERSION", "SLOT_RANGE", "pack_wide",
-    "unpack_wide", "WIDE_SLOT", "pose_to_raw3", "raw3_to_pose", "pose_to_raw", "raw_to_pose", "check_crc",
+    "unpack_wide", "WIDE_SLOT", "JOINT_CMD_FD", "JOINT_FB_FD", "JOINT_VEL_FD", "FD_LENGTH",
+    "pack_fd", "unpack_fd", "pose_to_raw3", "raw3_to_pose", "pose_to_raw", "raw_to_pose", "check_crc",
 ]
 
 DBC_PATH = Path(__file__).resolve().parent.parent / "sewtwin.dbc"
 
 JOINT_CMD, JOINT_FB, POSE_CMD, POSE_FB, JOINT_VEL = 0x100, 0x180, 0x110, 0x190, 0x1A0
 ESTOP, STOP, STATUS, HOST_CONTROL = 0x010, 0x020, 0x1F0, 0x1F1
+#: CAN FD layout (``--fd``): every slot of a sample in one 32-byte frame each way.
+JOINT_CMD_FD, JOINT_FB_FD, JOINT_VEL_FD = 0x108, 0x188, 0x1A8
+#: Payload bytes of the FD frames: slots 1..8 int24 (bytes 0..23), slot 9 int48 (24..29),
+#: COUNTER | MODE/ACK << 4 (30), CRC-8 (31).
+FD_LENGTH = 32
 #: Controller -> host, buffered mode: PLAYED (u16), LEVEL, UNDERRUNS after each applied set.
 STREAM_STATUS = 0x1F2
 #: Largest controller-side buffer depth (samples): STREAM_STATUS's 16-bit PLAYED names the
@@ -141,9 +147,46 @@ def unpack_wide(arbitration_id: int, data: bytes) -> tuple[int, int, int, bool]:
     return a, (word >> 48) & 0xF, (word >> 52) & 0xF, ok
 
 
-def pack_bytes(arbitration_id: int, payload: bytes, counter: int) -> bytes:
-    """8 data bytes of a non-pair frame: ``payload`` (<= 6 bytes), COUNTER, CRC."""
-    head = payload.ljust(6, b"\0") + bytes((counter & 0xF,))
+def pack_fd(arbitration_id: int, raw, counter: int, nibble: int) -> bytes:
+    """The 32 data bytes of an FD frame: raw slots 1..9 (``raw``, up to 9 ints, missing
+    ones 0), COUNTER, MODE/ACK, CRC-8 over the identifier and bytes 0..30.
+
+    Raises
+    ------
+    ValueError
+        A slot 1..8 value outside signed 24 bits or slot 9 outside signed 48 bits.
+    """
+    raw = list(raw) + [0] * (WIDE_SLOT - len(raw))
+    if len(raw) != WIDE_SLOT:
+        raise ValueError(f"Expected at most {WIDE_SLOT} raw values, got {len(raw)}")
+    out = bytearray()
+    for v in raw[:8]:
+        if not -_I24_MAX - 1 <= v <= _I24_MAX:
+            raise ValueError(f"Expected raw values within signed 24 bits, got {v}")
+        out += (v % _I24).to_bytes(3, "little")
+    if not -_I48_MAX - 1 <= raw[8] <= _I48_MAX:
+        raise ValueError(f"Expected a raw slot-9 value within signed 48 bits, got {raw[8]}")
+    out += (raw[8] % _I48).to_bytes(6, "little")
+    out.append((counter & 0xF) | ((nibble & 0xF) << 4))
+    out.append(crc8(bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF)) + out))
+    return bytes(out)
+
+
+def unpack_fd(arbitration_id: int, data: bytes) -> tuple[list[int], int, int, bool]:
+    """Decode an FD frame into (raw slots 1..9, COUNTER, MODE/ACK, CRC ok)."""
+    data = bytes(data)
+    raw = [int.from_bytes(data[3 * k: 3 * k + 3], "little", signed=True) for k in range(8)]
+    raw.append(int.from_bytes(data[24:30], "little", signed=True))
+    ok = (len(data) == FD_LENGTH and
+          crc8(bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF)) + data[:31])
+          == data[31])
+    return raw, data[30] & 0xF, data[30] >> 4, ok
+
+
+def pack_bytes(arbitration_id: int, payload: bytes, counter: int, high: int = 0) -> bytes:
+    """8 data bytes of a non-pair frame: ``payload`` (<= 6 bytes), COUNTER (and ``high`` in
+    byte 6's high nibble), CRC."""
+    head = payload.ljust(6, b"\0") + bytes(((counter & 0xF) | ((high & 0xF) << 4),))
     crc = crc8(bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF)) + head)
     return head + bytes((crc,))
 
@@ -244,7 +287,8 @@ class DbcProtocol(Protocol):
     name = "dbc"
 
     def __init__(self, n_axes: int, space: str = "joint", heartbeat_period: float = 0.05,
-                 velocity_feedback: bool = False, axes=None, buffer_depth: int = 0) -> None:
+                 velocity_feedback: bool = False, axes=None, buffer_depth: int = 0,
+                 fd: bool = False) -> None:
         if not 0 <= int(buffer_depth) <= MAX_BUFFER:
             raise ValueError(f"Expected a buffer depth of 0..{MAX_BUFFER} samples, got "
                              f"{buffer_depth}")
@@ -261,7 +305,14 @@ class DbcProtocol(Protocol):
         if space == "joint" and sorted(self._slot) != list(range(self.n_axes)):
             raise ValueError(f"Expected dbc slots 1..{self.n_axes}, got "
                              f"{sorted(s + 1 for s in self._slot)}")
-        if space == "joint":
+        #: CAN FD layout: one JOINT_CMD_FD / JOINT_FB_FD (/ JOINT_VEL_FD) frame per sample
+        #: (joint space; pose streams keep their classic frames).
+        self.fd = bool(fd) and space == "joint"
+        if self.fd:
+            self._n_frames = 1
+            self._cmd_base, self._fb_base = JOINT_CMD_FD, JOINT_FB_FD
+            self._n_values = self.n_axes
+        elif space == "joint":
             self._n_frames = (min(self.n_axes, 8) + 1) // 2 + (self.n_axes == WIDE_SLOT)
             self._cmd_base, self._fb_base = JOINT_CMD, JOINT_FB
             self._n_values = self.n_axes
@@ -273,7 +324,8 @@ class DbcProtocol(Protocol):
         # Feedback slots of one set, in sending order: positions, then (optionally) speeds.
         self._fb_ids = {self._fb_base + k: k for k in range(self._n_frames)}
         if self.velocity_feedback:
-            self._fb_ids.update({JOINT_VEL + k: self._n_frames + k for k in range(self._n_frames)})
+            vel = JOINT_VEL_FD if self.fd else JOINT_VEL
+            self._fb_ids.update({vel + k: self._n_frames + k for k in range(self._n_frames)})
         self._n_slots = len(self._fb_ids)
         self._fb_counter: dict[int, int] = {}
         self._fb_raw = [None] * self._n_slots
@@ -304,7 +356,7 @@ class DbcProtocol(Protocol):
     def _raw_slots(self, values) -> list[int]:
         """Raw integers per slot (slot order) of joint values (rad, stream order)."""
         dev = self.to_device(values)
-        raw = [0] * (self._n_frames * 2)
+        raw = [0] * (WIDE_SLOT if self.fd else self._n_frames * 2)
         for j, s in enumerate(self._slot):
             raw[s] = int(np.rint(dev[j] / JOINT_SCALE))
         return raw
@@ -318,7 +370,7 @@ class DbcProtocol(Protocol):
         payload = struct.pack("<BBBHB", command, self.n_axes, 0 if self.space == "joint" else 1,
                               min(self._period_us, 0xFFFF),
                               int(self.velocity_feedback) | (self.buffer_depth << 1))
-        data = pack_bytes(HOST_CONTROL, payload, self._ctl_counter)
+        data = pack_bytes(HOST_CONTROL, payload, self._ctl_counter, int(self.fd))
         self._ctl_counter = (self._ctl_counter + 1) & 0xF
         return can.Message(arbitration_id=HOST_CONTROL, data=data, is_extended_id=False)
 
@@ -359,6 +411,10 @@ class DbcProtocol(Protocol):
         else:
             raw, drop = pose_to_raw3(values)
             mode |= drop << 2
+        if self.fd:
+            fid = self._cmd_ids[0]
+            return [can.Message(arbitration_id=fid, is_extended_id=False, is_fd=True,
+                                bitrate_switch=True, data=pack_fd(fid, raw, counter, mode))]
         out = []
         for k, fid in enumerate(self._cmd_ids):
             if k == 4:
@@ -413,9 +469,14 @@ class DbcProtocol(Protocol):
 
     def _decode_feedback(self, k: int, msg) -> list:
         fid = msg.arbitration_id
-        if len(msg.data) != 8:
-            return [ProtocolFault("e2e", f"feedback 0x{fid:03X}: {len(msg.data)} bytes, expected 8")]
-        if fid in (JOINT_FB + 4, JOINT_VEL + 4):
+        size = FD_LENGTH if self.fd else 8
+        if len(msg.data) != size:
+            return [ProtocolFault("e2e", f"feedback 0x{fid:03X}: {len(msg.data)} bytes, "
+                                         f"expected {size}")]
+        if self.fd:
+            a, counter, ack, ok = unpack_fd(fid, bytes(msg.data))
+            b = None
+        elif fid in (JOINT_FB + 4, JOINT_VEL + 4):
             a, counter, ack, ok = unpack_wide(fid, bytes(msg.data))
             b = 0
         else:
@@ -429,7 +490,7 @@ class DbcProtocol(Protocol):
                     "out of order or a frame was lost")
             return [ProtocolFault("e2e", f"feedback 0x{fid:03X}: counter {counter} after {prev}, "
                                          f"expected {(prev + 1) & 0xF}: {what}")]
-        self._fb_raw[k] = (a, b)
+        self._fb_raw[k] = tuple(a) if self.fd else (a, b)
         self._fb_meta[k] = (counter, ack)
         if k != self._n_slots - 1:
             return []
@@ -438,13 +499,17 @@ class DbcProtocol(Protocol):
             self._fb_meta = [None] * self._n_slots
             return [ProtocolFault("e2e", "feedback set incomplete or mixed: frames of different "
                                          "cycles (a frame was lost, delayed or reordered)")]
-        raw = [v for pair in self._fb_raw[: self._n_frames] for v in pair]
+        if self.fd:                          # one frame holds every slot
+            raw, rv = list(self._fb_raw[0]), (list(self._fb_raw[1]) if self._n_slots > 1
+                                              else None)
+        else:
+            raw = [v for pair in self._fb_raw[: self._n_frames] for v in pair]
+            rv = [v for pair in self._fb_raw[self._n_frames:] for v in pair]
         self._fb_meta = [None] * self._n_slots
         velocities = None
         if self.space == "joint":
             values = self._values_of_slots(raw)
             if self.velocity_feedback:
-                rv = [v for pair in self._fb_raw[self._n_frames:] for v in pair]
                 velocities = (self._sign * np.array([rv[s] for s in self._slot], dtype=float)
                               * VELOCITY_SCALE)
         else:
@@ -458,7 +523,10 @@ class DbcProtocol(Protocol):
         catch_up = 1.5 if self.buffer_depth else 1.0
         extra = ([FrameSpec("stream status", 8, rate_hz / feedback_divider)]
                  if self.buffer_depth else [])
-        return extra + [FrameSpec("command", 8, rate_hz * self._n_frames * catch_up),
-                FrameSpec("feedback", 8, rate_hz * self._n_slots / feedback_divider),
+        size = FD_LENGTH if self.fd else 8
+        return extra + [FrameSpec("command", size, rate_hz * self._n_frames * catch_up,
+                                  fd=self.fd, brs=self.fd),
+                FrameSpec("feedback", size, rate_hz * self._n_slots / feedback_divider,
+                          fd=self.fd, brs=self.fd),
                 FrameSpec("host heartbeat", 8, hb),
                 FrameSpec("controller status", 8, max(hb, 20.0))]
