@@ -86,16 +86,17 @@ def decode_log(path, bus) -> LoggedCommands:
     ids = {m.arbitration_id for m in tx}
     if 0x080 in ids and any(0x200 + a.node_id in ids for a in bus.axes if a.node_id):
         return _decode_cia402(tx, bus.with_protocol("cia402"), len(frames), path)
-    if any(0x100 <= i <= 0x104 for i in ids):
+    if any(0x100 <= i <= 0x104 or i == 0x108 for i in ids):
         return _decode_dbc(tx, bus.with_protocol("dbc"), len(frames), path)
-    raise ConfigError("no command frames of the dbc (0x100..0x104) or cia402 (RPDO 0x200 + "
+    raise ConfigError("no command frames of the dbc (0x100..0x104, CAN FD 0x108) or cia402 "
+                      "(RPDO 0x200 + "
                       "node id with SYNC 0x080) stream in this log", file=path)
 
 
 def _decode_dbc(tx, bus, n_frames: int, path: Path) -> LoggedCommands:
     import cantools
 
-    from sewtwin.drivers.protocols.dbc import DBC_PATH, JOINT_CMD, WIDE_SLOT
+    from sewtwin.drivers.protocols.dbc import DBC_PATH, JOINT_CMD, JOINT_CMD_FD, WIDE_SLOT
 
     db = cantools.database.load_file(str(DBC_PATH))
     axes = list(bus.axes)
@@ -103,6 +104,8 @@ def _decode_dbc(tx, bus, n_frames: int, path: Path) -> LoggedCommands:
     frame_ids = [JOINT_CMD + k for k in range((min(n, 8) + 1) // 2)]
     if n == WIDE_SLOT:
         frame_ids.append(JOINT_CMD + 4)
+    if any(m.arbitration_id == JOINT_CMD_FD for m in tx):
+        frame_ids = [JOINT_CMD_FD]                 # CAN FD: one frame carries every slot
     want = set(frame_ids)
     sign = np.array([a.sign for a in axes], dtype=float)
     zero = np.array([a.zero_offset_rad for a in axes])

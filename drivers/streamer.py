@@ -448,13 +448,27 @@ class Streamer:
                               f"([{lo[j]:.6g}, {hi[j]:.6g}] after sign and zero offset)")
         load = self.bus_load()
         if load > self.config.max_bus_load:
-            raise SafetyError(
-                f"refused: worst-case bus load {100 * load:.1f} % at {self.config.rate_hz:g} Hz "
-                f"and {self.config.bitrate} bit/s exceeds {100 * self.config.max_bus_load:.0f} % "
-                f"(lower --rate, raise --bitrate, or feed back less often)")
+            raise SafetyError(self._load_refusal(load))
         plan = CommandPlan(tt, q, caps.space, period, load)
         plan.speed = np.ones(len(tt)) if speed is None else speed
         return plan
+
+    def _load_refusal(self, load: float) -> str:
+        cfg = self.config
+        fd = bool(getattr(self.protocol, "fd", False))
+        head = (f"refused: worst-case bus load {100 * load:.1f} % at {cfg.rate_hz:g} Hz "
+                f"and {cfg.bitrate} bit/s exceeds {100 * cfg.max_bus_load:.0f} %")
+        if fd:
+            return (head + f" (CAN FD, data phase {cfg.data_bitrate or cfg.bitrate} bit/s; "
+                           f"lower --rate, raise --data-bitrate, or feed back less often)")
+        # Classic CAN: 8 bytes a frame, at most 1 Mbit/s (ISO 11898-1).
+        n = self.protocol.capabilities.n_values
+        fd_ok = hasattr(self.protocol, "fd") and self.protocol.capabilities.space == "joint"
+        return (head + f": classic CAN (8-byte frames, at most 1 Mbit/s) cannot carry {n} "
+                       f"values at this rate" +
+                ("; CAN FD can: --fd (one 32-byte frame per sample each way)" if fd_ok else
+                 "") + "; or lower --rate, raise --bitrate, or feed back less often "
+                       "(--feedback-divider)")
 
     @property
     def frames_sent(self) -> int:

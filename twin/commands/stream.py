@@ -20,6 +20,9 @@ from pathlib import Path
 
 from sewtwin.errors import ConfigError, SafetyError
 
+#: CAN FD data-phase bit rate assumed by the bus-load check when --fd has no --data-bitrate.
+FD_DATA_BITRATE = 2_000_000
+
 __all__ = ["register", "run"]
 
 _FAULT_NAMES = ("drop", "delay", "duplicate", "reorder", "stale", "heartbeat-loss",
@@ -82,10 +85,14 @@ def register(sub) -> None:
                                                   what="a bit rate in bit/s"),
                    help="nominal bit rate, bit/s (default: python-can's configured bit rate, "
                         "else the bus file's, else 1000000, for the bus-load check)")
-    p.add_argument("--fd", action="store_true", help="open the bus in CAN FD mode")
+    p.add_argument("--fd", action="store_true",
+                   help="CAN FD: open the bus in FD mode; dbc sends one 32-byte frame per "
+                        "sample each way (JOINT_CMD_FD/JOINT_FB_FD, bit-rate switch), so "
+                        "nine axes fit 1 kHz")
     p.add_argument("--data-bitrate", type=_number(10_000, 16_000_000, integer=True,
                                                  what="a bit rate in bit/s"),
-                   help="CAN FD data bit rate, bit/s")
+                   help="CAN FD data bit rate, bit/s (bus-load check default with --fd: "
+                        "2000000; passed to python-can only when given)")
     p.add_argument("--protocol", choices=("dbc", "cia402"), default=None,
                    help="dbc: sewtwin.dbc stream; cia402: CiA 402 CSP drives "
                         "(default: the bus file's master.protocol)")
@@ -256,7 +263,7 @@ def _make_protocol(args, bus, space, n_axes):
             return proto_cls(n_axes, space, heartbeat_period=hb,
                              velocity_feedback=args.velocity_feedback,
                              axes=list(bus.axes) if space == "joint" else None,
-                             buffer_depth=depth)
+                             buffer_depth=depth, fd=bool(args.fd))
         if args.buffer:
             raise ValueError("--buffer is for the dbc protocol (cia402 keeps CSP: SYNC every "
                              "period, no buffer)")
@@ -321,8 +328,11 @@ def run(args: argparse.Namespace) -> int:
     protocol = _make_protocol(args, bus_cfg, space, n_axes)
     bitrate = (args.bitrate or (None if args.mock else _configured_bitrate(args))
                or bus_cfg.bitrate or 1_000_000)
+    # CAN FD: the data phase's rate for the load check; python-can's configuration (or the
+    # interface's default) sets the real one when --data-bitrate is not given.
+    data_bitrate = args.data_bitrate or (FD_DATA_BITRATE if args.fd else None)
     cfg = StreamConfig(rate_hz=args.rate, bitrate=bitrate,
-                       data_bitrate=args.data_bitrate, max_bus_load=args.max_bus_load,
+                       data_bitrate=data_bitrate, max_bus_load=args.max_bus_load,
                        feedback_divider=args.feedback_divider, realtime=args.realtime,
                        following_error=args.following_error, max_misses=args.max_misses,
                        heartbeat_timeout=2.5 * max([a.heartbeat_ms for a in bus_cfg.axes] +
@@ -353,7 +363,9 @@ def _print_plan(args, note, plan, space, protocol, bus_cfg, cfg) -> None:
         i = int(np.argmin(plan.speed))
         print(f"retimed       slowest {100 * plan.speed[i]:.0f} % of planned speed at trajectory "
               f"t = {plan.t[i]:.3f} s; {np.count_nonzero(plan.speed < 0.999)} commands slowed")
-    print(f"bus load      {100 * plan.bus_load:.1f} % worst case at {cfg.bitrate} bit/s "
+    fd = (f", CAN FD data phase {cfg.data_bitrate} bit/s"
+          f"{'' if args.data_bitrate else ' (assumed; --data-bitrate)'}" if args.fd else "")
+    print(f"bus load      {100 * plan.bus_load:.1f} % worst case at {cfg.bitrate} bit/s{fd} "
           f"(limit {100 * cfg.max_bus_load:.0f} %)")
 
 
