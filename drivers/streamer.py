@@ -85,7 +85,8 @@ class StreamConfig:
     max_ack_lag : int
         Periods the acknowledgement may trail the last command (plus ``feedback_divider - 1``).
     heartbeat_timeout : float, s
-        Controller heartbeat timeout (2.5 heartbeat periods: loss is caught within 3).
+        Controller heartbeat timeout (2.5 heartbeat periods: loss is caught within 3; right
+        after a missed period of the host's own, within 3.5).
     following_error : float
         Largest |actual - commanded| (rad; m in pose space) before stopping.
     start_tolerance : float
@@ -557,6 +558,8 @@ class Streamer:
         self._res: StreamResult | None = None
         self._feeding = False
         self._fb_wait: Feedback | None = None
+        #: When the loop last came back from a missed period (its own stall), host clock.
+        self._resumed_at = -math.inf
 
     def _absorb(self, ev) -> None:
         """Update the watch state from one event (faults are queued, raised by _check)."""
@@ -644,7 +647,13 @@ class Streamer:
             raise _Fault("bus-off", "the CAN controller reports bus-off (BusState.ERROR)")
         if self._last_hb:
             src, last = min(self._last_hb.items(), key=lambda kv: kv[1])
-            if now - last > cfg.heartbeat_timeout:
+            # Right after the host's own stall (a missed period) the producer gets one more
+            # heartbeat period (timeout / 2.5) to be heard: on a shared host the stall may
+            # have held the controller's process too. Bounded: never past timeout + grace.
+            grace = cfg.heartbeat_timeout / 2.5
+            age = now - last
+            if age > cfg.heartbeat_timeout and (age > cfg.heartbeat_timeout + grace or
+                                                now - self._resumed_at >= grace):
                 who = "controller" if src < 0 else f"drive {src + 1}"
                 raise _Fault("heartbeat-loss", f"no {who} heartbeat for "
                                                f"{1e3 * (now - last):.0f} ms "
@@ -825,6 +834,8 @@ class Streamer:
                     late = now - deadline
                     lateness.append(late)
                     c += 1
+                    if late > late_limit:
+                        self._resumed_at = now
                     self._drain()
                     if not self.stop_requested and self.stop_source is not None:
                         self.stop_requested = self.stop_source() or False

@@ -152,3 +152,58 @@ def test_dbc_deep_buffer_absorbs_a_100_ms_stall(tmp_path):
     assert len(got) == len(plan) and np.max(np.abs(got - plan.values)) <= 0.5e-6 + 1e-12
     # following-error and acknowledgement watchdogs stayed armed: feedback of every sample
     assert len(res.feedback_log) >= len(plan) - 1
+
+
+def _run_shared_stall(tmp_path, channel, stall_s, fault=None):
+    """A stall of the whole host: the streamer *and* the controller's process are away for
+    ``stall_s`` (the mock takes no SimClock steps meanwhile), as a hypervisor pause or a
+    fully loaded machine does to a controller on the same host."""
+    from sewtwin.drivers.mock import FaultSpec
+
+    clock = SimClock()
+    bus = open_bus("virtual", channel)
+    proto = D.DbcProtocol(6, buffer_depth=40)
+    st = Streamer(bus, proto, None, StreamConfig(rate_hz=250), clock=clock)
+    plan = st.prepare(sine_trajectory(2.0, amplitude=0.03))
+    mock = MockController(channel, n_axes=6, initial=plan.values[0], clock=clock,
+                          fault=FaultSpec(fault, 100) if fault else None)
+    mock.start()
+    done = []
+
+    def away(idx, total, late):
+        if idx >= 150 and not done:
+            done.append(idx)
+            clock.remove(mock.poll)
+            clock.sleep(stall_s)
+
+    def back():
+        # The controller runs again from the host's first check after the stall on: that
+        # check sees its STATUS as old as the stall made it.
+        if done and done[-1] is not None:
+            done.append(None)
+            clock.add(mock.poll)
+        return None
+    st.stop_source = back
+    try:
+        res = st.run(plan, progress=away)
+    finally:
+        mock.close()
+        bus.shutdown()
+    return res, plan, mock
+
+
+def test_a_stall_shared_with_the_controller_is_not_a_heartbeat_loss(tmp_path):
+    # 100 ms with the controller's process held too: on return its last STATUS is up to
+    # 150 ms old (> the 125 ms timeout); it is given one heartbeat period to be heard.
+    res, plan, mock = _run_shared_stall(tmp_path, "dl-shared", 0.1)
+    assert res.completed, res.reason
+    assert res.max_missed_in_a_row >= 24 and mock.underruns == 0
+
+
+def test_a_lost_heartbeat_is_still_caught_after_a_host_stall(tmp_path):
+    # The controller's heartbeat stops at set 100 and the host then stalls 100 ms: loss is
+    # caught within the timeout plus one heartbeat period (125 + 50 ms) of the last STATUS.
+    res, plan, mock = _run_shared_stall(tmp_path, "dl-hb", 0.1, fault="heartbeat-loss")
+    assert not res.completed and res.fault_kind == "heartbeat-loss", res.reason
+    ms = float(res.reason.split("heartbeat for ")[1].split(" ms")[0])
+    assert 125 < ms <= 175 + 1e3 * P, res.reason
