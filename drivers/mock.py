@@ -237,6 +237,9 @@ class MockController(threading.Thread):
         #: CAN FD layout (JOINT_CMD_FD / JOINT_FB_FD), from HOST_CONTROL's FD flag.
         self.fd = False
         self.underruns = 0
+        #: Sets played so far at each underrun (one after the last set is the end of a
+        #: stream: the tick between the last sample and the host's STOP).
+        self.underrun_at: list[int] = []
         self._ss_counter = 0
 
     # ------------------------------------------------------------------ lifecycle
@@ -465,6 +468,7 @@ class MockController(threading.Thread):
             self._send_stream_status()
         else:
             self.underruns += 1
+            self.underrun_at.append(self._sets)
             self._under_row += 1
             if self._prev_cmd is not None:
                 self.servo.step(self._prev_cmd, self.period)   # hold the last target

@@ -18,7 +18,8 @@ The mock prints ``ready`` on stdout once it listens and runs until SIGTERM/SIGIN
 closes; then it prints one summary line and, with ``--report FILE``, writes what it received
 (JSON: ``received`` command sets, ``values`` their device values (rad), ``events``,
 ``applied_at`` controller times (s, its ``perf_counter``) of every applied set, ``wire_at`` the sender's timestamps (s, epoch) of the
-frame that completed each set or of each SYNC, ``underruns``). ``--initial`` gives its
+frame that completed each set or of each SYNC, ``underruns`` and ``underrun_at``, the sets
+played at each). ``--initial`` gives its
 starting position (device values, comma separated, rad); the streamer requires the controller
 to stand at the first command. The process lowers its timer slack and asks for a short
 scheduler slice (:func:`sewtwin.drivers.clock.tune_thread`), as the hot loop does.
@@ -100,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
 
         rec = {"received": len(mock.received), "events": list(mock.events),
                "applied_at": list(mock.applied_at), "wire_at": list(mock.wire_at),
-               "underruns": int(getattr(mock, "underruns", 0)), "tuning": tuning,
+               "underruns": int(getattr(mock, "underruns", 0)),
+               "underrun_at": list(getattr(mock, "underrun_at", [])), "tuning": tuning,
                "values": [[float(x) for x in v] for *_, v in mock.received]}
         with atomic_write(args.report) as f:
             json.dump(rec, f)
