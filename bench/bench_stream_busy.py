@@ -11,7 +11,8 @@ one does. What the controller sees:
 
 - dbc buffered: its play-out ticks (the mock's own clock, a Python process on the same busy
   host: a real controller's timer does not jitter so) and its underruns (ticks with an empty
-  buffer: the host's jitter reaching the machine); the arrival gaps of the command sets
+  buffer before the last sample: the host's jitter reaching the machine); buffer 200 ms
+  (50 samples at 250 Hz; 100, the most, at 1 kHz: 100 ms), as ``sewtwin stream``'s default; the arrival gaps of the command sets
   (the host's sending, absorbed by the buffer) are printed too;
 - cia402: the SYNC gaps on the wire (the sender's timestamp of each SYNC the drives applied:
   what a drive, timestamping in hardware, sees).
@@ -58,10 +59,10 @@ from sewtwin.drivers.streamer import StreamConfig, Streamer
 from sewtwin.drivers.testing import sine_trajectory
 
 CONFIGS = [  # name, protocol, axes, rate, buffer (samples), CAN FD
-    ("6 axes 250 Hz dbc buffered", "dbc", 6, 250, 25, False),
+    ("6 axes 250 Hz dbc buffered", "dbc", 6, 250, 50, False),
     ("6 axes 250 Hz cia402", "cia402", 6, 250, 0, False),
     ("6 axes 1 kHz dbc buffered FD", "dbc", 6, 1000, 100, True),
-    ("9 axes 250 Hz dbc buffered", "dbc", 9, 250, 25, False),
+    ("9 axes 250 Hz dbc buffered", "dbc", 9, 250, 50, False),
     ("9 axes 250 Hz cia402", "cia402", 9, 250, 0, False),
     ("9 axes 1 kHz dbc buffered FD", "dbc", 9, 1000, 100, True),
 ]
@@ -151,9 +152,11 @@ def run_streams(kind, n, rate, buffer, fd, streams, seconds, realtime=False):
         # Steady state: leave out the first and last few sets (start-up and stop).
         wire_gaps.append(_gaps(rec["wire_at"][5:-5]))
         ctrl_gaps.append(_gaps((rec["applied_at"] if kind == "dbc" else rec["wire_at"])[5:-5]))
-        # Underruns before the last set was played (the tick between the last sample and
-        # the host's STOP is the end of the stream, not the host's jitter).
-        underruns += sum(1 for u in rec["underrun_at"] if u < rec["received"])
+        # Underruns before the last set the host sent was played (the tick between the last
+        # sample and the host's STOP is the end of the stream, not the host's jitter).
+        # A stream that did not complete counts every underrun.
+        underruns += sum(1 for u in rec["underrun_at"]
+                         if u < len(res.sent) or not res.completed)
     cat = (lambda gs: np.concatenate(gs) if gs else np.zeros(0))
     return done, cat(ctrl_gaps), cat(wire_gaps), underruns, reasons, plan
 

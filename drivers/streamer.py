@@ -851,7 +851,12 @@ class Streamer:
                         # its own time). Buffered (dbc): the controller's buffer absorbs it.
                         missed = 1 + int((late - late_limit) // P)
                         res.missed += missed
-                        in_a_row += missed
+                        # Unbuffered, consecutive missed periods are consecutive skipped
+                        # SYNCs: they add up. Buffered, a late period still sends its set
+                        # (the controller plays on from its buffer); what must not exceed
+                        # the buffer is one stall (a deficit that builds up over many shows
+                        # as the controller's underrun).
+                        in_a_row = in_a_row + missed if not K else missed
                         res.max_missed_in_a_row = max(res.max_missed_in_a_row, in_a_row)
                         c += missed - 1
                         # Buffered, the controller's K samples cover K more of them.
