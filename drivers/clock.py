@@ -1,9 +1,10 @@
 """Clocks for the streamer and the mock controllers: the real one, and one a test controls.
 
 :class:`RealClock` is wall time: ``now()`` is ``time.perf_counter()``, ``sleep_until`` sleeps
-to the deadline (by default it never spins: a spinning task is CPU-bound to the scheduler and
-loses to the other CPU-bound work of a shared host; see :func:`tune_thread` for the timer
-slack and scheduler slice that make sleeping precise). :class:`SimClock` is simulated time: ``sleep_until``
+to the deadline (by default it never spins: a spin costs CPU -- 80 % of one at 1 kHz -- on a
+host that also runs the twin, a camera and a GUI; see :func:`tune_thread` for the timer slack
+and scheduler slice that make sleeping precise, and ``bench/bench_host_jitter.py`` for how
+the two compare on a given host). :class:`SimClock` is simulated time: ``sleep_until``
 advances it in small steps and, at each step, lets every registered participant (a mock
 controller's ``poll``) run synchronously. With a SimClock the whole exchange -- streamer,
 virtual bus, mock -- is deterministic and independent of how busy the machine is, so the
@@ -118,10 +119,10 @@ class Clock:
 class RealClock(Clock):
     """Wall time; ``sleep_until`` sleeps to the deadline (then spins ``spin_s``, default 0).
 
-    A spin (``time.sleep(0)``, which releases the GIL) makes wake-ups a little sharper on an
-    idle machine, but costs a CPU (80 % of one at 1 kHz with 0.8 ms) and makes the task
-    CPU-bound to the scheduler, which then lets the host's other work run first: on a
-    shared host sleeping is better (figures in docs/drivers.md).
+    A spin (``time.sleep(0)``, which releases the GIL) can make wake-ups sharper, but costs
+    a CPU (80 % of one at 1 kHz with 0.8 ms) and makes the task CPU-bound to the scheduler;
+    which wakes sooner on a busy host is measured by ``bench/bench_host_jitter.py``
+    (figures in docs/drivers.md).
     """
 
     def __init__(self, spin_s: float = 0.0) -> None:
