@@ -100,11 +100,11 @@ class StreamConfig:
         Try SCHED_FIFO for the streaming thread (never required).
     spin_s : float, s
         Spin (instead of sleep) for the last ``spin_s`` before each deadline (default 0:
-        sleep; a spinning loop is CPU-bound to the scheduler and loses to the host's other
-        work, see :mod:`sewtwin.drivers.clock`).
+        sleep; a spin costs CPU, 80 % of one at 1 kHz with 0.8 ms; see
+        :mod:`sewtwin.drivers.clock` and ``bench/bench_host_jitter.py``).
     max_misses : int
         Missed periods in a row tolerated before a controlled stop (fault ``deadline``); with a
-        controller-side buffer of K samples, ``max_misses + K``.
+        controller-side buffer of K samples, ``max_misses + K`` missed in one stall.
     miss_fraction : float
         A period is missed when the loop reaches it later than this fraction of a period.
     max_commands : int

@@ -83,3 +83,45 @@ def test_stream_to_a_controller_process_on_the_unix_bus(chan, tmp_path, protocol
         if ctrl.poll() is None:
             ctrl.kill()
             ctrl.wait(10)
+
+
+def test_cli_streams_over_can_fd_to_a_controller_process(chan, tmp_path):
+    """``sewtwin stream --interface sewtwin_unix --fd`` as a user runs it: the hot loop in its
+    own process, the mock in another, the log readable and decoded by cantools. Margins: a
+    bus file whose heartbeats allow 1.25 s, buffer 100 samples, 1000 missed periods."""
+    import can
+    import cantools
+
+    from sewtwin.drivers.busfile import HAT_BUS
+
+    text = HAT_BUS.read_text().replace("heartbeat_ms: 50", "heartbeat_ms: 500")
+    assert text.count("heartbeat_ms: 500") == 2
+    bus_file = tmp_path / "bus.yaml"
+    bus_file.write_text(text)
+    traj = tmp_path / "t.csv"
+    sine_trajectory(1.0, amplitude=0.03).write(traj)
+    log = tmp_path / "fd.log"
+    ctrl = subprocess.Popen([sys.executable, "-m", "sewtwin.drivers.mockserve",
+                             "--channel", chan, "--fd", "--axes", "9",
+                             "--watchdog-periods", "100"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert ctrl.stdout.readline().strip() == "ready"
+        out = subprocess.run([sys.executable, "-m", "sewtwin.cli", "stream", str(traj),
+                              "--bus", str(bus_file), "--interface", "sewtwin_unix",
+                              "--channel", chan, "--fd", "--rate", "250", "--buffer", "100",
+                              "--max-misses", "1000", "--following-error", "5",
+                              "--no-progress", "--log", str(log)],
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stdout + out.stderr
+        assert "CAN FD data phase 2000000 bit/s (assumed" in out.stdout
+    finally:
+        ctrl.stdin.close()
+        ctrl.wait(30)
+    db = cantools.database.load_file(str(D.DBC_PATH))
+    frames = list(can.LogReader(str(log)))
+    cmd = [m for m in frames if m.arbitration_id == D.JOINT_CMD_FD and not m.is_rx]
+    fb = [m for m in frames if m.arbitration_id == D.JOINT_FB_FD and m.is_rx]
+    assert cmd and fb and all(m.is_fd and len(m.data) == D.FD_LENGTH for m in cmd + fb)
+    for m in cmd + fb:
+        db.decode_message(m.arbitration_id, m.data)          # every frame decodes
