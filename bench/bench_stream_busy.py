@@ -12,7 +12,7 @@ one does. What the controller sees:
 - dbc buffered: its play-out ticks (the mock's own clock, a Python process on the same busy
   host: a real controller's timer does not jitter so) and its underruns (ticks with an empty
   buffer before the last sample: the host's jitter reaching the machine); buffer 200 ms
-  (50 samples at 250 Hz; 100, the most, at 1 kHz: 100 ms), as ``sewtwin stream``'s default; the arrival gaps of the command sets
+  (50 samples at 250 Hz; 127, the most, at 1 kHz: 127 ms), as ``sewtwin stream``'s default; the arrival gaps of the command sets
   (the host's sending, absorbed by the buffer) are printed too;
 - cia402: the SYNC gaps on the wire (the sender's timestamp of each SYNC the drives applied:
   what a drive, timestamping in hardware, sees).
@@ -61,10 +61,10 @@ from sewtwin.drivers.testing import sine_trajectory
 CONFIGS = [  # name, protocol, axes, rate, buffer (samples), CAN FD
     ("6 axes 250 Hz dbc buffered", "dbc", 6, 250, 50, False),
     ("6 axes 250 Hz cia402", "cia402", 6, 250, 0, False),
-    ("6 axes 1 kHz dbc buffered FD", "dbc", 6, 1000, 100, True),
+    ("6 axes 1 kHz dbc buffered FD", "dbc", 6, 1000, 127, True),
     ("9 axes 250 Hz dbc buffered", "dbc", 9, 250, 50, False),
     ("9 axes 250 Hz cia402", "cia402", 9, 250, 0, False),
-    ("9 axes 1 kHz dbc buffered FD", "dbc", 9, 1000, 100, True),
+    ("9 axes 1 kHz dbc buffered FD", "dbc", 9, 1000, 127, True),
 ]
 DATA_BITRATE = 2_000_000
 USER_HZ = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100

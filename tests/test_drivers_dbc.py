@@ -160,3 +160,12 @@ def test_registry_loads_lazily_and_rejects_unknown_names():
         D.DbcProtocol(10)
     with pytest.raises(ValueError):
         D.pack_pair(D.JOINT_CMD, 1 << 23, 0, 0, 0)
+
+
+def test_buffer_depth_up_to_127_round_trips_through_cantools(db):
+    for k in (1, 50, D.MAX_BUFFER):
+        sig = db.decode_message(D.HOST_CONTROL, D.DbcProtocol(9, buffer_depth=k)._control(1).data)
+        assert sig["BUFFER_DEPTH"] == k
+    assert D.MAX_BUFFER == 127
+    with pytest.raises(ValueError, match="buffer depth"):
+        D.DbcProtocol(9, buffer_depth=128)

@@ -60,7 +60,7 @@ FD_LENGTH = 32
 STREAM_STATUS = 0x1F2
 #: Largest controller-side buffer depth (samples): STREAM_STATUS's 16-bit PLAYED names the
 #: applied sample unambiguously; the 7-bit BUFFER_DEPTH field carries up to 127.
-MAX_BUFFER = 100
+MAX_BUFFER = 127
 MAX_AXES = 9
 #: Slot 9 is carried alone in a 48-bit signal (JOINT_CMD_5 / JOINT_FB_5).
 WIDE_SLOT = 9

@@ -114,10 +114,10 @@ def register(sub) -> None:
                         "exceeded (same path) instead of refusing")
     p.add_argument("--feedback-divider", type=_number(1, 240, integer=True, what="an integer"),
                    default=1, help="controller feedback every N commands (lowers the bus load)")
-    p.add_argument("--buffer", type=_number(0, 100, integer=True, what="a sample count"),
+    p.add_argument("--buffer", type=_number(0, 127, integer=True, what="a sample count"),
                    default=None,
                    help="dbc: controller-side buffer of K samples played on the controller's "
-                        "own clock (0: apply on arrival; default: 200 ms worth, at most 100)")
+                        "own clock (0: apply on arrival; default: 200 ms worth, at most 127)")
     p.add_argument("--max-misses", type=_number(0, 1000, integer=True, what="a period count"),
                    default=3, help="missed periods in a row tolerated before a controlled "
                                    "stop (default 3)")
@@ -259,7 +259,7 @@ def _make_protocol(args, bus, space, n_axes):
             raise ValueError("--velocity-feedback is for the dbc protocol in joint space")
         if bus.protocol == "dbc":
             depth = (args.buffer if args.buffer is not None
-                     else min(100, math.ceil(0.2 * args.rate - 1e-9)))
+                     else min(127, math.ceil(0.2 * args.rate - 1e-9)))
             return proto_cls(n_axes, space, heartbeat_period=hb,
                              velocity_feedback=args.velocity_feedback,
                              axes=list(bus.axes) if space == "joint" else None,
