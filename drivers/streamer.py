@@ -85,7 +85,8 @@ class StreamConfig:
     max_ack_lag : int
         Periods the acknowledgement may trail the last command (plus ``feedback_divider - 1``).
     heartbeat_timeout : float, s
-        Controller heartbeat timeout (2.5 heartbeat periods: loss is caught within 3).
+        Controller heartbeat timeout (2.5 heartbeat periods: loss is caught within 3; right
+        after a missed period of the host's own, within 3.5).
     following_error : float
         Largest |actual - commanded| (rad; m in pose space) before stopping.
     start_tolerance : float
@@ -98,10 +99,12 @@ class StreamConfig:
     realtime : bool
         Try SCHED_FIFO for the streaming thread (never required).
     spin_s : float, s
-        Spin (instead of sleep) for the last ``spin_s`` before each deadline.
+        Spin (instead of sleep) for the last ``spin_s`` before each deadline (default 0:
+        sleep; a spin costs CPU, 80 % of one at 1 kHz with 0.8 ms; see
+        :mod:`sewtwin.drivers.clock` and ``bench/bench_host_jitter.py``).
     max_misses : int
         Missed periods in a row tolerated before a controlled stop (fault ``deadline``); with a
-        controller-side buffer of K samples, ``max_misses + K``.
+        controller-side buffer of K samples, ``max_misses + K`` missed in one stall.
     miss_fraction : float
         A period is missed when the loop reaches it later than this fraction of a period.
     max_commands : int
@@ -122,7 +125,7 @@ class StreamConfig:
     max_stop_periods: int = 100
     bringup_timeout: float = 2.0
     realtime: bool = False
-    spin_s: float = 0.0008
+    spin_s: float = 0.0
     max_commands: int = 5_000_000
     max_misses: int = 3
     miss_fraction: float = 0.5
@@ -446,13 +449,27 @@ class Streamer:
                               f"([{lo[j]:.6g}, {hi[j]:.6g}] after sign and zero offset)")
         load = self.bus_load()
         if load > self.config.max_bus_load:
-            raise SafetyError(
-                f"refused: worst-case bus load {100 * load:.1f} % at {self.config.rate_hz:g} Hz "
-                f"and {self.config.bitrate} bit/s exceeds {100 * self.config.max_bus_load:.0f} % "
-                f"(lower --rate, raise --bitrate, or feed back less often)")
+            raise SafetyError(self._load_refusal(load))
         plan = CommandPlan(tt, q, caps.space, period, load)
         plan.speed = np.ones(len(tt)) if speed is None else speed
         return plan
+
+    def _load_refusal(self, load: float) -> str:
+        cfg = self.config
+        fd = bool(getattr(self.protocol, "fd", False))
+        head = (f"refused: worst-case bus load {100 * load:.1f} % at {cfg.rate_hz:g} Hz "
+                f"and {cfg.bitrate} bit/s exceeds {100 * cfg.max_bus_load:.0f} %")
+        if fd:
+            return (head + f" (CAN FD, data phase {cfg.data_bitrate or cfg.bitrate} bit/s; "
+                           f"lower --rate, raise --data-bitrate, or feed back less often)")
+        # Classic CAN: 8 bytes a frame, at most 1 Mbit/s (ISO 11898-1).
+        n = self.protocol.capabilities.n_values
+        fd_ok = hasattr(self.protocol, "fd") and self.protocol.capabilities.space == "joint"
+        return (head + f": classic CAN (8-byte frames, at most 1 Mbit/s) cannot carry {n} "
+                       f"values at this rate" +
+                ("; CAN FD can: --fd (one 32-byte frame per sample each way)" if fd_ok else
+                 "") + "; or lower --rate, raise --bitrate, or feed back less often "
+                       "(--feedback-divider)")
 
     @property
     def frames_sent(self) -> int:
@@ -541,6 +558,8 @@ class Streamer:
         self._res: StreamResult | None = None
         self._feeding = False
         self._fb_wait: Feedback | None = None
+        #: When the loop last came back from a missed period (its own stall), host clock.
+        self._resumed_at = -math.inf
 
     def _absorb(self, ev) -> None:
         """Update the watch state from one event (faults are queued, raised by _check)."""
@@ -628,7 +647,13 @@ class Streamer:
             raise _Fault("bus-off", "the CAN controller reports bus-off (BusState.ERROR)")
         if self._last_hb:
             src, last = min(self._last_hb.items(), key=lambda kv: kv[1])
-            if now - last > cfg.heartbeat_timeout:
+            # Right after the host's own stall (a missed period) the producer gets one more
+            # heartbeat period (timeout / 2.5) to be heard: on a shared host the stall may
+            # have held the controller's process too. Bounded: never past timeout + grace.
+            grace = cfg.heartbeat_timeout / 2.5
+            age = now - last
+            if age > cfg.heartbeat_timeout and (age > cfg.heartbeat_timeout + grace or
+                                                now - self._resumed_at >= grace):
                 who = "controller" if src < 0 else f"drive {src + 1}"
                 raise _Fault("heartbeat-loss", f"no {who} heartbeat for "
                                                f"{1e3 * (now - last):.0f} ms "
@@ -809,6 +834,8 @@ class Streamer:
                     late = now - deadline
                     lateness.append(late)
                     c += 1
+                    if late > late_limit:
+                        self._resumed_at = now
                     self._drain()
                     if not self.stop_requested and self.stop_source is not None:
                         self.stop_requested = self.stop_source() or False
@@ -824,7 +851,12 @@ class Streamer:
                         # its own time). Buffered (dbc): the controller's buffer absorbs it.
                         missed = 1 + int((late - late_limit) // P)
                         res.missed += missed
-                        in_a_row += missed
+                        # Unbuffered, consecutive missed periods are consecutive skipped
+                        # SYNCs: they add up. Buffered, a late period still sends its set
+                        # (the controller plays on from its buffer); what must not exceed
+                        # the buffer is one stall (a deficit that builds up over many shows
+                        # as the controller's underrun).
+                        in_a_row = in_a_row + missed if not K else missed
                         res.max_missed_in_a_row = max(res.max_missed_in_a_row, in_a_row)
                         c += missed - 1
                         # Buffered, the controller's K samples cover K more of them.

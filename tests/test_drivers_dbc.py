@@ -25,7 +25,15 @@ def test_dbc_identifiers_match_the_codec(db):
         assert names[f"POSE_FB_{k + 1}"] == D.POSE_FB + k
     assert (names["ESTOP"], names["STOP"], names["STATUS"], names["HOST_CONTROL"]) == \
         (D.ESTOP, D.STOP, D.STATUS, D.HOST_CONTROL)
-    assert all(m.length == 8 and not m.is_extended_frame for m in db.messages)
+    fd = {"JOINT_CMD_FD": D.JOINT_CMD_FD, "JOINT_FB_FD": D.JOINT_FB_FD,
+          "JOINT_VEL_FD": D.JOINT_VEL_FD}
+    assert {k: names[k] for k in fd} == fd
+    for m in db.messages:
+        assert not m.is_extended_frame
+        if m.name in fd:
+            assert m.is_fd and m.length == D.FD_LENGTH
+        else:
+            assert not m.is_fd and m.length == 8
 
 
 def test_crc8_autosar_check_value_and_library_agreement():
@@ -152,3 +160,12 @@ def test_registry_loads_lazily_and_rejects_unknown_names():
         D.DbcProtocol(10)
     with pytest.raises(ValueError):
         D.pack_pair(D.JOINT_CMD, 1 << 23, 0, 0, 0)
+
+
+def test_buffer_depth_up_to_127_round_trips_through_cantools(db):
+    for k in (1, 50, D.MAX_BUFFER):
+        sig = db.decode_message(D.HOST_CONTROL, D.DbcProtocol(9, buffer_depth=k)._control(1).data)
+        assert sig["BUFFER_DEPTH"] == k
+    assert D.MAX_BUFFER == 127
+    with pytest.raises(ValueError, match="buffer depth"):
+        D.DbcProtocol(9, buffer_depth=128)
