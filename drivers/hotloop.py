@@ -250,25 +250,28 @@ class HotLoop:
             t.start()
 
     @staticmethod
-    def _read_log(fd: int, on_frame) -> None:
+    def _drain(fd: int, consume) -> None:
+        """Read a pipe to its end; ``consume(buf)`` takes the whole records off the front."""
         buf = bytearray()
         while True:
             chunk = os.read(fd, 1 << 16)
             if not chunk:
                 break
             buf += chunk
-            for m in unpack_frames(buf):
-                on_frame(m)
+            consume(buf)
         os.close(fd)
 
-    @staticmethod
-    def _read_ui(fd: int, on_ui) -> None:
-        buf = bytearray()
-        while True:
-            chunk = os.read(fd, 1 << 16)
-            if not chunk:
-                break
-            buf += chunk
+    @classmethod
+    def _read_log(cls, fd: int, on_frame) -> None:
+        def consume(buf):
+            for m in unpack_frames(buf):
+                on_frame(m)
+        cls._drain(fd, consume)
+
+    @classmethod
+    def _read_ui(cls, fd: int, on_ui) -> None:
+        def consume(buf):
+            # length-prefixed pickles from the child (it is our own forked process)
             while len(buf) >= 4:
                 (n,) = struct.unpack_from("<I", buf)
                 if len(buf) < 4 + n:
@@ -276,7 +279,7 @@ class HotLoop:
                 item = pickle.loads(bytes(buf[4:4 + n]))
                 del buf[:4 + n]
                 on_ui(item)
-        os.close(fd)
+        cls._drain(fd, consume)
 
     def request_stop(self, signum: int) -> None:
         """Ask the child for a controlled stop (``signum``: the signal that asked)."""
