@@ -383,6 +383,17 @@ class MockController(threading.Thread):
             self._send(fid, data)
 
     # ------------------------------------------------------------------ frames in
+    def _counter_ok(self, fid: int, counter: int) -> bool:
+        """E2E alive counter of a command frame: the next of the last one seen on this id
+        (4 bits); a wrong one faults the controller (COMMAND_E2E)."""
+        exp = self._expect.get(fid)
+        if exp is not None and counter != exp:
+            self.events.append(f"e2e 0x{fid:03X} counter {counter} expected {exp}")
+            self._set_state("FAULT", "COMMAND_E2E")
+            return False
+        self._expect[fid] = (counter + 1) & 0xF
+        return True
+
     def _on_command(self, msg) -> None:
         fid = msg.arbitration_id
         data = bytes(msg.data)
@@ -398,12 +409,8 @@ class MockController(threading.Thread):
             if not ok:
                 self._set_state("FAULT", "COMMAND_E2E")
                 return
-            exp = self._expect.get(fid)
-            if exp is not None and counter != exp:
-                self.events.append(f"e2e 0x{fid:03X} counter {counter} expected {exp}")
-                self._set_state("FAULT", "COMMAND_E2E")
+            if not self._counter_ok(fid, counter):
                 return
-            self._expect[fid] = (counter + 1) & 0xF
             self.wire_at.append(float(msg.timestamp))
             self._complete(np.asarray(raw[: self.n_axes], dtype=float) * D.JOINT_SCALE,
                            counter, mode)
@@ -416,12 +423,8 @@ class MockController(threading.Thread):
             b = 0
         else:
             a, b, counter, mode, _ = D.unpack_pair(fid, data)
-        exp = self._expect.get(fid)
-        if exp is not None and counter != exp:
-            self.events.append(f"e2e 0x{fid:03X} counter {counter} expected {exp}")
-            self._set_state("FAULT", "COMMAND_E2E")
+        if not self._counter_ok(fid, counter):
             return
-        self._expect[fid] = (counter + 1) & 0xF
         self._partial[fid] = (a, b, counter, mode)
         if len(self._partial) < len(self.command_ids):
             return
