@@ -2,8 +2,7 @@
 
 python-can's ``virtual`` interface joins buses inside one process only. This interface,
 ``sewtwin_unix``, joins them across processes of the same host, and nothing else: Unix-domain
-sockets have no network address, so a frame cannot leave the machine (unlike
-``udp_multicast``, which sends through the network interface and is never used here). It is
+sockets have no network address, so a frame cannot leave the machine. It is
 what the busy-host bench and the cross-process tests use to put the controller in a process
 of its own, as a real controller is::
 
