@@ -85,6 +85,15 @@ def _key_nodes(traj) -> list[tuple[int, str]]:
     return out
 
 
+def _json_plain(x):
+    """numpy arrays and scalars in the metrics -> lists and plain numbers (json's hook)."""
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
 def write_report(result, out_dir) -> list[Path]:
     """Write the metrics and figures of a simulate run.
 
@@ -122,7 +131,7 @@ def _write_files(result, out: Path) -> list[Path]:
     files: list[Path] = []
 
     with atomic_write(out / "metrics.json", "w") as f:
-        json.dump(result.metrics, f, indent=2)
+        json.dump(result.metrics, f, indent=2, default=_json_plain)
     files.append(out / "metrics.json")
     files.append(tr.write(out / "trajectory.csv"))
 

@@ -48,18 +48,16 @@ def run(args: argparse.Namespace) -> int:
     check_output(args.out, inputs=[args.cell, args.trajectory], folder=True,
                  replaceable=is_report_folder)
     cell = load_cell(args.cell)
-    traj, report = None, None
-    if args.trajectory is None:
-        from sewtwin.sim.coordinate import apply_positioner_option
-
-        cell, report = apply_positioner_option(cell, args.positioner)
+    report = None
     if args.trajectory is not None:
         from sewtwin.trajectory import read_trajectory
 
         traj = read_trajectory(args.trajectory)
-    if traj is None:
+    else:
         from sewtwin.plan import plan_cell
+        from sewtwin.sim.coordinate import apply_positioner_option
 
+        cell, report = apply_positioner_option(cell, args.positioner)
         traj = plan_cell(cell)
     return _simulate_and_report(args, cell, traj, report)
 
@@ -88,7 +86,7 @@ def _simulate_and_report(args, cell, traj, report=None) -> int:
     finally:
         bar.close()
     if report:
-        result.metrics["coordination"] = _json_ready(report)
+        result.metrics["coordination"] = report
     files = write_report(result, args.out)
     m = result.metrics
     print(f"cell        {cell.name} ({cell.path})")
@@ -112,17 +110,3 @@ def _simulate_and_report(args, cell, traj, report=None) -> int:
         return 1
     return 0
 
-
-def _json_ready(x):
-    """numpy scalars and arrays in a nested report -> plain floats and lists."""
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {str(k): _json_ready(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_ready(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
