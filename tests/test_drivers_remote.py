@@ -5,7 +5,7 @@ virtual bus between processes over a loopback websocket; nothing leaves the mach
 controller runs in its own process (``python -m sewtwin.drivers.mockserve``); the streamer here
 talks to it through ``can.Bus(interface="remote", channel="ws://127.0.0.1:PORT/")``. Real time
 on a possibly busy machine: the margins are stated below (acknowledgement may trail by 60
-periods at 100 Hz, dbc buffered 50 samples, heartbeat timeouts 2 s, following error 5 rad
+periods at 100 Hz (25 Hz in CI), dbc buffered 0.5 s, heartbeat timeouts 2 s, following error 5 rad
 (skipped periods make the needle's command jump), controller watchdog 100 periods); the protocol logic itself is
 tested on simulated time elsewhere.
 """
@@ -56,9 +56,12 @@ def relay():
     proc.wait(10)
 
 
-@pytest.mark.skipif(bool(os.environ.get("CI")), reason="real-time test across processes "
-                    "through a Python relay: run it locally (the protocol logic is tested on "
-                    "simulated time)")
+#: Commands per second. Locally 100 Hz; in CI (shared runners, two busy neighbours allowed)
+#: 25 Hz, so the relay's and the scheduler's stalls stay far inside the stated margins
+#: (60 periods of acknowledgement lag = 2.4 s, heartbeat 2 s, controller watchdog 4 s).
+RATE_HZ = 25.0 if os.environ.get("CI") else 100.0
+
+
 @pytest.mark.parametrize("protocol", ["dbc", "cia402"])
 def test_stream_to_a_controller_in_another_process(relay, protocol):
     import dataclasses
@@ -72,13 +75,14 @@ def test_stream_to_a_controller_in_another_process(relay, protocol):
     ctrl = subprocess.Popen([sys.executable, "-m", "sewtwin.drivers.mockserve",
                              "--interface", "remote", "--channel", relay,
                              "--protocol", protocol, "--axes", "9",
-                             "--watchdog-periods", "100", "--rate", "100"],
+                             "--watchdog-periods", "100", "--rate", str(RATE_HZ)],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         assert ctrl.stdout.readline().strip() == "ready"
         bus = can.Bus(interface="remote", channel=relay)
-        # dbc buffered (50 samples, 0.5 s): the relay's jitter is absorbed, as designed.
-        proto = (D.DbcProtocol(9, axes=list(bus_cfg.axes), buffer_depth=50)
+        # dbc buffered 0.5 s (50 samples at 100 Hz): the relay's jitter is absorbed, as
+        # designed; the buffer is shorter than the 1 s stream at either rate.
+        proto = (D.DbcProtocol(9, axes=list(bus_cfg.axes), buffer_depth=int(RATE_HZ / 2))
                  if protocol == "dbc" else Cia402Protocol(9, axes=list(bus_cfg.axes)))
         # dbc acknowledges with a 4-bit counter: a lag must stay under 16 periods.
         # 100 Hz: the relay is Python over a websocket; at 250 Hz nine axes (~2500 frames/s
@@ -86,7 +90,7 @@ def test_stream_to_a_controller_in_another_process(relay, protocol):
         # cia402 acknowledges by SYNC order, dbc buffered by the 16-bit PLAYED: any lag.
         lag = 60
         # Missed periods are skipped (cia402) or absorbed; this test is about the link.
-        cfg = StreamConfig(rate_hz=100, max_ack_lag=lag, heartbeat_timeout=2.0,
+        cfg = StreamConfig(rate_hz=RATE_HZ, max_ack_lag=lag, heartbeat_timeout=2.0,
                            bringup_timeout=5.0, max_misses=100, following_error=5.0)
         if protocol == "cia402":
             proto.tpdo_lag = lag
