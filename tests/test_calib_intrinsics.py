@@ -212,16 +212,21 @@ def test_more_images_like_these_meet_the_advice(world, seeds, tmp_path):
     pos = cell.positioner
     s = seeds[0]
     files = sorted((s["dir"] / "boards").glob("*.png"))
-    d8 = tmp_path / "b8"
-    d8.mkdir()
-    for f in files[:8]:
-        shutil.copy(f, d8 / f.name)
-    rc, _ = _cli(["calibrate", "intrinsics", "--images", str(d8), "--out",
-                  str(tmp_path / "c8.yaml")])
-    assert rc == 0
-    i8 = load_intrinsics(tmp_path / "c8.yaml")
-    mm8, deg8 = implied_pose_sigma(CameraModel(i8.K, i8.dist, i8.size, i8.cov), layout,
-                                   pos.dh, pos.T_last_pbase, 0.6)
+
+    def calibrate_on(images, name):
+        """Copy these images into their own folder, calibrate: (folder, implied sigmas)."""
+        d = tmp_path / name
+        d.mkdir()
+        for f in images:
+            shutil.copy(f, d / f.name)
+        rc, _ = _cli(["calibrate", "intrinsics", "--images", str(d), "--out",
+                      str(tmp_path / f"{name}.yaml")])
+        assert rc == 0
+        i = load_intrinsics(tmp_path / f"{name}.yaml")
+        return d, implied_pose_sigma(CameraModel(i.K, i.dist, i.size, i.cov), layout,
+                                     pos.dh, pos.T_last_pbase, 0.6)
+
+    d8, (mm8, deg8) = calibrate_on(files[:8], "c8")
     t_mm, t_deg = max(mm8) / 1.05, max(deg8) / 1.05
     rc, text = _cli(["calibrate", "intrinsics", "--images", str(d8), "--out",
                      str(tmp_path / "c8.yaml"), "--target-sigma-mm", f"{t_mm:.6f}",
@@ -229,14 +234,5 @@ def test_more_images_like_these_meet_the_advice(world, seeds, tmp_path):
     assert rc == 0 and "ABOVE the target" in text
     n = int(re.search(r"add (\d+) images: more images like these", text).group(1))
     assert 1 <= n <= len(files) - 8, text
-    dn = tmp_path / "bn"
-    shutil.copytree(d8, dn)
-    for f in files[8:8 + n]:
-        shutil.copy(f, dn / f.name)
-    rc, _ = _cli(["calibrate", "intrinsics", "--images", str(dn), "--out",
-                  str(tmp_path / "cn.yaml")])
-    assert rc == 0
-    i2 = load_intrinsics(tmp_path / "cn.yaml")
-    mm2, deg2 = implied_pose_sigma(CameraModel(i2.K, i2.dist, i2.size, i2.cov), layout,
-                                   pos.dh, pos.T_last_pbase, 0.6)
+    _, (mm2, deg2) = calibrate_on(files[:8 + n], "cn")
     assert max(mm2) <= t_mm and max(deg2) <= t_deg, (mm8, mm2, t_mm, deg2, t_deg)
