@@ -65,12 +65,11 @@ class SegmentPlan:
     surface_seam : sewtwin.path.onsurface.SurfaceSeam or None
         The seam's projected nodes and normals (seams ``on_surface``).
     schedule : sewtwin.cell.Schedule or None
-        The resolved positioner schedule (``previous`` filled in).
+        The resolved positioner schedule as run, on this segment's own clock (``previous``
+        filled in; a transition's blend with its neighbours' end speeds; a retimed
+        transition's schedule on its time law).
     stats : dict
         JSON-ready figures: length, fit residual, feed error, ...
-    schedule : sewtwin.cell.Schedule or None
-        The positioner schedule as run, on this segment's own clock (a transition's blend
-        with its neighbours' end speeds; a retimed transition's schedule on its time law).
     """
 
     name: str
@@ -90,7 +89,6 @@ class SegmentPlan:
     surface_seam: object = None
     schedule: object = None
     stats: dict = field(default_factory=dict)
-    schedule: object = None
 
 
 @dataclass
