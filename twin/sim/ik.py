@@ -411,13 +411,10 @@ def diagnose_node(chain, T_base_target, q_near, T_tip_tool=None, *, node: int = 
         past = np.maximum(chain.lower - q, q - chain.upper)
         j = int(np.argmax(past))
         if past[j] > 1e-12:
-            side = "lower" if q[j] < chain.lower[j] else "upper"
             s, d = singularity_measure(chain, q, T_tip_tool)
             return NodeProblem(node, segment, "joint_limit", float(past[j]), chain.names[j],
                                s, d, f"{where}: joint limit: {chain.names[j]} would need "
-                               f"{q[j]:.4f} rad outside [{chain.lower[j]:.4f}, "
-                               f"{chain.upper[j]:.4f}], {past[j]:.4f} rad past its {side} "
-                               f"limit", np.clip(q, lo, hi))
+                               f"{_past_limit(chain, j, q[j])[1]}", np.clip(q, lo, hi))
     s, d = singularity_measure(chain, q, T_tip_tool)
     return NodeProblem(node, segment, "orientation", float(er), None, s, d,
                        f"{where}: orientation not reachable: {np.degrees(er):.2f} deg left "
@@ -543,34 +540,28 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
             # continuous motion (the start) has, or the nearest one within the limits.
             q, k_near = _nearest_turn(q, q0, revolute, chain.lower, chain.upper)
             Q[i] = q
-            turned = set()
-            for j in np.flatnonzero(k_near != 0):
-                cont = q[j] + 2 * np.pi * k_near[j]
-                past = max(chain.lower[j] - cont, cont - chain.upper[j])
-                side = "lower" if cont < chain.lower[j] else "upper"
-                sm, sd = singularity_measure(chain, q, scene.T_flange_needle)
-                info = at(i)
-                turned.add(j)
-                problems.append(NodeProblem(
-                    info["node"], info["segment"], "joint_limit", float(past), chain.names[j],
-                    sm, sd, f"{_where(**info)}: joint limit: {chain.names[j]} at {cont:.4f} rad "
-                    f"outside [{chain.lower[j]:.4f}, {chain.upper[j]:.4f}], {past:.4f} rad past "
-                    f"its {side} limit following the motion (within the limits only a whole "
-                    f"turn away, at {q[j]:.4f} rad)"))
+            turned = np.flatnonzero(k_near != 0)
             bad = np.flatnonzero((q < chain.lower - 1e-12) | (q > chain.upper + 1e-12))
-            for j in bad:
-                past = max(chain.lower[j] - q[j], q[j] - chain.upper[j])
-                side = "lower" if q[j] < chain.lower[j] else "upper"
+            if turned.size or bad.size:
                 sm, sd = singularity_measure(chain, q, scene.T_flange_needle)
                 info = at(i)
-                problems.append(NodeProblem(
-                    info["node"], info["segment"], "joint_limit", float(past), chain.names[j],
-                    sm, sd, f"{_where(**info)}: joint limit: {chain.names[j]} at {q[j]:.4f} rad "
-                    f"outside [{chain.lower[j]:.4f}, {chain.upper[j]:.4f}], {past:.4f} rad past "
-                    f"its {side} limit"))
+
+                def limit_problem(j, value, tail=""):
+                    past, text = _past_limit(chain, j, value)
+                    problems.append(NodeProblem(
+                        info["node"], info["segment"], "joint_limit", past, chain.names[j],
+                        sm, sd, f"{_where(**info)}: joint limit: {chain.names[j]} at "
+                        f"{text}{tail}"))
+
+                for j in turned:
+                    limit_problem(j, q[j] + 2 * np.pi * k_near[j],
+                                  f" following the motion (within the limits only a whole "
+                                  f"turn away, at {q[j]:.4f} rad)")
+                for j in bad:
+                    limit_problem(j, q[j])
             if i > 0 and good[i - 1]:
                 step = np.abs(q - Q[i - 1])
-                step[list(turned)] = 0.0      # reported above as the limit it is
+                step[turned] = 0.0      # reported above as the limit it is
                 if step.max() > max_step:
                     j = int(step.argmax())
                     sm, sd = singularity_measure(chain, q, scene.T_flange_needle)
@@ -609,6 +600,15 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
     return IKResult(q=Q, pos_err=pe, rot_err=re, iterations=its,
                     max_step=float(np.nanmax(steps)), max_step_node=flat // chain.n + 1,
                     max_step_joint=flat % chain.n, limit_margin=float(np.nanmin(margin)))
+
+
+def _past_limit(chain, j: int, value: float) -> tuple[float, str]:
+    """How far (rad) ``value`` of joint ``j`` lies past its limits, and the words for it."""
+    lo, hi = chain.lower[j], chain.upper[j]
+    past = float(max(lo - value, value - hi))
+    side = "lower" if value < lo else "upper"
+    return past, (f"{value:.4f} rad outside [{lo:.4f}, {hi:.4f}], {past:.4f} rad past its "
+                  f"{side} limit")
 
 
 def _turn_step(dq: np.ndarray, revolute: np.ndarray) -> np.ndarray:
