@@ -116,6 +116,15 @@ class _Ctx:
             raise self.err(path, f"expected {n} numbers, got {len(v)}")
         return np.array([self.number(x, f"{path}[{i}]", angle=angle) for i, x in enumerate(v)])
 
+    def positive_vector(self, v, path: str, n: int | None, *, angle: bool = False
+                        ) -> np.ndarray:
+        """:meth:`vector` whose every entry is > 0 (a limit per joint)."""
+        x = self.vector(v, path, n, angle=angle)
+        bad = np.flatnonzero(x <= 0)
+        if bad.size:
+            raise self.err(f"{path}[{bad[0]}]", f"expected > 0, got {_show(x[bad[0]])}")
+        return x
+
     def points(self, v, path: str) -> np.ndarray:
         v = self.seq(v, path, "[x, y, z] points in metres")
         return np.array([self.vector(p, f"{path}[{i}]", 3) for i, p in enumerate(v)]
@@ -189,13 +198,10 @@ def _arm(ctx: _Ctx, v, cell_path: Path) -> ArmSpec:
         key = "arm.max_acceleration_rad_per_s2"
         raw = v["max_acceleration_rad_per_s2"]
         if isinstance(raw, list):
-            acc = ctx.vector(raw, key, None)
+            acc = ctx.positive_vector(raw, key, None)
             if not acc.size:
                 raise ctx.err(key, "expected a number > 0 (every joint) or a list of them, one "
                                    "per joint; got an empty list")
-            for i, x in enumerate(acc):
-                if x <= 0:
-                    raise ctx.err(f"{key}[{i}]", f"expected > 0, got {_show(x)}")
         else:
             acc = np.array([ctx.number(raw, key, positive=True)])
     return ArmSpec(urdf=urdf, T_world_base=base,
@@ -232,23 +238,15 @@ def _positioner(ctx: _Ctx, v) -> PositionerSpec:
         raise ctx.err(f"positioner.upper_rad[{bad[0]}]",
                       f"expected upper > lower ({_show(lower[bad[0]])}), "
                       f"got {_show(upper[bad[0]])}")
-    vmax = ctx.vector(v.get("max_velocity_rad_per_s", [1.0] * m),
-                      "positioner.max_velocity_rad_per_s", m, angle=True)
-    for i, x in enumerate(vmax):
-        if x <= 0:
-            raise ctx.err(f"positioner.max_velocity_rad_per_s[{i}]",
-                          f"expected > 0, got {_show(x)}")
+    vmax = ctx.positive_vector(v.get("max_velocity_rad_per_s", [1.0] * m),
+                               "positioner.max_velocity_rad_per_s", m, angle=True)
     # None without the key: the planner checks hand-written schedules against an
     # acceleration limit only where the cell gives one; sewtwin's own choices (auto) keep
     # within DEFAULT_POSITIONER_ACCELERATION then (PositionerSpec.acceleration_limits)
     amax = None
     if "max_acceleration_rad_per_s2" in v:
-        amax = ctx.vector(v["max_acceleration_rad_per_s2"],
-                          "positioner.max_acceleration_rad_per_s2", m, angle=True)
-        for i, x in enumerate(amax):
-            if x <= 0:
-                raise ctx.err(f"positioner.max_acceleration_rad_per_s2[{i}]",
-                              f"expected > 0, got {_show(x)}")
+        amax = ctx.positive_vector(v["max_acceleration_rad_per_s2"],
+                                   "positioner.max_acceleration_rad_per_s2", m, angle=True)
     return PositionerSpec(dh=tuple(dh), T_last_pbase=pbase, lower=lower, upper=upper,
                           max_velocity=vmax, max_acceleration=amax)
 
