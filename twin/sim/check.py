@@ -146,18 +146,17 @@ def check_cell(cell, *, plan=None, every_s: float = CHECK_EVERY_S) -> CheckResul
 
 
 def _positioner_problems(cell, traj) -> list:
-    from sewtwin.sim.ik import NodeProblem
+    from sewtwin.sim.ik import NodeProblem, past_limit
 
     pos = cell.positioner
     out = []
     past = np.maximum(pos.lower - traj.theta, traj.theta - pos.upper)
     for i in np.flatnonzero(np.any(past > 1e-12, axis=1)):
         j = int(np.argmax(past[i]))
-        side = "lower" if traj.theta[i, j] < pos.lower[j] else "upper"
+        _, text = past_limit(traj.theta[i, j], pos.lower[j], pos.upper[j])
         out.append(NodeProblem(
             int(i), str(traj.segment[i]), "joint_limit", float(past[i, j]),
             f"positioner joint {j + 1}", math.nan, math.nan,
             f"node {i} ({traj.segment[i]}, t {traj.t[i]:.3f} s): joint limit: positioner "
-            f"joint {j + 1} at {traj.theta[i, j]:.4f} rad outside [{pos.lower[j]:.4f}, "
-            f"{pos.upper[j]:.4f}], {past[i, j]:.4f} rad past its {side} limit"))
+            f"joint {j + 1} at {text}"))
     return out

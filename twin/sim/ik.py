@@ -26,7 +26,8 @@ from sewtwin.errors import ReachabilityError
 
 __all__ = ["IKResult", "NodeProblem", "pose_error", "solve_path", "solve_trajectory",
            "solve_node", "first_node_candidates", "diagnose_node", "check_chain",
-           "singularity_measure", "problems_summary", "MAX_JOINT_STEP", "MAX_REPORTED"]
+           "singularity_measure", "past_limit", "problems_summary", "MAX_JOINT_STEP",
+           "MAX_REPORTED"]
 
 # A step larger than this between two nodes (rad, at T = 0.1 s that is 5 rad/s) can only be
 # a branch change or a pass near a singularity; it is reported as unreachable.
@@ -414,7 +415,7 @@ def diagnose_node(chain, T_base_target, q_near, T_tip_tool=None, *, node: int = 
             s, d = singularity_measure(chain, q, T_tip_tool)
             return NodeProblem(node, segment, "joint_limit", float(past[j]), chain.names[j],
                                s, d, f"{where}: joint limit: {chain.names[j]} would need "
-                               f"{_past_limit(chain, j, q[j])[1]}", np.clip(q, lo, hi))
+                               f"{past_limit(q[j], chain.lower[j], chain.upper[j])[1]}", np.clip(q, lo, hi))
     s, d = singularity_measure(chain, q, T_tip_tool)
     return NodeProblem(node, segment, "orientation", float(er), None, s, d,
                        f"{where}: orientation not reachable: {np.degrees(er):.2f} deg left "
@@ -547,7 +548,7 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
                 info = at(i)
 
                 def limit_problem(j, value, tail=""):
-                    past, text = _past_limit(chain, j, value)
+                    past, text = past_limit(value, chain.lower[j], chain.upper[j])
                     problems.append(NodeProblem(
                         info["node"], info["segment"], "joint_limit", past, chain.names[j],
                         sm, sd, f"{_where(**info)}: joint limit: {chain.names[j]} at "
@@ -602,9 +603,21 @@ def solve_path(scene, T_world_needle, segments=None, *, home=None, t=None,
                     max_step_joint=flat % chain.n, limit_margin=float(np.nanmin(margin)))
 
 
-def _past_limit(chain, j: int, value: float) -> tuple[float, str]:
-    """How far (rad) ``value`` of joint ``j`` lies past its limits, and the words for it."""
-    lo, hi = chain.lower[j], chain.upper[j]
+def past_limit(value: float, lo: float, hi: float) -> tuple[float, str]:
+    """How far a joint value lies past its limits [lo, hi], and the words for it.
+
+    Parameters
+    ----------
+    value, lo, hi : float, rad
+        The joint's value and its lower and upper limits.
+
+    Returns
+    -------
+    past : float, rad
+        Distance past the nearer limit (> 0 outside them).
+    text : str
+        ``"<value> rad outside [lo, hi], <past> rad past its lower|upper limit"``.
+    """
     past = float(max(lo - value, value - hi))
     side = "lower" if value < lo else "upper"
     return past, (f"{value:.4f} rad outside [{lo:.4f}, {hi:.4f}], {past:.4f} rad past its "
