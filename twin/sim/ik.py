@@ -415,7 +415,8 @@ def diagnose_node(chain, T_base_target, q_near, T_tip_tool=None, *, node: int = 
             s, d = singularity_measure(chain, q, T_tip_tool)
             return NodeProblem(node, segment, "joint_limit", float(past[j]), chain.names[j],
                                s, d, f"{where}: joint limit: {chain.names[j]} would need "
-                               f"{past_limit(q[j], chain.lower[j], chain.upper[j])[1]}", np.clip(q, lo, hi))
+                               f"{past_limit(q[j], chain.lower[j], chain.upper[j])[1]}",
+                               np.clip(q, lo, hi))
     s, d = singularity_measure(chain, q, T_tip_tool)
     return NodeProblem(node, segment, "orientation", float(er), None, s, d,
                        f"{where}: orientation not reachable: {np.degrees(er):.2f} deg left "
