@@ -219,19 +219,19 @@ def atomic_folder(path, *, replaceable=None):
             shutil.rmtree(old, ignore_errors=True)
 
 
-def _check_folder_target(path: Path, replaceable) -> None:
+def _check_folder_target(path: Path, replaceable, field: str = "--out") -> None:
     if path.is_symlink() or (path.exists() and not path.is_dir()):
         raise OutputError("exists and is not a folder; expected a new folder name or an "
-                          "older report folder", file=path, field="--out")
+                          "older report folder", file=path, field=field)
     if path.is_dir():
         try:
             ok = replaceable(path)
         except OSError as e:
-            raise OutputError(f"cannot read the folder: {_why(e)}", file=path) from None
+            raise OutputError(f"cannot read the folder: {_why(e)}", file=path, field=field) from None
         if not ok:
             raise OutputError("is a folder that holds other files (not an older report); "
                               "expected a new folder name, an empty folder or an older "
-                              "report folder", file=path, field="--out")
+                              "report folder", file=path, field=field)
 
 
 def _same(a: Path, b: Path) -> bool:
@@ -249,7 +249,8 @@ def _inside(inner: Path, outer: Path) -> bool:
     return inner == outer or outer in inner.parents
 
 
-def check_output(path, *, inputs=(), folder: bool = False, replaceable=None) -> Path:
+def check_output(path, *, inputs=(), folder: bool = False, replaceable=None,
+                 field: str = "--out") -> Path:
     """Check an output path before the work that produces it.
 
     Parameters
@@ -263,6 +264,8 @@ def check_output(path, *, inputs=(), folder: bool = False, replaceable=None) -> 
         The output is a folder (the simulate report) rather than a file.
     replaceable : callable, optional
         For a folder: ``replaceable(existing) -> bool`` (see :func:`atomic_folder`).
+    field : str
+        The option the errors name (``--out``, ``--plot``).
 
     Returns
     -------
@@ -271,7 +274,7 @@ def check_output(path, *, inputs=(), folder: bool = False, replaceable=None) -> 
     Raises
     ------
     sewtwin.errors.OutputError
-        With ``field="--out"``: the folder to write into does not exist or is not writable,
+        Naming ``field``: the folder to write into does not exist or is not writable,
         a folder is in the way of a file (or a file of a folder), or an input would be
         replaced.
     """
@@ -282,20 +285,23 @@ def check_output(path, *, inputs=(), folder: bool = False, replaceable=None) -> 
         if (folder and _inside(src, path)) or (not folder and (_same(target, src)
                                                               or _inside(target, src))):
             raise OutputError(f"would replace the input {src}; choose another output",
-                              file=path, field="--out")
+                              file=path, field=field)
     if folder:
-        _check_folder_target(path, replaceable or (lambda p: not any(p.iterdir())))
+        _check_folder_target(path, replaceable or (lambda p: not any(p.iterdir())), field)
         parent = path.parent
         while not parent.exists() and parent != parent.parent:
             parent = parent.parent  # atomic_folder creates the missing folders
+        if not parent.is_dir():
+            raise OutputError(f"cannot make a folder under {parent}: it is a file", file=path,
+                              field=field)
     else:
         if target.is_dir():
-            raise OutputError("is a folder; expected a file name", file=path, field="--out")
+            raise OutputError("is a folder; expected a file name", file=path, field=field)
         parent = target.parent
         if not parent.is_dir():
             raise OutputError("the folder to write into does not exist", file=path,
-                              field="--out")
+                              field=field)
     if not os.access(parent, os.W_OK | os.X_OK):
         raise OutputError(f"cannot write into {parent}: permission denied", file=path,
-                          field="--out")
+                          field=field)
     return path

@@ -46,7 +46,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"expected a positive, finite number of seconds, got {args.every!r}",
                           field="--every")
     if args.plot is not None:
-        _check_plot_folder(args.plot)
+        from sewtwin.fileio import check_output
+
+        check_output(args.plot, inputs=[args.cell], folder=True,
+                     replaceable=lambda p: True, field="--plot")  # figures go beside others
     cell = load_cell(args.cell)
     from sewtwin.sim.coordinate import apply_positioner_option, summary_lines
 
@@ -79,19 +82,3 @@ def run(args: argparse.Namespace) -> int:
           f"margin {res.limit_margin:.4f} rad; nearest singularity {sd:.3g} rad away "
           f"(node {sn}) ({dt:.2f} s)")
     return 0
-
-
-def _check_plot_folder(folder: Path) -> None:
-    """Refuse a ``--plot`` that cannot become a folder, before any work (it was found only
-    after the check had printed its results: "afile: File exists", exit 2)."""
-    import os
-
-    from sewtwin.errors import ConfigError
-
-    if folder.exists() and not folder.is_dir():
-        raise ConfigError(f"expected a folder for the figure, {str(folder)!r} is a file",
-                          field="--plot")
-    parent = next((p for p in (folder, *folder.parents) if p.exists()), Path("."))
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise ConfigError(f"cannot write the figure into {str(folder)!r}: {str(parent)!r} is "
-                          f"not a writable folder", field="--plot")

@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     check_output(out, inputs=[args.cell])
     if args.plot:
         check_output(args.plot, inputs=[args.cell], folder=True,
-                     replaceable=lambda p: True)  # figures go beside whatever is there
+                     replaceable=lambda p: True, field="--plot")  # figures go beside others
     cell = load_cell(args.cell)
     from sewtwin.sim.coordinate import apply_positioner_option, summary_lines
 
