@@ -20,7 +20,8 @@ import json
 import os
 import subprocess
 import sys
-import time
+
+from _hostload import cpu_hogs, steal_ticks, write_rows
 
 VARIANTS = {  # name: (spin s, timer slack ns, slice ns)
     "spin 0.8 ms (old RealClock)": (0.0008, 0, 0),
@@ -47,16 +48,6 @@ print(json.dumps({"late": late, "how": how, "cpu": (time.process_time() - cpu0) 
 """
 
 
-def steal_ticks() -> int:
-    """The steal counter of /proc/stat (USER_HZ ticks, all CPUs; 0 where unavailable)."""
-    try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()
-        return int(fields[8])
-    except (OSError, IndexError, ValueError):
-        return 0
-
-
 def run_variant(spin, slack, sl, period, seconds) -> dict:
     out = subprocess.run([sys.executable, "-c", _CHILD,
                           json.dumps([spin, slack, sl, period, seconds])],
@@ -76,10 +67,7 @@ def main() -> int:
     rows = []
     print(f"machine: {os.cpu_count()} cores; load average {os.getloadavg()}")
     for nbg in args.background:
-        hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
-                for _ in range(nbg)]
-        try:
-            time.sleep(0.5)
+        with cpu_hogs(nbg):
             print(f"\n## {nbg} CPU-bound background processes")
             print("| rate | variant | lateness p50 / p99 / max | > half a period | "
                   "longest stall | CPU | steal ticks | load avg |")
@@ -104,13 +92,7 @@ def main() -> int:
                           f"{1e6 * row['max']:.0f} us (p99 {p99 / base:.2f}x the spin's) | "
                           f"{100 * row['missed']:.2f} % | {1e3 * row['max']:.1f} ms | "
                           f"{100 * row['cpu']:.0f} % | {steal} | {la:.2f} |", flush=True)
-        finally:
-            for h in hogs:
-                h.kill()
-                h.wait()
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+    write_rows(args.json, rows)
     return 0
 
 

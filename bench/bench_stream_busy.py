@@ -58,6 +58,8 @@ from sewtwin.drivers.safety import JointLimits
 from sewtwin.drivers.streamer import StreamConfig, Streamer
 from sewtwin.drivers.testing import sine_trajectory
 
+from _hostload import cpu_hogs, steal_ticks, write_rows
+
 CONFIGS = [  # name, protocol, axes, rate, buffer (samples), CAN FD
     ("6 axes 250 Hz dbc buffered", "dbc", 6, 250, 50, False),
     ("6 axes 250 Hz cia402", "cia402", 6, 250, 0, False),
@@ -81,15 +83,6 @@ class _Null:
 
     def shutdown(self):
         pass
-
-
-def steal_ticks() -> int:
-    """The steal counter of /proc/stat (USER_HZ ticks, all CPUs; 0 where unavailable)."""
-    try:
-        with open("/proc/stat") as f:
-            return int(f.readline().split()[8])
-    except (OSError, IndexError, ValueError):
-        return 0
 
 
 def _protocol(kind: str, n: int, buffer: int, fd: bool):
@@ -226,10 +219,7 @@ def main() -> int:
           f"{'; hot loop SCHED_FIFO 50' if args.realtime else ''}")
     rows = []
     for nbg in args.background:
-        hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
-                for _ in range(nbg)]
-        try:
-            time.sleep(0.5)
+        with cpu_hogs(nbg):
             print(f"\n## {nbg} CPU-bound background processes")
             print("| configuration (bus load) | completed | controller gap p50 / p99 / max "
                   "(p99 vs period) | underruns | arrival gap p50 / p99 / max | "
@@ -260,13 +250,7 @@ def main() -> int:
                                  send_periodic_gap=_stats(sp), load_average=la,
                                  steal_ticks=steal, steal_percent=steal_pct, wall_s=wall,
                                  failures=reasons))
-        finally:
-            for h in hogs:
-                h.kill()
-                h.wait()
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+    write_rows(args.json, rows)
     return 0
 
 
