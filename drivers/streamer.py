@@ -335,6 +335,9 @@ class Streamer:
                  clock: Clock | None = None) -> None:
         self.bus = bus
         self.protocol = protocol
+        #: Controller play-out buffer depth, samples (dbc buffered mode; 0: none). Read
+        #: once: the hot loop's watchdog and feedback paths use it every period.
+        self._depth = int(getattr(protocol, "buffer_depth", 0) or 0)
         self.config = config or StreamConfig()
         self.log = log
         #: Time base (:class:`sewtwin.drivers.clock.RealClock`, or a SimClock in tests).
@@ -565,7 +568,7 @@ class Streamer:
         """Update the watch state from one event (faults are queued, raised by _check)."""
         if isinstance(ev, Feedback):
             self._last_fb = ev
-            if getattr(self.protocol, "buffer_depth", 0):
+            if self._depth:
                 # Buffered: the 4-bit ACK is ambiguous with many sets in flight; the
                 # STREAM_STATUS that follows names the applied sample (16-bit PLAYED).
                 self._fb_wait = ev
@@ -670,7 +673,7 @@ class Streamer:
             missing = self.protocol.missing_feedback()
             if missing:
                 raise _Fault("feedback-timeout", missing)
-        K = int(getattr(self.protocol, "buffer_depth", 0) or 0)
+        K = self._depth
         allowed = cfg.max_ack_lag + cfg.feedback_divider - 1 + (K + 1 if K else 0)
         lag = (self._seq - 1) - self._last_acked_seq
         if lag > allowed:
@@ -819,7 +822,7 @@ class Streamer:
         c = 0
         last_values = None
         prev_values = None
-        K = int(getattr(self.protocol, "buffer_depth", 0) or 0)
+        K = self._depth
         late_limit = cfg.miss_fraction * P
         pos = 0
         in_a_row = 0
