@@ -311,10 +311,6 @@ class _Box:
         return self._item
 
 
-class _ThreadProc(threading.Thread):
-    pass
-
-
 def start(spec: HotLoopSpec, on_frame, on_ui, inline: bool = False) -> HotLoop:
     """Start the hot loop for ``spec``; ``on_frame(msg)`` gets every frame (log),
     ``on_ui(item)`` every UI item, both from reader threads of the parent.
@@ -329,8 +325,8 @@ def start(spec: HotLoopSpec, on_frame, on_ui, inline: bool = False) -> HotLoop:
         log_r, log_w = os.pipe()
         ui_r, ui_w = os.pipe()
         box = _Box()
-        th = _ThreadProc(target=_child, args=(spec, log_w, ui_w, box, box),
-                         name="sewtwin-hotloop", daemon=True)
+        th = threading.Thread(target=_child, args=(spec, log_w, ui_w, box, box),
+                              name="sewtwin-hotloop", daemon=True)
         th.start()
         return HotLoop(th, log_r, ui_r, box, box, on_frame, on_ui)
 
