@@ -14,6 +14,7 @@ streamer's bus in :class:`FaultyBus`.
 
 from __future__ import annotations
 
+import collections
 import struct
 import threading
 import time
@@ -286,8 +287,6 @@ class MockController(threading.Thread):
         return {base + i for i in range(n)}
 
     def _reset_stream(self) -> None:
-        import collections
-
         self._buf: collections.deque = collections.deque()
         self._playing = False
         self._stop_pending = False
