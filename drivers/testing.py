@@ -1,4 +1,5 @@
-"""Synthetic trajectories for tests, benchmarks and mock demos (no planner needed)."""
+"""Synthetic trajectories for tests, benchmarks and mock demos (no planner needed), and the
+small pieces the streaming tests share."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import numpy as np
 
 from sewtwin.trajectory import Trajectory
 
-__all__ = ["sine_trajectory"]
+__all__ = ["sine_trajectory", "HostCrash", "crash_at", "stream_to_mock"]
 
 
 def sine_trajectory(duration: float = 2.0, n_axes: int = 6, amplitude: float = 0.15,
@@ -46,3 +47,29 @@ def sine_trajectory(duration: float = 2.0, n_axes: int = 6, amplitude: float = 0
     return Trajectory(t=t, u=t / duration, segment=np.array(["sine"] * n), sewing=np.ones(n, bool),
                       p_pbase=p, p_world=p, q_world=qw, theta=np.zeros((n, 2)),
                       feed=np.full(n, 0.01), needle_rate=np.full(n, 300.0), joints=q)
+
+
+class HostCrash(Exception):
+    """The host process dying mid-stream (raised by :func:`crash_at`'s callback)."""
+
+
+def crash_at(index: int):
+    """A ``progress`` callback for :meth:`Streamer.run` that raises :class:`HostCrash` once
+    plan sample ``index`` was sent: the host falls silent without a stop."""
+    def progress(idx, total, late):
+        if idx >= index:
+            raise HostCrash
+    return progress
+
+
+def stream_to_mock(streamer, plan, mock, bus, log=None):
+    """Start ``mock``, run ``plan`` on ``streamer``; close ``log``, ``mock`` and ``bus``
+    whatever happens. The :class:`StreamResult`."""
+    mock.start()
+    try:
+        return streamer.run(plan)
+    finally:
+        if log is not None:
+            log.close()
+        mock.close()
+        bus.shutdown()

@@ -14,7 +14,7 @@ from sewtwin.drivers.mock import FaultSpec
 from sewtwin.drivers.mock_cia402 import MockCia402Controller
 from sewtwin.drivers.protocols.cia402 import Cia402Protocol
 from sewtwin.drivers.streamer import StreamConfig, Streamer
-from sewtwin.drivers.testing import sine_trajectory
+from sewtwin.drivers.testing import HostCrash, crash_at, sine_trajectory
 from sewtwin.errors import HardwareInitError
 
 STATES = ["NOT READY TO SWITCH ON", "SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON",
@@ -91,16 +91,9 @@ def test_a_drive_without_heartbeat_is_refused():
 def test_drives_quick_stop_when_the_host_falls_silent():
     # SYNC monitoring off in the mock: the heartbeat consumer (0x1016) and 0x6007 act alone.
     clock, bus, st, plan, mock = _setup("402-hostloss", watchdog_periods=10 ** 6)
-
-    class HostCrash(Exception):
-        pass
-
-    def crash(idx, total, late):
-        if idx >= 50:
-            raise HostCrash
     try:
         with pytest.raises(HostCrash):
-            st.run(plan, progress=crash)
+            st.run(plan, progress=crash_at(50))
         t_lost = clock.now()
         assert all(d.state == "OPERATION ENABLED" for d in mock.drives)
         clock.sleep(0.10)

@@ -22,7 +22,7 @@ from sewtwin.drivers.mock_cia402 import MockCia402Controller
 from sewtwin.drivers.protocols import dbc as D
 from sewtwin.drivers.protocols.cia402 import Cia402Protocol
 from sewtwin.drivers.streamer import StreamConfig, Streamer
-from sewtwin.drivers.testing import sine_trajectory
+from sewtwin.drivers.testing import HostCrash, crash_at, sine_trajectory
 
 P = 1 / 250
 
@@ -120,16 +120,9 @@ def test_dbc_buffered_controller_stops_itself_when_the_host_is_lost(tmp_path):
     plan = st.prepare(sine_trajectory(2.0, amplitude=0.03))
     mock = MockController("dl-lost", n_axes=6, initial=plan.values[0], clock=clock)
     mock.start()
-
-    class Crash(Exception):
-        pass
-
-    def crash(idx, total, late):
-        if idx >= 100:
-            raise Crash
     try:
-        with pytest.raises(Crash):
-            st.run(plan, progress=crash)
+        with pytest.raises(HostCrash):
+            st.run(plan, progress=crash_at(100))
         t_lost = clock.now()
         played = len(mock.received)
         clock.sleep(20 * P)
