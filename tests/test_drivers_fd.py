@@ -24,7 +24,7 @@ from sewtwin.drivers.protocols import dbc as D
 from sewtwin.drivers.replay import decode_log
 from sewtwin.drivers.safety import JointLimits
 from sewtwin.drivers.streamer import StreamConfig, Streamer
-from sewtwin.drivers.testing import sine_trajectory
+from sewtwin.drivers.testing import sine_trajectory, stream_to_mock
 from sewtwin.errors import SafetyError
 
 
@@ -98,13 +98,7 @@ def _stream(tmp_path, n_axes, rate, fd, buffer_depth=10, seconds=1.0):
     plan = st.prepare(traj)
     mock = MockController(channel, n_axes=n_axes, initial=proto.to_device(plan.values[0]),
                           clock=clock, limits=limits)
-    mock.start()
-    try:
-        res = st.run(plan)
-    finally:
-        log.close()
-        mock.close()
-        bus.shutdown()
+    res = stream_to_mock(st, plan, mock, bus, log)
     return proto, plan, res, mock, path, bus_cfg
 
 
@@ -143,12 +137,7 @@ def test_six_axes_fd_with_velocity_feedback(tmp_path):
                   clock=clock)
     plan = st.prepare(sine_trajectory(1.0, amplitude=0.01))
     mock = MockController("fd-vel", n_axes=6, initial=plan.values[0], clock=clock)
-    mock.start()
-    try:
-        res = st.run(plan)
-    finally:
-        mock.close()
-        bus.shutdown()
+    res = stream_to_mock(st, plan, mock, bus)
     assert res.completed, res.reason
     assert mock.fd and mock.velocity_fb and len(mock.received) == len(res.sent)
     # Speeds came back in JOINT_VEL_FD: the last feedback's speeds are the servo's (rest).

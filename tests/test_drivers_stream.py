@@ -18,7 +18,7 @@ from sewtwin.drivers.mock_cia402 import MockCia402Controller
 from sewtwin.drivers.protocols import dbc as D
 from sewtwin.drivers.protocols.cia402 import Cia402Protocol
 from sewtwin.drivers.streamer import StreamConfig, Streamer
-from sewtwin.drivers.testing import sine_trajectory
+from sewtwin.drivers.testing import sine_trajectory, stream_to_mock
 from sewtwin.cli import main
 
 
@@ -30,13 +30,7 @@ def _run(channel, proto, mock_cls, traj, log_path, space="joint", rate=250.0):
     plan = st.prepare(traj)
     mock = mock_cls(channel, n_axes=6, space=space, initial=plan.values[0], rate_hz=rate,
                     clock=clock)
-    mock.start()
-    try:
-        res = st.run(plan)
-    finally:
-        log.close()
-        mock.close()
-        bus.shutdown()
+    res = stream_to_mock(st, plan, mock, bus, log)
     return st, plan, res, mock
 
 
