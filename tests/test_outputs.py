@@ -298,15 +298,30 @@ def test_ctrl_c_during_plan_is_130_one_line_nothing_written(tmp_path, monkeypatc
     assert _listing(tmp_path) == set()
 
 
+def _wait_cpu(proc, seconds: float) -> None:
+    """Until the child has used ``seconds`` of CPU (or ended): a moment of its own work, not of
+    the wall clock, so a busy machine does not move the signal into interpreter start-up."""
+    tick = os.sysconf("SC_CLK_TCK")
+    while proc.poll() is None:
+        try:
+            fields = open(f"/proc/{proc.pid}/stat").read().rsplit(")", 1)[1].split()
+        except OSError:
+            return
+        if (int(fields[11]) + int(fields[12])) / tick >= seconds:
+            return
+        time.sleep(0.01)
+
+
 def test_sigint_at_random_moments_of_a_real_plan(tmp_path):
-    # after interpreter start-up (before it Python itself cannot catch a signal)
-    delays = (0.3, 0.6, 0.9, 1.5)
+    # after interpreter start-up (before it Python itself cannot catch a signal): moments in
+    # the child's CPU time (start-up to main() takes about 0.05 s of it)
+    delays = (0.2, 0.4, 0.6, 1.0)
     for k, delay in enumerate(delays):
         out = tmp_path / f"t{k}.json"
         proc = subprocess.Popen([sys.executable, "-m", "sewtwin.cli", "plan", "--out",
                                  str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 text=True)
-        time.sleep(delay)
+        _wait_cpu(proc, delay)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=300)
         assert proc.returncode in (0, 130), (delay, proc.returncode, err)
