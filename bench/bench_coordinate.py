@@ -25,12 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from sewtwin.cell import BUILTIN_HAT, load_cell
+from sewtwin.cell import load_cell
 from sewtwin.sim.coordinate import coordinate_cell
 from sewtwin.sim.feasibility import joint_spline
 from sewtwin.sim.simulate import simulate
 
-CELLS = {"hat": BUILTIN_HAT, "tilt_rotate": BUILTIN_HAT.with_name("tilt_rotate.yaml")}
+from _coordbench import CELLS, save_figure  # bench/ is the script's folder
+
 
 
 def peaks(traj) -> dict:
@@ -140,10 +141,7 @@ def figure(results: dict, path: Path) -> Path:
         ax.set_ylabel("rad")
         ax.legend(fontsize=7, ncol=4)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def main() -> None:

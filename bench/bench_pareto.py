@@ -44,11 +44,12 @@ from pathlib import Path
 
 import numpy as np
 
-from sewtwin.cell import BUILTIN_HAT, SewSegment, TransitionSegment, load_cell
+from sewtwin.cell import SewSegment, TransitionSegment, load_cell
 from sewtwin.sim import _coordgrid as G
 from sewtwin.sim.coordinate import _arm, _program, coordinate_cell, make_auto
 
-CELLS = {"hat": BUILTIN_HAT, "tilt_rotate": BUILTIN_HAT.with_name("tilt_rotate.yaml")}
+from _coordbench import CELLS, save_figure  # bench/ is the script's folder
+
 STAGE_S = 0.5
 STEPS_PER_STAGE = 5          # grid cells the positioner crosses in one stage at full speed
 
@@ -237,10 +238,7 @@ def plot(name, f, points, path: Path) -> Path:
     bx.set_title("each seam's best worst-case sigma for its end / start angle: min of the two",
                  fontsize=9)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def main() -> None:
