@@ -316,10 +316,9 @@ class ThetaModel:
     def fit(self, theta_nodes: np.ndarray) -> np.ndarray:
         """Least-squares coefficients whose auto segments pass near ``theta_nodes`` (N, m),
         meeting the joins exactly (:meth:`linear_constraints`' equalities)."""
-        if self.n_c == 0:
-            return np.zeros(0)             # no auto segment: only transitions are retimed
         rows = np.isin(self.prog.seg, list(self.blocks))
-        A = self.M[rows].reshape(-1, self.n_c)
+        # the shape spelled out: with no auto segment (n_c == 0) -1 cannot be inferred
+        A = self.M[rows].reshape(int(rows.sum()) * self.m, self.n_c)
         y = (theta_nodes[rows] - self.b[rows]).ravel()
         # a whisper of ridge keeps bumps that no node sees at zero
         A = np.vstack([A, 1e-6 * np.eye(self.n_c)])
