@@ -24,6 +24,7 @@ import numpy as np
 from scipy.interpolate import BPoly, BSpline
 
 from sewtwin.cell import SewSegment, TransitionSegment
+from sewtwin.sim.timeopt import _basis
 
 __all__ = ["ThetaModel", "KNOT_SPACING_S", "TRANSITION_KNOT_SPACING_S", "SumCurve"]
 
@@ -40,15 +41,6 @@ TRANSITION_ROOM_RAD = 0.02
 def _clamped_knots(duration: float, spacing: float) -> np.ndarray:
     spans = max(1, math.ceil(duration / spacing - 1e-9))
     return np.concatenate([[0.0] * 3, np.linspace(0.0, duration, spans + 1), [duration] * 3])
-
-
-def _basis(knots: np.ndarray, t, nu: int = 0) -> np.ndarray:
-    """B-spline basis (n, K) (or its nu-th derivative) at t (n,)."""
-    K = len(knots) - 4
-    spl = BSpline(knots, np.eye(K), 3)
-    if nu:
-        spl = spl.derivative(nu)
-    return np.atleast_2d(spl(np.clip(np.asarray(t, float), knots[0], knots[-1])))
 
 
 def _hermite5(duration: float, tau, nu: int = 0) -> np.ndarray:

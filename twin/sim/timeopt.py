@@ -98,13 +98,14 @@ class TimingSolution:
     iterations: int
 
 
-def _basis(knots: np.ndarray, x: np.ndarray, nu: int = 0) -> np.ndarray:
+def _basis(knots: np.ndarray, t, nu: int = 0) -> np.ndarray:
+    """Cubic B-spline basis (n, K) (or its nu-th derivative) at t (n,), clamped to the
+    knots' range (also the coordinated-motion model's, :mod:`._coordmodel`)."""
     K = len(knots) - 4
-    spl = BSpline(knots, np.eye(K), 3, extrapolate=False)
+    spl = BSpline(knots, np.eye(K), 3)
     if nu:
         spl = spl.derivative(nu)
-    out = spl(x)
-    return np.nan_to_num(out)
+    return np.atleast_2d(spl(np.clip(np.asarray(t, float), knots[0], knots[-1])))
 
 
 def time_optimal_law(path, S: float, vmax, amax, *, sd_start: float = 1.0,
