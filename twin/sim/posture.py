@@ -30,7 +30,7 @@ def posture_metrics(chain, T_tip_tool, q, sewing) -> dict:
         ``sigma_min_sewing``, ``sigma_min_all`` (smallest singular value of the needle's
         geometric Jacobian, linear rows m/rad and angular rows rad/rad, i.e. a
         characteristic length of 1 m; invariant to the frame it is expressed in),
-        ``sigma_min_node`` (where the sewing minimum is), ``sigma_sewing_per_node``,
+        ``sigma_min_node`` (where the sewing minimum is), ``sigma_per_node`` (every node's),
         ``joint_travel_rad`` (sum of |dq| per joint), ``joint_travel_total_rad``.
     """
     q = np.asarray(q, float)
