@@ -728,7 +728,7 @@ def _coordinate(cell, every_segment, progress, start, lift, transition_budget_s)
     original = cell
     if every_segment:
         cell = make_auto(cell)
-    report: dict = {"segments": [], "timings_s": {}, "cpu_s": {}}
+    report: dict = {"timings_s": {}, "cpu_s": {}}
 
     def stamp(step):
         report["timings_s"][step] = time.perf_counter() - t0
