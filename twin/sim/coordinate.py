@@ -68,6 +68,9 @@ ACCEL_REF = 1.0
 NORMAL_REF_RAD = 0.1
 #: An IK step this large (rad) between two cost evaluations at one node is a branch change.
 _BRANCH_JUMP = 1.0
+#: An IK batch solved from interpolated joints that lands this far (rad) from them has left
+#: their branch somewhere (:func:`_solve_near`).
+_GUESS_JUMP = 0.3
 #: SLSQP iterations on the posture cost (it converges in 55-60 on the example cells; at 30
 #: the hat's and the tilt-rotate cell's cycle, margin and sigma are within 0.3 % of the
 #: converged run's after the lift, at half the time: bench/bench_coordinate.py).
@@ -337,9 +340,8 @@ def _densify(arm, cell, prog_thin, prog, model, c, q_thin) -> np.ndarray:
         return q_thin
     theta = model.theta(c)
     T = _needle_targets(cell, prog, theta)
-    q0 = CubicSpline(prog_thin.t, q_thin, axis=0)(prog.t)
-    Q, ok, _ = arm.solve(T, q0, tol_pos=1e-10, tol_rot=1e-10)
-    if ok.all() and np.abs(Q - q0).max() < 0.3:
+    Q = _solve_near(arm, T, CubicSpline(prog_thin.t, q_thin, axis=0)(prog.t))
+    if Q is not None:
         return Q
     Q, solved = _follow(arm, T, q_thin[0])
     if solved < len(T):
@@ -626,12 +628,19 @@ def _follow(arm, T_world_needle: np.ndarray, q_first: np.ndarray,
         key = np.unique(np.append(np.arange(0, N, stride), N - 1))
         Qk, solved = _follow_nodes(arm, T_world_needle[key], q_first)
         if solved == len(key):
-            q0 = CubicSpline(key, Qk, axis=0)(np.arange(N))
-            Q, ok, _ = arm.solve(T_world_needle, q0, tol_pos=1e-10, tol_rot=1e-10)
-            if ok.all() and np.abs(Q - q0).max() < 0.3 and \
-                    np.abs(np.diff(Q, axis=0)).max() < 0.5:
+            Q = _solve_near(arm, T_world_needle, CubicSpline(key, Qk, axis=0)(np.arange(N)))
+            if Q is not None and np.abs(np.diff(Q, axis=0)).max() < 0.5:
                 return Q, N
     return _follow_nodes(arm, T_world_needle, q_first)
+
+
+def _solve_near(arm, T_world_needle: np.ndarray, q0: np.ndarray) -> np.ndarray | None:
+    """IK of every pose (N, 4, 4) in one batch from the guess ``q0`` (N, k): the joints
+    (N, k), or None when a node fails or lands more than ``_GUESS_JUMP`` from its guess."""
+    Q, ok, _ = arm.solve(T_world_needle, q0, tol_pos=1e-10, tol_rot=1e-10)
+    if ok.all() and np.abs(Q - q0).max() < _GUESS_JUMP:
+        return Q
+    return None
 
 
 def _follow_nodes(arm, T_world_needle: np.ndarray, q_first: np.ndarray):
