@@ -24,6 +24,7 @@ import numpy as np
 from scipy.interpolate import BPoly, BSpline
 
 from sewtwin.cell import SewSegment, TransitionSegment
+from sewtwin.sim.timeopt import _basis
 
 __all__ = ["ThetaModel", "KNOT_SPACING_S", "TRANSITION_KNOT_SPACING_S", "SumCurve"]
 
@@ -40,15 +41,6 @@ TRANSITION_ROOM_RAD = 0.02
 def _clamped_knots(duration: float, spacing: float) -> np.ndarray:
     spans = max(1, math.ceil(duration / spacing - 1e-9))
     return np.concatenate([[0.0] * 3, np.linspace(0.0, duration, spans + 1), [duration] * 3])
-
-
-def _basis(knots: np.ndarray, t, nu: int = 0) -> np.ndarray:
-    """B-spline basis (n, K) (or its nu-th derivative) at t (n,)."""
-    K = len(knots) - 4
-    spl = BSpline(knots, np.eye(K), 3)
-    if nu:
-        spl = spl.derivative(nu)
-    return np.atleast_2d(spl(np.clip(np.asarray(t, float), knots[0], knots[-1])))
 
 
 def _hermite5(duration: float, tau, nu: int = 0) -> np.ndarray:
@@ -316,10 +308,9 @@ class ThetaModel:
     def fit(self, theta_nodes: np.ndarray) -> np.ndarray:
         """Least-squares coefficients whose auto segments pass near ``theta_nodes`` (N, m),
         meeting the joins exactly (:meth:`linear_constraints`' equalities)."""
-        if self.n_c == 0:
-            return np.zeros(0)             # no auto segment: only transitions are retimed
         rows = np.isin(self.prog.seg, list(self.blocks))
-        A = self.M[rows].reshape(-1, self.n_c)
+        # the shape spelled out: with no auto segment (n_c == 0) -1 cannot be inferred
+        A = self.M[rows].reshape(int(rows.sum()) * self.m, self.n_c)
         y = (theta_nodes[rows] - self.b[rows]).ravel()
         # a whisper of ridge keeps bumps that no node sees at zero
         A = np.vstack([A, 1e-6 * np.eye(self.n_c)])
