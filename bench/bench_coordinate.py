@@ -7,13 +7,15 @@ of the arm's Jacobian while sewing, arm joint travel, peak joint speed and accel
 pass, each from ``sewtwin.sim.simulate`` (physics at 1 kHz unless ``--kinematic``). Then the
 optimiser's own figures: wall time (with the machine's load average), the start it used, and
 the third column ``max-min`` (the grid search's start with its singular-value floor: what
-``--positioner max-min`` does). Writes the figure of theta(t) beside the paper's to
+``--positioner max-min`` does), and a fourth, ``max-min`` with ``--transition-budget S``
+(``--budget``, default 2.0 s). Writes the figure of theta(t) beside the paper's to
 ``--figure`` (default docs/img/positioner_auto.png).
 
-Last, per cell, issue 13's targets: each figure of auto against the paper's, its ratio, what
-the issue asks and whether it is met (and the optimisation's CPU time against 5 s).
+Last, per cell, issue 13's targets: each figure of auto (then of the budgeted max-min)
+against the paper's, its ratio, what the issue asks and whether it is met (and the
+optimisation's CPU time against 5 s).
 
-    python bench/bench_coordinate.py [--kinematic] [--figure PATH] [--cells hat tilt_rotate]
+    python bench/bench_coordinate.py [--kinematic] [--figure PATH] [--cells hat tilt_rotate] [--budget S]
 """
 
 from __future__ import annotations
@@ -97,10 +99,11 @@ MARGIN_TARGET_RAD = 0.3
 CPU_TARGET_S = 5.0
 
 
-def targets(name: str, paper: dict, auto: dict, cpu: float) -> None:
-    """Each of issue 13's targets: the paper's figure, auto's, their ratio, met or not."""
-    print(f"\n### {name}: issue 13's targets, auto against the paper's schedule")
-    print("| target | paper's schedule | auto | auto / paper | asked | met |")
+def targets(name: str, paper: dict, auto: dict, cpu: float, column: str = "auto") -> None:
+    """Each of issue 13's targets: the paper's figure, auto's (or ``column``'s), their ratio,
+    met or not."""
+    print(f"\n### {name}: issue 13's targets, {column} against the paper's schedule")
+    print(f"| target | paper's schedule | {column} | {column} / paper | asked | met |")
     print("| --- | --- | --- | --- | --- | --- |")
     for label, key, bound, sense in TARGETS:
         p, a = float(paper[key]), float(auto[key])
@@ -112,7 +115,7 @@ def targets(name: str, paper: dict, auto: dict, cpu: float) -> None:
             ok = ratio <= bound + 1e-12 if sense == "<=" else ratio >= bound - 1e-12
         print(f"| {label} | {p:.4g} | {a:.4g} | {ratio:.3f} | {asked} | "
               f"{'met' if ok else 'NOT met'} |")
-    print(f"| optimisation CPU time (auto) | - | {cpu:.2f} s | - | < {CPU_TARGET_S:g} s | "
+    print(f"| optimisation CPU time ({column}) | - | {cpu:.2f} s | - | < {CPU_TARGET_S:g} s | "
           f"{'met' if cpu < CPU_TARGET_S else 'NOT met'} |")
     print(f"| twin checks passed | {paper['passed']}/{paper['total']} | "
           f"{auto['passed']}/{auto['total']} | - | all | "
@@ -150,7 +153,11 @@ def main() -> None:
     ap.add_argument("--figure", type=Path, default=Path("docs/img/positioner_auto.png"))
     ap.add_argument("--cells", nargs="*", choices=list(CELLS), default=list(CELLS),
                     help="cells to run (default both)")
+    ap.add_argument("--budget", type=float, default=2.0, metavar="S",
+                    help="transition budget of the fourth column, max-min with "
+                         "--transition-budget S (default 2.0 s)")
     args = ap.parse_args()
+    budget_label = f"max-min, budget {args.budget:g} s"
     mode = "kinematic" if args.kinematic else "physics"
     print(f"cpus {os.cpu_count()}, load average at start {os.getloadavg()[0]:.2f}")
     trajs = {}
@@ -158,10 +165,12 @@ def main() -> None:
         cell = load_cell(CELLS[name])
         resolved = {}
         cpu_s = {}
-        for label, start in (("auto", "auto"), ("max-min", "max-min")):
+        for label, start, budget in (("auto", "auto", None), ("max-min", "max-min", None),
+                                     (budget_label, "max-min", args.budget)):
             load0 = os.getloadavg()[0]
             t0, c0 = time.perf_counter(), time.process_time()
-            co = coordinate_cell(cell, every_segment=True, start=start)
+            co = coordinate_cell(cell, every_segment=True, start=start,
+                                 transition_budget_s=budget)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             cpu_s[label] = cpu
             rep = co.report
@@ -182,6 +191,8 @@ def main() -> None:
         values = {k: row_values(r) for k, r in runs.items()}
         table(name, values, mode)
         targets(name, values["paper's schedule"], values["auto"], cpu_s["auto"])
+        targets(name, values["paper's schedule"], values[budget_label], cpu_s[budget_label],
+                budget_label)
         trajs[name] = (runs["paper's schedule"].trajectory, runs["auto"].trajectory,
                        runs["max-min"].trajectory)
     print(f"\nwrote {figure(trajs, args.figure)}")

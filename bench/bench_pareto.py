@@ -29,7 +29,12 @@ relaxed): a point above it cannot be reached by any motion; the coordinated-moti
 optimiser's results (run here for the modes and a few transition budgets, retimed and lifted,
 their sigma and cycle from a kinematic twin run) lie on or below it.
 
-    python bench/bench_pareto.py [--cell hat|tilt_rotate] [--figure PATH] [--no-runs]
+With ``--basins`` it also shows what bounds the optimiser's two basins: ``auto`` and
+``max-min`` run again with the arm's and the positioner's acceleration limits raised, and
+with the positioner's ranges widened (the cell's own limits are what the issue's figures
+use; these runs only say which limit decides).
+
+    python bench/bench_pareto.py [--cell hat|tilt_rotate] [--figure PATH] [--no-runs] [--basins]
 """
 
 from __future__ import annotations
@@ -204,6 +209,49 @@ def realised(cell, budgets) -> list[dict]:
     return out
 
 
+def basins(cell) -> list[dict]:
+    """What bounds each basin: ``auto`` and ``max-min`` again with the limits they ran into
+    loosened, one at a time (arm acceleration; arm and positioner acceleration; the
+    positioner's ranges widened). Each row: cycle, sigma while sewing, the transition's
+    duration and what bounds it (kinematic twin)."""
+    from sewtwin.errors import SewTwinError
+    from sewtwin.sim.simulate import simulate
+
+    pos = cell.positioner
+    variants = [("the cell's limits", cell)]
+    for a_arm, a_pos in ((5.0, None), (10.0, 10.0)):
+        c = replace(cell, arm=replace(cell.arm, max_acceleration=np.array([a_arm])))
+        label = f"arm acceleration {a_arm:g} rad/s^2"
+        if a_pos is not None:
+            c = replace(c, positioner=replace(pos, max_acceleration=np.full(pos.n_joints, a_pos)))
+            label += f", positioner {a_pos:g} rad/s^2"
+        variants.append((label, c))
+    for widen in (0.25, 0.75):
+        c = replace(cell, positioner=replace(pos, lower=np.asarray(pos.lower) - widen,
+                                             upper=np.asarray(pos.upper) + widen))
+        variants.append((f"positioner ranges widened by {widen:g} rad each side", c))
+    out = []
+    for label, c in variants:
+        for mode in ("auto", "max-min"):
+            try:
+                co = coordinate_cell(c, every_segment=True, start=mode)
+            except SewTwinError as e:
+                out.append(dict(limits=label, mode=mode, cycle=np.nan, sigma=np.nan,
+                                transition=f"failed: {e}", passed=False))
+                print(f"  {label}, {mode}: failed: {e}", flush=True)
+                continue
+            r = simulate(co.cell, mode="kinematic")
+            trs = co.report.get("transitions", [])
+            out.append(dict(limits=label, mode=mode, cycle=float(r.trajectory.t[-1]),
+                            sigma=r.metrics["posture"]["sigma_min_sewing"],
+                            transition=", ".join(f"{t['duration_s']:.3f} s ({t['binding']})"
+                                                 for t in trs),
+                            passed=all(x.passed for x in r.checks)))
+            print(f"  {label}, {mode}: cycle {out[-1]['cycle']:.3f} s, sigma "
+                  f"{out[-1]['sigma']:.4f}, transition {out[-1]['transition']}", flush=True)
+    return out
+
+
 def plot(name, f, points, path: Path) -> Path:
     import matplotlib
 
@@ -248,6 +296,8 @@ def main() -> None:
     ap.add_argument("--budgets", type=float, nargs="*", default=[2.1, 2.6, 3.2],
                     help="transition budgets (s) for the optimiser's points")
     ap.add_argument("--no-runs", action="store_true", help="the front only")
+    ap.add_argument("--basins", action="store_true",
+                    help="also run auto and max-min with the limits they meet loosened")
     ap.add_argument("--figure", type=Path, default=None)
     args = ap.parse_args()
     cell = load_cell(CELLS[args.cell])
@@ -275,6 +325,14 @@ def main() -> None:
         for p in points:
             print(f"| {p['label']} | {p['cycle']:.2f} | {p['sigma']:.3f} | {p['margin']:.3f} | "
                   f"{p['qd']:.3f} | {p['qdd']:.3f} | {'pass' if p['passed'] else 'FAIL'} |")
+    if args.basins:
+        print(f"\n### {args.cell}: what bounds each basin (kinematic twin)")
+        rows = basins(cell)
+        print("| limits | mode | cycle s | sigma sewing | transition | checks |")
+        print("| --- | --- | --- | --- | --- | --- |")
+        for b in rows:
+            print(f"| {b['limits']} | {b['mode']} | {b['cycle']:.3f} | {b['sigma']:.4f} | "
+                  f"{b['transition']} | {'pass' if b['passed'] else 'FAIL'} |")
     fig = args.figure or Path(f"docs/img/pareto_{args.cell}.png")
     print(f"\nwrote {plot(args.cell, f, points, fig)}")
 

@@ -53,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
     cell = load_cell(args.cell)
     from sewtwin.sim.coordinate import apply_positioner_option, summary_lines
 
-    cell, report = apply_positioner_option(cell, args.positioner)
+    cell, report = apply_positioner_option(
+        cell, args.positioner, transition_budget_s=args.transition_budget)
     res = check_cell(cell, every_s=every)
     traj = res.plan.trajectory
     print(f"cell        {cell.name} ({cell.path})")

@@ -55,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     cell = load_cell(args.cell)
     from sewtwin.sim.coordinate import apply_positioner_option, summary_lines
 
-    cell, report = apply_positioner_option(cell, args.positioner)
+    cell, report = apply_positioner_option(
+        cell, args.positioner, transition_budget_s=args.transition_budget)
     plan = make_plan(cell, feed_method=args.feed_method, orientation=args.orientation)
     traj = plan.trajectory
     if args.joints:

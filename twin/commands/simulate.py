@@ -57,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
         from sewtwin.plan import plan_cell
         from sewtwin.sim.coordinate import apply_positioner_option
 
-        cell, report = apply_positioner_option(cell, args.positioner)
+        cell, report = apply_positioner_option(
+            cell, args.positioner, transition_budget_s=args.transition_budget)
         traj = plan_cell(cell)
     return _simulate_and_report(args, cell, traj, report)
 

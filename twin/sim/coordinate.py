@@ -174,8 +174,10 @@ def make_auto(cell: Cell) -> Cell:
     return replace(cell, segments=tuple(segs))
 
 
-def apply_positioner_option(cell: Cell, option: str | None, progress=None):
-    """What ``--positioner`` does in the commands: resolve the cell's auto parts.
+def apply_positioner_option(cell: Cell, option: str | None, progress=None,
+                            transition_budget_s: float | None = None):
+    """What ``--positioner`` and ``--transition-budget`` do in the commands: resolve the
+    cell's auto parts.
 
     Parameters
     ----------
@@ -186,6 +188,10 @@ def apply_positioner_option(cell: Cell, option: str | None, progress=None):
         search's max-min pass, then the cost with every sewing node kept within 95 % of
         it); ``cell`` or None: only what the cell file marks ``auto``.
     progress : callable(str), optional
+    transition_budget_s : float, optional, s
+        With ``auto`` or ``max-min``: the start is the grid search, whose positioner steps
+        in every retimed transition are limited to what this many seconds allow
+        (:func:`coordinate_cell`).
 
     Returns
     -------
@@ -193,12 +199,30 @@ def apply_positioner_option(cell: Cell, option: str | None, progress=None):
         Resolved (unchanged when nothing is auto).
     report : dict or None
         :attr:`Coordination.report`, None when nothing was resolved.
+
+    Raises
+    ------
+    ConfigError
+        ``transition_budget_s`` not a positive finite number, or given without ``auto`` or
+        ``max-min``.
     """
     every = option in ("auto", "max-min")
+    if transition_budget_s is not None:
+        from sewtwin.errors import ConfigError
+
+        if not every:
+            raise ConfigError("expected with --positioner auto or max-min",
+                              field="--transition-budget")
+        if not 0.0 < transition_budget_s < math.inf:
+            raise ConfigError(f"expected a positive, finite number of seconds, got "
+                              f"{transition_budget_s!r}", field="--transition-budget")
     if not every and not needs_coordination(cell):
         return cell, None
-    co = coordinate_cell(cell, every_segment=every, progress=progress,
-                         start="max-min" if option == "max-min" else "auto")
+    start = "max-min" if option == "max-min" else "auto"
+    if transition_budget_s is not None and start == "auto":
+        start = "grid"
+    co = coordinate_cell(cell, every_segment=every, progress=progress, start=start,
+                         transition_budget_s=transition_budget_s)
     return co.cell, co.report
 
 
