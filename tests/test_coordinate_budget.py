@@ -71,3 +71,23 @@ def test_bad_budget_is_one_line(argv, expected, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and expected in err, err
     assert not out.exists()
+
+
+def test_untimeable_grid_motion_falls_back_to_auto():
+    """The hat with its positioner ranges widened by 0.75 rad: max-min's motion has no timing
+    within the limits next to the seams' ends; the default start is used and says why."""
+    from dataclasses import replace
+
+    from sewtwin.cell import BUILTIN_HAT
+
+    hat = load_cell(BUILTIN_HAT)
+    pos = hat.positioner
+    wide = replace(hat, positioner=replace(pos, lower=np.asarray(pos.lower) - 0.75,
+                                           upper=np.asarray(pos.upper) + 0.75))
+    cell, rep = apply_positioner_option(wide, "max-min")
+    assert "the max-min start failed" in rep["start"]
+    assert "crown-to-brim" in rep["start"]
+    traj = plan_cell(cell)
+    lo, hi = np.asarray(cell.positioner.lower), np.asarray(cell.positioner.upper)
+    assert np.all(traj.theta >= lo - 1e-9) and np.all(traj.theta <= hi + 1e-9)
+    assert rep["transitions"][0]["limit_ratio"] <= 1.0 + 1e-6

@@ -743,6 +743,9 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     -------
     Coordination
 
+    When the ``grid`` or ``max-min`` start's motion cannot be timed within the limits, the
+    ``auto`` start is used instead and ``report["start"]`` says why.
+
     Raises
     ------
     ReachabilityError
@@ -753,7 +756,18 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     # hundreds of 3x3 and 6x6 products per call: BLAS threads only spin (on the hat 9.1 s
     # of CPU for 6.9 s of wall with two threads, 5.3 s for 5.8 s with one)
     with threadpool_limits(limits=1, user_api="blas"):
-        return _coordinate(cell, every_segment, progress, start, lift, transition_budget_s)
+        try:
+            return _coordinate(cell, every_segment, progress, start, lift, transition_budget_s)
+        except PlanningError as e:
+            if start not in ("grid", "max-min"):
+                raise
+            # the grid's motion can be one no timing keeps within the limits next to the
+            # seams' ends (seen on the hat with its positioner ranges widened): the default
+            # start is still a motion, and the report says why it was taken
+            co = _coordinate(cell, every_segment, progress, "auto", lift, None)
+            co.report["start"] = (f"{co.report.get('start', 'auto')} (the {start} start "
+                                  f"failed: {e})")
+            return co
 
 
 def _coordinate(cell, every_segment, progress, start, lift, transition_budget_s):
