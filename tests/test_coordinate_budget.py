@@ -91,3 +91,18 @@ def test_untimeable_grid_motion_falls_back_to_auto():
     lo, hi = np.asarray(cell.positioner.lower), np.asarray(cell.positioner.upper)
     assert np.all(traj.theta >= lo - 1e-9) and np.all(traj.theta <= hi + 1e-9)
     assert rep["transitions"][0]["limit_ratio"] <= 1.0 + 1e-6
+
+
+@pytest.mark.parametrize("extra, flag", [(["--positioner", "auto"], "--positioner"),
+                                         (["--positioner", "max-min", "--transition-budget",
+                                           "2"], "--positioner"),
+                                         (["--transition-budget", "2"], "--transition-budget")])
+def test_positioner_options_refused_with_a_trajectory(extra, flag, tmp_path, capsys):
+    """A trajectory file carries its positioner angles: choosing them is refused, before any
+    work (the trajectory file need not even exist), and no report is written."""
+    out = tmp_path / "report"
+    argv = ["simulate", "--trajectory", str(tmp_path / "t.csv"), "--out", str(out)] + extra
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"sewtwin simulate: error: {flag}:"), err
+    assert not out.exists()

@@ -40,9 +40,17 @@ def register(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     """Simulate, write the report, print the checks. Returns the exit code."""
     from sewtwin.cell import load_cell
+    from sewtwin.errors import ConfigError
     from sewtwin.fileio import check_output
     from sewtwin.report import is_report_folder
 
+    if args.trajectory is not None:
+        # a trajectory file carries its positioner angles: nothing would choose them
+        for flag, given in (("--positioner", args.positioner != "cell"),
+                            ("--transition-budget", args.transition_budget is not None)):
+            if given:
+                raise ConfigError("expected without --trajectory (the trajectory file's "
+                                  "positioner angles are run as they are)", field=flag)
     # before any work: the report folder must be new, empty or an older report, writable,
     # and must not hold the inputs
     check_output(args.out, inputs=[args.cell, args.trajectory], folder=True,
