@@ -12,7 +12,8 @@ the field and what was expected; nothing written), 3 an internal error (a bug: o
 ``SEWTWIN_DEBUG=1`` for the traceback and debug log), 130 interrupted (Ctrl-C, at any
 moment; nothing half-written). Usage errors are one line too (``sewtwin plan: error: ...``).
 Python warnings raised during a command are printed as one line each after it, unless the
-command failed with exit 2.
+command failed with exit 2. A closed standard output (``sewtwin ... | head``) silences the
+printing only: the command still does its work and writes its files.
 """
 
 from __future__ import annotations
@@ -93,6 +94,15 @@ def main(argv: list[str] | None = None) -> int:
         Then, once the command is done, Ctrl-C is ignored for the last moments of the
         process (a SIGINT after a complete report must not turn exit 0 into a signal death).
     """
+    stdout = sys.stdout
+    sys.stdout = _PipeSafe(stdout)
+    try:
+        return _main(argv)
+    finally:
+        sys.stdout = stdout
+
+
+def _main(argv: list[str] | None) -> int:
     # Named from argv before the parser exists, so a Ctrl-C while it is built (slow on a
     # busy machine) still names the command.
     words = sys.argv[1:] if argv is None else [str(a) for a in argv]
@@ -129,6 +139,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{who}: error: {where}{e.strerror or e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except Exception as e:  # noqa: BLE001 - a bug: one line for the user, traceback on demand
+        if _interrupted(e):
+            # a Ctrl-C inside a C extension's initialisation surfaces as its ImportError
+            print(f"{who}: interrupted", file=sys.stderr)
+            if argv is None:
+                _exit_interrupted()
+            return EXIT_INTERRUPTED
         if _debug():
             raise
         msg = " ".join(str(e).split())[:300]
@@ -140,6 +156,18 @@ def main(argv: list[str] | None = None) -> int:
             with _suppress_interrupt():
                 sys.stdout.flush()
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _interrupted(e: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is in the exception's chain (a C extension interrupted in
+    its initialisation reports ``ImportError: initialization failed`` from it)."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
 
 
 def _exit_interrupted() -> None:
@@ -155,6 +183,44 @@ def _exit_interrupted() -> None:
     with _suppress_interrupt():
         sys.stderr.flush()
     os._exit(EXIT_INTERRUPTED)
+
+
+class _PipeSafe:
+    """Standard output that goes quiet when its reader has gone (``| head``): the command's
+    work and files must not depend on someone reading what it prints. The stream's file
+    descriptor is pointed at the null device then, so the interpreter's last flush is quiet
+    too."""
+
+    def __init__(self, stream) -> None:
+        self._stream = stream
+        self._broken = False
+
+    def _gone(self) -> None:
+        self._broken = True
+        try:
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, self._stream.fileno())
+            os.close(null)
+        except (OSError, ValueError, AttributeError):
+            pass                       # no descriptor (a test's capture): nothing to redirect
+
+    def write(self, text: str) -> int:
+        if not self._broken:
+            try:
+                return self._stream.write(text)
+            except BrokenPipeError:
+                self._gone()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self._broken:
+            try:
+                self._stream.flush()
+            except BrokenPipeError:
+                self._gone()
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
 
 
 class _suppress_interrupt:
