@@ -167,6 +167,19 @@ def _seed(arm, cell, T: np.ndarray, order: np.ndarray, q_from) -> tuple[int, np.
     """Solve one candidate (tried in ``order``) from ``q_from`` or the cell's home."""
     from sewtwin.sim.coordinate import _first_solution
 
+    home = cell.arm.home
+    if q_from is None and home is not None:
+        # every candidate from the home in one batch first: one IK each instead of
+        # _first_solution's 32 starts each, candidate after candidate (a grid whose middle
+        # the arm cannot reach took 11 s)
+        H = np.repeat(np.asarray(home, float)[None], len(order), 0)
+        q, ok, _ = arm.solve(T[order], H, max_iter=300, max_dq=0.1, damping=1e-3,
+                             tol_pos=1e-6, tol_rot=1e-6)
+        q, ok2, _ = arm.solve(T[order], q, tol_pos=1e-10, tol_rot=1e-10)
+        inside = ok & ok2 & np.all((q >= arm.lower) & (q <= arm.upper), axis=1)
+        if inside.any():
+            j = int(np.argmax(inside))
+            return int(order[j]), q[j]
     for c0 in order:
         try:
             if q_from is None:

@@ -1081,8 +1081,9 @@ def _retime(cell, arm, q, theta, prog, report, paths=None) -> Cell:
         D = plan.segments[i].path.duration
         near = np.flatnonzero((prog.seg >= i - 1) & (prog.seg <= i + 1))
         path = _joint_path(cell, arm, plan, i, prog, q, near)
-        a_lim, a_ends = _feasible_accelerations(path, D, vmax, amax, cell, i)
-        sol = _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, a_lim, a_ends)
+        a_lim, a_ends, spans = _feasible_accelerations(path, D, vmax, amax, cell, i)
+        sol = _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, a_lim, a_ends,
+                                    spans)
         segs[i] = replace(s, time_law=sol.law)
         if paths is not None:
             paths[i] = (path, D, vmax, a_lim)
@@ -1096,51 +1097,94 @@ def _retime(cell, arm, q, theta, prog, report, paths=None) -> Cell:
     return replace(cell, segments=tuple(segs))
 
 
+#: Knot spans of a transition's b(s) tried in turn (None: the law's default, 24): next to
+#: its pinned ends a cubic b bends only span by span, and a path whose acceleration rises
+#: close to an end (a slow positioner) needs finer spans, not higher limits.
+LAW_SPANS = (None, 48, 96)
+
+
 def _feasible_accelerations(path, D, vmax, amax, cell, i):
-    """The acceleration limits (d,) a timing of the path can keep: ``amax``, raised for a
-    joint whose seams already need more at the transition's ends (there the timing is
-    pinned to the seams' speed and acceleration); and what the ends need (d,)."""
+    """The acceleration limits (d,) a timing of the path can keep: ``amax``, raised for an
+    arm joint whose seams already need more at the transition's ends (there the timing is
+    pinned to the seams' speed and acceleration); what the ends need (d,); and the knot
+    spans of the law that keeps them (None: the default)."""
     from sewtwin.sim.timeopt import time_optimal_law
+
+    def spans_for(a):
+        for n in LAW_SPANS:
+            try:
+                time_optimal_law(path, D, vmax, a, n_spans=n)
+                return True, n
+            except ValueError:
+                pass
+        return False, None
 
     ends = np.concatenate([np.linspace(0.0, 0.1 * D, 41), np.linspace(0.9 * D, D, 41)])
     need = np.abs(np.asarray(path(ends, 2))).max(axis=0)
+    # the positioner's limits are hard (the plan refuses a schedule past them): what its
+    # ends pin is the acceleration at the ends themselves (b = 1, b' = 0), not the blend's
+    # inside the window, which raised them past the limit on a slow positioner
+    k = len(amax) - cell.positioner.n_joints
+    need[k:] = np.abs(np.asarray(path(np.array([0.0, D]), 2))).max(axis=0)[k:]
     if np.all(need <= amax):
-        return amax, need
+        ok, n = spans_for(amax)
+        if ok:
+            return amax, need, n
     # a quarter above what the ends need: room for the samples' spline to be tightened
     a = np.where(need > amax, 1.25 * need, amax)
     for _ in range(6):
-        try:
-            time_optimal_law(path, D, vmax, a)
-            return a, need
-        except ValueError:
-            a = np.where(a > amax, a * 1.25, a) if np.any(a > amax) else a * 1.25
+        ok, n = spans_for(a)
+        if ok:
+            return a, need, n
+        a = np.where(a > amax, a * 1.25, a) if np.any(a > amax) else a * 1.25
     raise PlanningError(f"transition '{cell.segments[i].name}': no timing keeps the joints "
                         f"within their speed and acceleration limits, even with the limits "
                         f"raised to what the seams' ends need ({np.round(a, 3).tolist()} "
                         f"rad/s^2)", file=cell.path, field=f"segments[{i}].duration_s")
 
 
-def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends):
+def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
+                          spans=None):
     """The time-optimal law, tightened until the spline through its samples (and the seams'
     nodes either side) keeps the limits too; never below what the ends need (``a_ends``),
-    where no timing can help."""
+    where no timing can help.
+
+    The arm's columns must hold (else PlanningError). The positioner's are held where a
+    timing can: next to a seam its samples' spline can pass a limit that its schedule keeps
+    (a short last interval bends it), and tightening cannot help there; then the law whose
+    samples pass it least is taken (its schedule, which the plan checks, within the limits).
+    """
     from sewtwin.sim.timeopt import time_optimal_law
 
+    k = len(vmax) - cell.positioner.n_joints
     v_eff, a_eff = vmax.copy(), amax.copy()
     last = np.inf
-    for _ in range(10):
+    ok = prev = None                   # limits the law kept; the last that failed
+    best = None                        # (positioner's worst ratio, law) with the arm's held
+    for _ in range(12):
         try:
-            sol = time_optimal_law(path, D, v_eff, a_eff)
+            sol = time_optimal_law(path, D, v_eff, a_eff, n_spans=spans)
         except ValueError as e:
-            raise PlanningError(f"transition '{cell.segments[i].name}': {e}", file=cell.path,
-                                field=f"segments[{i}].duration_s") from e
+            if ok is None:
+                raise PlanningError(f"transition '{cell.segments[i].name}': {e}",
+                                    file=cell.path, field=f"segments[{i}].duration_s") from e
+            # tightened past what the path next to its pinned ends allows
+            break
+        ok = (v_eff, a_eff)
         rv, ra = _sampled_ratios(cell, prog, i, path, sol.law, q, theta, vmax, amax)
         worst = max(rv.max(), ra.max())
         pinned = (ra > 1.0 + 1e-6) & (a_eff <= 1.01 * a_ends * (1 + 1e-9))
-        if worst <= 1.0 + 1e-6 or (pinned.any() and rv.max() <= 1.0 + 1e-6 and
-                                   np.all(pinned | (ra <= 1.0 + 1e-6))):
-            # within the limits, or past them only where the seams' ends pin the timing
-            return sol
+        held = (rv <= 1.0 + 1e-6) & (pinned | (ra <= 1.0 + 1e-6))
+        if held.all():
+            # within the limits, or past them only where the seams' ends pin the timing;
+            # each tightening took a little more than its step needed: win some back
+            return _relaxed(sol, ok, prev, lambda v, a: _held_law(
+                cell, prog, i, path, D, q, theta, vmax, amax, a_ends, v, a, spans))
+        if held[:k].all():
+            pos_worst = max(rv[k:].max(), ra[k:].max())
+            if best is None or pos_worst < best[0]:
+                best = (pos_worst, sol)
+        prev = (v_eff, a_eff)
         if worst > last - 1e-4:
             # the column passing its limit does not bind the law (the samples' spline
             # bends between them on its own): slow every joint instead
@@ -1151,18 +1195,50 @@ def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends):
             a_eff = a_eff / np.where(ra > 1.0, ra * 1.002, 1.0)
         a_eff = np.maximum(a_eff, 1.01 * a_ends)
         last = worst
+    if best is not None:
+        return best[1]
     raise PlanningError(f"transition '{cell.segments[i].name}': its sampled spline keeps "
                         f"passing the joint limits ({worst:.4f} of a limit)", file=cell.path,
                         field=f"segments[{i}].duration_s")
 
 
+def _held_law(cell, prog, i, path, D, q, theta, vmax, amax, a_ends, v_eff, a_eff, spans):
+    """The law at limits (v_eff, a_eff) when its samples' spline holds every limit (as in
+    :func:`_timed_within_samples`), else None."""
+    from sewtwin.sim.timeopt import time_optimal_law
+
+    try:
+        sol = time_optimal_law(path, D, v_eff, a_eff, n_spans=spans)
+    except ValueError:
+        return None
+    rv, ra = _sampled_ratios(cell, prog, i, path, sol.law, q, theta, vmax, amax)
+    pinned = (ra > 1.0 + 1e-6) & (a_eff <= 1.01 * a_ends * (1 + 1e-9))
+    return sol if np.all((rv <= 1.0 + 1e-6) & (pinned | (ra <= 1.0 + 1e-6))) else None
+
+
+def _relaxed(sol, held, failed, try_law, steps: int = 2):
+    """``sol`` (kept at limits ``held``) or a faster law half way (geometrically) towards
+    the limits ``failed`` whose samples passed them, bisected ``steps`` times."""
+    if failed is None:
+        return sol
+    lo, hi = held, failed
+    for _ in range(steps):
+        mid = (np.sqrt(lo[0] * hi[0]), np.sqrt(lo[1] * hi[1]))
+        cand = try_law(*mid)
+        if cand is not None and cand.duration < sol.duration:
+            sol, lo = cand, mid
+        else:
+            hi = mid
+    return sol
+
+
 def _sampled_ratios(cell, prog, i, path, law, q, theta, vmax, amax):
-    """Per joint column: largest speed and acceleration over the limit of the spline the
-    twin builds through the retimed transition's samples and three seam nodes each side."""
+    """Per joint column (the arm's, then the positioner's): largest speed and acceleration
+    over the limit of the spline the twin builds through the retimed transition's samples
+    and three seam nodes each side."""
     from sewtwin.path.transition import transition_times
     from sewtwin.sim.feasibility import joint_spline
 
-    k = q.shape[1]
     tk = transition_times(law.duration, cell.process.T)
     Xt = path(law(tk))
     prev = np.flatnonzero(prog.seg == i - 1)[-3:]
@@ -1173,10 +1249,12 @@ def _sampled_ratios(cell, prog, i, path, law, q, theta, vmax, amax):
                             np.column_stack([q[nxt], theta[nxt]])])
     sew = np.concatenate([np.ones(len(prev), bool), np.zeros(len(tk), bool),
                           np.ones(len(nxt), bool)])
-    sp = joint_spline(t_all, X_all[:, :k], sew)
+    # the positioner's columns too: its axes are driven through the same samples' spline
+    # (unchecked, the hat's theta1 passed its 2 rad/s^2 by 8 % between samples)
+    sp = joint_spline(t_all, X_all, sew)
     tt = np.linspace(0.0, law.duration, 2001)
-    rv = np.concatenate([np.abs(sp(tt, 1)).max(axis=0) / vmax[:k], np.zeros(len(vmax) - k)])
-    ra = np.concatenate([np.abs(sp(tt, 2)).max(axis=0) / amax[:k], np.zeros(len(amax) - k)])
+    rv = np.abs(sp(tt, 1)).max(axis=0) / vmax
+    ra = np.abs(sp(tt, 2)).max(axis=0) / amax
     return rv, ra
 
 
