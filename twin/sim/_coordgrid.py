@@ -384,7 +384,7 @@ def grid_search(cell, prog, model, arm, hint=None, budgets=None, keep=None) -> G
     steps = _step_sets(cell, prog, arm, stages, specs, shape, h, budgets or {})
     bottleneck = _bottleneck(prog, stages, steps)
     if bottleneck < 0:
-        _unreachable(cell, stages)
+        _unreachable(cell, prog, stages)
     floor = (KEEP if keep is None else keep) * bottleneck
     if floor > 0:
         for st in stages:
@@ -478,10 +478,14 @@ def _cheapest(stages, steps) -> list[int]:
     return path[::-1]
 
 
-def _unreachable(cell, stages):
+def _unreachable(cell, prog, stages):
     dead = next((k for k, s in enumerate(stages) if not np.isfinite(s.cost).any()), None)
-    where = "" if dead is None else \
+    where = (": every stage has positioner angles that keep the arm within reach and limits, "
+             "but no sequence of them within 80 % of the positioner's speed limits keeps the "
+             "arm on one IK branch") if dead is None else \
         f": no positioner angle on the grid keeps node {stages[dead].node} (segment " \
-        f"'{cell.segments[stages[dead].seg].name}') within the arm's reach and limits"
+        f"'{cell.segments[stages[dead].seg].name}', {float(prog.local[stages[dead].node]):.2f} " \
+        f"s into it) within the arm's reach and limits"
     raise ReachabilityError("no positioner motion keeps the arm on its path" + where,
-                            file=cell.path, field="segments")
+                            file=cell.path,
+                            field="segments" if dead is None else f"segments[{stages[dead].seg}]")

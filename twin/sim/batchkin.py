@@ -293,6 +293,13 @@ class BatchArm:
                     dq = self._dls(J, e, 1e-3)
             else:
                 dq = self._dls(J, e, damping)
+                if self.n > 6 and it == 0:
+                    # redundant arm: least norm alone lets the null space drift node after
+                    # node until a joint leaves its range (the iiwa on the hat's brim, 0.5
+                    # rad past); pull toward mid-range as the twin's IK does, on the
+                    # first iteration only (the pull's second-order pose change would
+                    # stall the last Newton steps)
+                    dq = dq + self._null_pull(J, q[active])
             big = np.abs(dq).max(axis=1)
             dq *= np.minimum(1.0, max_dq / np.maximum(big, 1e-300))[:, None]
             q[active] += dq
@@ -301,6 +308,17 @@ class BatchArm:
                 J_out[active], T_out[active], (z_out[active], _) = self.jacobian(q[active])
             return q, ok, err, (J_out, T_out, z_out)
         return q, ok, err
+
+    def _null_pull(self, J: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """(N, k) joint step toward mid-range projected on the null space of J (N, 6, k)."""
+        from sewtwin.sim.ik import NULL_SPACE_GAIN
+
+        lo = np.where(np.isfinite(self.lower), self.lower, q - np.pi)
+        hi = np.where(np.isfinite(self.upper), self.upper, q + np.pi)
+        pull = NULL_SPACE_GAIN * ((lo + hi) / 2 - q) / ((hi - lo) / 2) ** 2
+        A = J @ np.swapaxes(J, 1, 2) + 1e-12 * np.eye(6)
+        y = np.linalg.solve(A, np.einsum("nij,nj->ni", J, pull)[:, :, None])[:, :, 0]
+        return pull - np.einsum("nji,nj->ni", J, y)
 
     @staticmethod
     def _dls(J: np.ndarray, e: np.ndarray, damping: float) -> np.ndarray:

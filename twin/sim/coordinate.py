@@ -197,8 +197,11 @@ def apply_positioner_option(cell: Cell, option: str | None, progress=None):
     every = option in ("auto", "max-min")
     if not every and not needs_coordination(cell):
         return cell, None
-    co = coordinate_cell(cell, every_segment=every, progress=progress,
-                         start="max-min" if option == "max-min" else "auto")
+    from sewtwin.plan_checks import located
+
+    with located(cell):                # an error naming a segment gets its line
+        co = coordinate_cell(cell, every_segment=every, progress=progress,
+                             start="max-min" if option == "max-min" else "auto")
     return co.cell, co.report
 
 
@@ -347,7 +350,7 @@ def _densify(arm, cell, prog_thin, prog, model, c, q_thin) -> np.ndarray:
     if solved < len(T):
         raise ReachabilityError(f"the chosen positioner motion loses the arm at node {solved} "
                                 f"(segment '{cell.segments[prog.seg[solved]].name}')",
-                                file=cell.path, field="segments")
+                                file=cell.path, field=f"segments[{prog.seg[solved]}]")
     return Q
 
 
@@ -665,6 +668,12 @@ def _follow_nodes(arm, T_world_needle: np.ndarray, q_first: np.ndarray):
 
 def _first_solution(arm, cell: Cell, T: np.ndarray) -> np.ndarray:
     """IK of one pose from the cell's home (or from spread starts without one)."""
+    return _first_solutions(arm, cell, T)[0]
+
+
+def _first_solutions(arm, cell: Cell, T: np.ndarray) -> list[np.ndarray]:
+    """Distinct IK solutions (k,) of one pose within the arm's limits: the home's first
+    when it works, then by widest joint-limit margin (from 32 spread starts)."""
     home = cell.arm.home
     starts = [np.asarray(home, float)] if home is not None else []
     lo = np.where(np.isfinite(arm.lower), arm.lower, -np.pi)
@@ -680,11 +689,15 @@ def _first_solution(arm, cell: Cell, T: np.ndarray) -> np.ndarray:
         raise ReachabilityError("the first node of the program is out of the arm's reach "
                                 "for the chosen positioner start", file=cell.path,
                                 field="arm")
-    # the home's branch when it works, else the solution with the widest margin
-    if home is not None and inside[0]:
-        return q[0]
     cand = np.flatnonzero(inside)
-    return q[cand[np.argmax(arm.margins(q[cand]).min(axis=1))]]
+    order = list(cand[np.argsort(-arm.margins(q[cand]).min(axis=1), kind="stable")])
+    if home is not None and inside[0]:
+        order = [0] + [c for c in order if c != 0]
+    out: list[np.ndarray] = []
+    for c in order:
+        if all(np.abs(q[c] - o).max() > 0.1 for o in out):
+            out.append(q[c])
+    return out
 
 
 # --------------------------------------------------------------------------- main
@@ -916,7 +929,8 @@ def _start(cell, original, prog, model, arm, report, start="auto", budgets=None)
         raise ReachabilityError(
             f"no positioner motion found that keeps the arm on its path: after the grid "
             f"search the spline loses the arm at node {solved} (segment "
-            f"'{cell.segments[prog.seg[solved]].name}')", file=cell.path, field="segments")
+            f"'{cell.segments[prog.seg[solved]].name}')", file=cell.path,
+            field=f"segments[{prog.seg[solved]}]")
     report["start"] = "grid search" + (" (max-min)" if floor_share else "")
     return c, Q2, (grid.sigma_floor if floor_share else None)
 
@@ -927,14 +941,36 @@ def _own_start(cell, prog, model, arm, hint):
     if hint is None:
         return None
     c = model.fit(hint)
+    if not _within_positioner_limits(cell, model, c):
+        # a hand-written schedule past the positioner's range or speed (e.g. a brim turned
+        # further than a narrower range allows) is no start: SLSQP needs a feasible one
+        return None
     T = _needle_targets(cell, prog, model.theta(c))
     try:
-        Q, solved = _follow(arm, T, _first_solution(arm, cell, T[0]))
+        firsts = _first_solutions(arm, cell, T[0])
     except ReachabilityError:
         return None
-    if solved == len(T) and np.all((Q >= arm.lower) & (Q <= arm.upper)):
-        return c, Q
+    # with a home its branch only (the twin follows it); without, every distinct branch of
+    # the first pose in turn, as the twin's IK tries them (a redundant arm's widest-margin
+    # start can wander out of range where another does not)
+    for q_first in firsts[:1] if cell.arm.home is not None else firsts[:8]:
+        Q, solved = _follow(arm, T, q_first)
+        if solved == len(T) and np.all((Q >= arm.lower) & (Q <= arm.upper)):
+            return c, Q
     return None
+
+
+def _within_positioner_limits(cell, model, c, tol: float = 1e-6) -> bool:
+    """Whether coefficients c keep the optimiser's linear constraints (the positioner's
+    range, speed and acceleration on the control polygons, the joins)."""
+    retimed = {i for i, s in enumerate(cell.segments)
+               if isinstance(s, TransitionSegment) and s.duration_auto}
+    (A, a), (E, e), bounds = model.linear_constraints(retimed)
+    lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds])
+    hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
+    return bool(np.all(c >= lo - tol) and np.all(c <= hi + tol)
+                and (not len(A) or np.min(A @ c + a) >= -tol)
+                and (not len(E) or np.max(np.abs(E @ c + e)) <= tol))
 
 
 def _own_theta(cell: Cell, prog: _Program) -> np.ndarray | None:
@@ -972,8 +1008,9 @@ def _optimise(cell, prog, model, arm, c0, q0, report, sigma_floor=None):
         if out is not None:
             break
     else:
-        raise PlanningError("the coordinated-motion optimiser found no feasible motion",
-                            file=cell.path, field="segments")
+        raise PlanningError("the coordinated-motion optimiser found no feasible motion: no "
+                            "step from its start kept the positioner within its limits and "
+                            "the arm on its path", file=cell.path, field="segments")
     c, q, res, cost, before, after = out
     report["optimiser"] = {"method": "SLSQP", "iterations": int(res.nit),
                            "sigma_floor": floor, "evaluations": cost.evaluations,
