@@ -66,6 +66,10 @@ DEFAULT_ARM_ACCELERATION = 1.4
 SPEED_REF = 1.0
 ACCEL_REF = 1.0
 NORMAL_REF_RAD = 0.1
+#: With ``prefer_normal`` the optimiser first holds the cone as a constraint at its nodes,
+#: this far inside it (rad) so that the nodes between them stay inside too; where no motion
+#: it finds can, the cone is the soft ``normal`` term alone.
+CONE_ROOM_RAD = math.radians(0.5)
 #: An IK step this large (rad) between two cost evaluations at one node is a branch change.
 _BRANCH_JUMP = 1.0
 #: An IK batch solved from interpolated joints that lands this far (rad) from them has left
@@ -219,6 +223,12 @@ def summary_lines(report: dict) -> list[str]:
         out.append(f"            limit margin {before['margin']:.3f} -> {after['margin']:.3f} rad, "
                    f"sigma_min sewing {before['sigma_min_sewing']:.3f} -> "
                    f"{after['sigma_min_sewing']:.3f}")
+        held = opt.get("normal_cone_held")
+        if held is not None:
+            out.append(f"            fabric normal {after['normal_max_deg']:.2f} deg at most from "
+                       f"prefer_normal at the optimiser's nodes ("
+                       + ("cone held as a constraint)" if held else
+                          "no motion found within the cone: soft term only)"))
     lift = report.get("lift") or {}
     if "sigma_after" in lift:
         out.append(f"            worst posture lifted: sigma_min sewing "
@@ -543,6 +553,24 @@ class _Cost:
         out = self.evaluate(c)
         return out[0], out[1]
 
+    def cone_constraint(self, c: np.ndarray):
+        """``cone - room - alpha`` at the sewing nodes with a preferred normal (n,) and its
+        Jacobian (n, n_c): alpha the fabric normal's angle from ``prefer_normal`` (rad).
+        theta alone sets it (the needle's pbase normal is fixed), so no IK is needed."""
+        pos = self.cell.positioner
+        idx = np.flatnonzero(self.has_prefer)
+        theta = self.model.theta(c)
+        T_wp = self.cell.T_world_temp @ forward_kinematics(pos.dh, theta[idx], pos.T_last_pbase)
+        n = np.einsum("nij,nj->ni", T_wp[:, :3, :3], self.prog.n_pbase[idx])
+        p = self.prefer[idx]
+        alpha = np.arccos(np.clip(np.sum(n * p, axis=1), -1.0, 1.0))
+        X = self.twists(theta[idx], T_wp[:, :3, 3])
+        z = np.swapaxes(X[:, 3:, :], 1, 2)                   # (n, m, 3) joint axes
+        dn = np.cross(z, n[:, None, :])                      # dn/dtheta_j = z_j x n
+        dalpha = -np.einsum("nmk,nk->nm", dn, p) / np.maximum(np.sin(alpha), 1e-9)[:, None]
+        jac = np.einsum("nm,nmc->nc", dalpha, self.model.M[idx])
+        return self.cone[idx] - CONE_ROOM_RAD - alpha, -jac
+
     def sigma_constraint(self, c: np.ndarray, floor: float):
         """``sigma_i - floor`` at the sewing nodes (n_sew,) and its Jacobian (n_sew, n_c)."""
         _, _, sig, dsig = self.evaluate(c)
@@ -582,6 +610,23 @@ class _Cost:
         theta = self.model.theta(c)
         self.last = self.terms(q, theta, gradient=False)[0]
         return self.last
+
+
+def _cone_overshoot(cell: Cell, prog: _Program, theta: np.ndarray) -> float:
+    """Largest angle (rad) by which the fabric normal leaves its ``prefer_normal`` cone at
+    the sewing nodes of auto seams (<= 0: inside everywhere; -inf: no cone)."""
+    pos = cell.positioner
+    worst = -np.inf
+    for i, s in enumerate(cell.segments):
+        spec = s.schedule.auto if s.schedule.kind == "auto" else None
+        if spec is None or spec.prefer_normal is None:
+            continue
+        idx = np.flatnonzero((prog.seg == i) & prog.sewing)
+        T_wp = cell.T_world_temp @ forward_kinematics(pos.dh, theta[idx], pos.T_last_pbase)
+        n = np.einsum("nij,nj->ni", T_wp[:, :3, :3], prog.n_pbase[idx])
+        alpha = np.arccos(np.clip(n @ spec.prefer_normal, -1.0, 1.0))
+        worst = max(worst, float((alpha - math.radians(spec.cone_deg)).max(initial=-np.inf)))
+    return worst
 
 
 def _difference_matrices(t: np.ndarray) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
@@ -836,6 +881,13 @@ def _lift(cell, resolved, arm, c, q, prog, report, paths) -> Cell:
     if info["sigma_after"] <= info["sigma_before"] + 1e-6:
         info["kept"] = False
         return resolved
+    if report.get("optimiser", {}).get("normal_cone_held"):
+        out = _cone_overshoot(fixed, prog2, model2.theta(c2))
+        if out > 0.0:
+            # the lift knows the cone only through its cost's tie-breaker
+            info.update(kept=False, reason=f"the fabric normal leaves its cone by "
+                                           f"{math.degrees(out):.2f} deg")
+            return resolved
     before = {tr["name"]: tr["duration_s"] for tr in report.get("transitions", [])}
     rep2: dict = {}
     paths2: dict = {}
@@ -851,6 +903,18 @@ def _lift(cell, resolved, arm, c, q, prog, report, paths) -> Cell:
     if slower:
         info["reason"] = "retimed longer: " + ", ".join(
             f"{tr['name']} {tr['duration_s']:.3f} s" for tr in slower)
+        return resolved
+    # nor may its seams' ends need more of the arm than before: where they do, the
+    # transition's limits are raised to match (the tilt-rotate cell's joint 6 to 2.5
+    # rad/s^2, a peak past the hand-written schedule's)
+    raised = {tr["name"]: tr.get("limits_raised", {}) for tr in report.get("transitions", [])}
+    a_arm0 = dict(zip(arm.names, arm_acceleration_limits(cell, arm.n)))
+    harder = [(tr["name"], j, a) for tr in rep2.get("transitions", [])
+              for j, a in tr.get("limits_raised", {}).items()
+              if a > 1.005 * raised.get(tr["name"], {}).get(j, a_arm0.get(j, np.inf))]
+    if harder:
+        info.update(kept=False, reason="its seams' ends need more acceleration: " + ", ".join(
+            f"{j} {a:.3f} rad/s^2 in {n}" for n, j, a in harder))
         return resolved
     report["transitions"] = rep2.get("transitions", [])
     paths.clear()
@@ -1003,8 +1067,9 @@ def _optimise(cell, prog, model, arm, c0, q0, report, sigma_floor=None):
         report["optimiser"] = {"method": "none", "variables": 0}
         return c0, q0
     floors = [] if sigma_floor is None else [sigma_floor]
-    for floor in floors + [None]:
-        out = _slsqp(cell, prog, model, arm, c0, q0, floor)
+    cones = [True, False] if _Cost(cell, prog, model, arm).has_prefer.any() else [False]
+    for floor, cone in ((f, k) for f in floors + [None] for k in cones):
+        out = _slsqp(cell, prog, model, arm, c0, q0, floor, cone)
         if out is not None:
             break
     else:
@@ -1013,7 +1078,7 @@ def _optimise(cell, prog, model, arm, c0, q0, report, sigma_floor=None):
                             "the arm on its path", file=cell.path, field="segments")
     c, q, res, cost, before, after = out
     report["optimiser"] = {"method": "SLSQP", "iterations": int(res.nit),
-                           "sigma_floor": floor, "evaluations": cost.evaluations,
+                           "sigma_floor": floor, "normal_cone_held": cone if cones[0] else None, "evaluations": cost.evaluations,
                            "ik_failures": cost.failures, "message": str(res.message),
                            "variables": int(model.n_c)}
     report["cost_before"] = before.__dict__
@@ -1021,8 +1086,9 @@ def _optimise(cell, prog, model, arm, c0, q0, report, sigma_floor=None):
     return c, q
 
 
-def _slsqp(cell, prog, model, arm, c0, q0, sigma_floor):
-    """One SLSQP run; None when no evaluated point met every constraint."""
+def _slsqp(cell, prog, model, arm, c0, q0, sigma_floor, cone=False):
+    """One SLSQP run (with ``cone``: the preferred normal's cone held at the sewing nodes);
+    None when no evaluated point met every constraint."""
     cost = _Cost(cell, prog, model, arm)
     before = cost.start(c0, q0)
     retimed = {i for i, s in enumerate(cell.segments)
@@ -1038,6 +1104,9 @@ def _slsqp(cell, prog, model, arm, c0, q0, sigma_floor):
         cons.append({"type": "ineq",
                      "fun": lambda x: cost.sigma_constraint(x, sigma_floor)[0],
                      "jac": lambda x: cost.sigma_constraint(x, sigma_floor)[1]})
+    if cone:
+        cons.append({"type": "ineq", "fun": lambda x: cost.cone_constraint(x)[0],
+                     "jac": lambda x: cost.cone_constraint(x)[1]})
     lo = np.array([b[0] if b[0] is not None else -np.inf for b in bounds])
     hi = np.array([b[1] if b[1] is not None else np.inf for b in bounds])
     x0 = np.clip(c0, lo, hi)
@@ -1052,6 +1121,8 @@ def _slsqp(cell, prog, model, arm, c0, q0, sigma_floor):
             ok &= bool(np.max(np.abs(E @ x + e)) <= tol)
         if sigma_floor is not None:
             ok &= bool(np.min(cost.sigma_constraint(x, sigma_floor)[0]) >= -tol)
+        if cone:
+            ok &= bool(np.min(cost.cone_constraint(x)[0]) >= -tol)
         return ok
 
     def fun(x):
