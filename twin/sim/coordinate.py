@@ -239,6 +239,9 @@ def summary_lines(report: dict) -> list[str]:
         out.append(f"transition  {tr['name']}: {tr['reference_duration_s']:.3f} s -> "
                    f"{tr['duration_s']:.3f} s (shortest within the limits; bound by "
                    f"{tr['binding']})")
+        if "sampled_ratio" in tr:
+            out.append(f"            the spline through its samples reaches "
+                       f"{tr['sampled_ratio']:.3f} of a joint limit (no timing holds it there)")
     return out
 
 
@@ -969,6 +972,10 @@ def _start(cell, original, prog, model, arm, report, start="auto", budgets=None)
     from sewtwin.sim import _coordgrid
 
     hint = _own_theta(original, prog)
+    if model.n_c == 0:
+        # nothing auto but transition durations: the cell's own schedule is the motion, and
+        # the twin judges the arm's limits along it (no grid search can change it)
+        return _own_motion(cell, prog, model, arm, report) + (None,)
     own = _own_start(cell, prog, model, arm, hint) if start in ("own", "auto") else None
     if own is not None:
         report["start"] = "the cell's own schedule"
@@ -997,6 +1004,29 @@ def _start(cell, original, prog, model, arm, report, start="auto", budgets=None)
             field=f"segments[{prog.seg[solved]}]")
     report["start"] = "grid search" + (" (max-min)" if floor_share else "")
     return c, Q2, (grid.sigma_floor if floor_share else None)
+
+
+def _own_motion(cell, prog, model, arm, report):
+    """(no coefficients, joints (N, k)) along the cell's own schedules, the first pose's
+    branch that the arm follows farthest."""
+    c = np.zeros(0)
+    T = _needle_targets(cell, prog, model.theta(c))
+    best = None
+    for q_first in _first_solutions(arm, cell, T[0])[:8]:
+        Q, solved = _follow(arm, T, q_first)
+        if best is None or solved > best[1]:
+            best = (Q, solved)
+        if solved == len(T):
+            break
+    Q, solved = best
+    if solved < len(T):
+        i = int(prog.seg[solved])
+        raise ReachabilityError(f"the arm cannot follow the cell's own positioner schedule: it "
+                                f"loses the needle at node {solved} (segment "
+                                f"'{cell.segments[i].name}', {float(prog.local[solved]):.2f} s "
+                                f"into it)", file=cell.path, field=f"segments[{i}]")
+    report["start"] = "the cell's own schedule (nothing auto but transition durations)"
+    return c, Q
 
 
 def _own_start(cell, prog, model, arm, hint):
@@ -1190,7 +1220,7 @@ def _retime(cell, arm, q, theta, prog, report, paths=None) -> Cell:
         near = np.flatnonzero((prog.seg >= i - 1) & (prog.seg <= i + 1))
         path = _joint_path(cell, arm, plan, i, prog, q, near)
         a_lim, a_ends, spans = _feasible_accelerations(path, D, vmax, amax, cell, i)
-        sol = _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, a_lim, a_ends,
+        sol, sampled = _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, a_lim, a_ends,
                                     spans)
         segs[i] = replace(s, time_law=sol.law)
         if paths is not None:
@@ -1198,6 +1228,8 @@ def _retime(cell, arm, q, theta, prog, report, paths=None) -> Cell:
         kind, col = sol.binding.split()
         entry = {"name": s.name, "reference_duration_s": D, "duration_s": sol.duration,
                  "binding": f"{names[int(col)]} {kind}", "limit_ratio": sol.ratio}
+        if sampled is not None:
+            entry["sampled_ratio"] = sampled
         raised = {names[j]: float(a_lim[j]) for j in np.flatnonzero(a_lim > amax)}
         if raised:
             entry["limits_raised"] = raised
@@ -1257,10 +1289,17 @@ def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
     nodes either side) keeps the limits too; never below what the ends need (``a_ends``),
     where no timing can help.
 
-    The arm's columns must hold (else PlanningError). The positioner's are held where a
-    timing can: next to a seam its samples' spline can pass a limit that its schedule keeps
-    (a short last interval bends it), and tightening cannot help there; then the law whose
-    samples pass it least is taken (its schedule, which the plan checks, within the limits).
+    Where no timing keeps them (the law's limits are those of the continuous path; the
+    samples' spline bends between samples on its own), the law with the arm held and the
+    positioner's samples passing least, else the law whose samples pass least, is taken:
+    its continuous timing is within the limits (the positioner's schedule is what the plan
+    checks).
+
+    Returns
+    -------
+    sol : TimingSolution
+    sampled_ratio : float or None
+        None when the arm's samples' spline holds its limits, else its largest ratio.
     """
     from sewtwin.sim.timeopt import time_optimal_law
 
@@ -1269,6 +1308,7 @@ def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
     last = np.inf
     ok = prev = None                   # limits the law kept; the last that failed
     best = None                        # (positioner's worst ratio, law) with the arm's held
+    closest = None                     # (worst ratio, law) of any
     for _ in range(12):
         try:
             sol = time_optimal_law(path, D, v_eff, a_eff, n_spans=spans)
@@ -1277,6 +1317,13 @@ def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
                 raise PlanningError(f"transition '{cell.segments[i].name}': {e}",
                                     file=cell.path, field=f"segments[{i}].duration_s") from e
             # tightened past what the path next to its pinned ends allows
+            break
+        if not _sane(sol, D):
+            if ok is None:
+                raise PlanningError(f"transition '{cell.segments[i].name}': no timing keeps "
+                                    f"its joints within their limits (the law's duration is "
+                                    f"{sol.duration:g} s)", file=cell.path,
+                                    field=f"segments[{i}].duration_s")
             break
         ok = (v_eff, a_eff)
         rv, ra = _sampled_ratios(cell, prog, i, path, sol.law, q, theta, vmax, amax)
@@ -1287,11 +1334,13 @@ def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
             # within the limits, or past them only where the seams' ends pin the timing;
             # each tightening took a little more than its step needed: win some back
             return _relaxed(sol, ok, prev, lambda v, a: _held_law(
-                cell, prog, i, path, D, q, theta, vmax, amax, a_ends, v, a, spans))
+                cell, prog, i, path, D, q, theta, vmax, amax, a_ends, v, a, spans)), None
         if held[:k].all():
             pos_worst = max(rv[k:].max(), ra[k:].max())
             if best is None or pos_worst < best[0]:
                 best = (pos_worst, sol)
+        if closest is None or worst < closest[0]:
+            closest = (worst, sol)
         prev = (v_eff, a_eff)
         if worst > last - 1e-4:
             # the column passing its limit does not bind the law (the samples' spline
@@ -1304,10 +1353,17 @@ def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
         a_eff = np.maximum(a_eff, 1.01 * a_ends)
         last = worst
     if best is not None:
-        return best[1]
-    raise PlanningError(f"transition '{cell.segments[i].name}': its sampled spline keeps "
-                        f"passing the joint limits ({worst:.4f} of a limit)", file=cell.path,
-                        field=f"segments[{i}].duration_s")
+        return best[1], None
+    # the arm's samples' spline cannot be held either (a redundant arm's joints next to a
+    # seam's end): the law closest to it, its continuous timing within the limits; the
+    # report gives the ratio (the arm's acceleration limit is a default, not the URDF's)
+    return closest[1], float(closest[0])
+
+
+def _sane(sol, D: float) -> bool:
+    """A law's duration is finite and not absurd (a near-zero b(s) from a degenerate
+    linear program would ask for billions of samples)."""
+    return bool(np.isfinite(sol.duration) and 0.0 < sol.duration <= 1e3 * max(D, 1.0))
 
 
 def _held_law(cell, prog, i, path, D, q, theta, vmax, amax, a_ends, v_eff, a_eff, spans):
@@ -1318,6 +1374,8 @@ def _held_law(cell, prog, i, path, D, q, theta, vmax, amax, a_ends, v_eff, a_eff
     try:
         sol = time_optimal_law(path, D, v_eff, a_eff, n_spans=spans)
     except ValueError:
+        return None
+    if not _sane(sol, D):
         return None
     rv, ra = _sampled_ratios(cell, prog, i, path, sol.law, q, theta, vmax, amax)
     pinned = (ra > 1.0 + 1e-6) & (a_eff <= 1.01 * a_ends * (1 + 1e-9))

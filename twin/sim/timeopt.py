@@ -219,6 +219,10 @@ def _law_from_b(knots: np.ndarray, beta: np.ndarray, S: float, n: int = 160) -> 
     nodes = mid[:, None] + half[:, None] * xg[None, :]
     dt = half * (wg[None, :] / np.sqrt(np.maximum(spl(nodes), 1e-300))).sum(axis=1)
     t = np.concatenate([[0.0], np.cumsum(dt)])
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0.0):
+        # b at its floor somewhere: the path all but stops there (no usable timing)
+        raise ValueError("no timing keeps the path within its limits (the profile stops "
+                         "on the way)")
     return TimeLaw(s, b, spl.derivative()(s), t)
 
 
