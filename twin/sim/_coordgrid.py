@@ -104,6 +104,10 @@ class _Turns:
 def _shift(shape, offset) -> tuple[np.ndarray, np.ndarray]:
     """For a grid offset: (destination indices, their source = destination - offset)."""
     idx = np.arange(int(np.prod(shape))).reshape(shape)
+    if any(abs(o) >= n for o, n in zip(offset, shape)):
+        # a step longer than the axis (a narrow range, a fast positioner): no pair; a
+        # negative stop would wrap the slice round instead
+        return np.zeros(0, int), np.zeros(0, int)
     dst = [slice(max(0, o), n + min(0, o)) for o, n in zip(offset, shape)]
     src = [slice(max(0, -o), n - max(0, o)) for o, n in zip(offset, shape)]
     return idx[tuple(dst)].ravel(), idx[tuple(src)].ravel()
