@@ -36,6 +36,11 @@ TRANSITION_KNOT_SPACING_S = 0.5
 #: range (rad): between nodes (0.1 s apart, more of the reference clock once retimed) the
 #: curve can bulge by about a (dt/2)^2 / 2, a few thousandths at 2 rad/s^2.
 TRANSITION_ROOM_RAD = 0.02
+#: Share of the positioner's speed and acceleration limits a transition of fixed duration
+#: beside an auto seam may use at the optimiser's nodes (0.2 s apart): between them its
+#: blend, which takes the seam's end speed, bulges past a limit held at the nodes alone (the
+#: hat's blend before an auto brim on a 0.6 rad/s positioner: 0.6016 rad/s).
+FIXED_TRANSITION_SHARE = 0.98
 
 
 def _clamped_knots(duration: float, spacing: float) -> np.ndarray:
@@ -219,7 +224,8 @@ class ThetaModel:
         return out
 
     # ---------------------------------------------------------------- constraints
-    def linear_constraints(self, retimed: set, transition_share: float = 1.0
+    def linear_constraints(self, retimed: set,
+                           transition_share: float = FIXED_TRANSITION_SHARE
                            ) -> tuple[tuple, tuple, list]:
         """Inequalities ``A c + a >= 0``, equalities ``E c + e = 0`` and bounds on c.
 
