@@ -1108,7 +1108,9 @@ def _optimise(cell, prog, model, arm, c0, q0, report, sigma_floor=None):
                             "the arm on its path", file=cell.path, field="segments")
     c, q, res, cost, before, after = out
     report["optimiser"] = {"method": "SLSQP", "iterations": int(res.nit),
-                           "sigma_floor": floor, "normal_cone_held": cone if cones[0] else None, "evaluations": cost.evaluations,
+                           "sigma_floor": floor,
+                           "normal_cone_held": cone if cones[0] else None,
+                           "evaluations": cost.evaluations,
                            "ik_failures": cost.failures, "message": str(res.message),
                            "variables": int(model.n_c)}
     report["cost_before"] = before.__dict__
@@ -1299,7 +1301,7 @@ def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
     -------
     sol : TimingSolution
     sampled_ratio : float or None
-        None when the arm's samples' spline holds its limits, else its largest ratio.
+        None when the samples' spline holds every limit, else its largest ratio to one.
     """
     from sewtwin.sim.timeopt import time_optimal_law
 
@@ -1353,7 +1355,7 @@ def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
         a_eff = np.maximum(a_eff, 1.01 * a_ends)
         last = worst
     if best is not None:
-        return best[1], None
+        return best[1], float(best[0])
     # the arm's samples' spline cannot be held either (a redundant arm's joints next to a
     # seam's end): the law closest to it, its continuous timing within the limits; the
     # report gives the ratio (the arm's acceleration limit is a default, not the URDF's)
