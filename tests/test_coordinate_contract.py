@@ -275,3 +275,21 @@ def test_two_auto_seams_back_to_back_join_c2(tmp_path):
     assert rc == 0, err
     plan = _read_plan(out)
     _assert_plan_keeps_the_contract(d, plan)
+
+
+def test_a_three_joint_positioner_auto_seam(tmp_path):
+    """A rotate / rotate / tilt positioner under the hat's brim: the 1400-state grid held no
+    state the arm reaches at some stage ("no positioner angle on the grid"); the finer retry
+    finds a motion, and the plan output keeps the contract."""
+    d = _brim(14)
+    d["positioner"] = {
+        "dh": [{"alpha_rad": 0.0, "a_m": 0.0, "d_m": 0.05, "theta_offset_rad": 0.0},
+               {"alpha_rad": "-pi/2", "a_m": 0.0, "d_m": 0.05, "theta_offset_rad": 0.0},
+               {"alpha_rad": "pi/2", "a_m": 0.0, "d_m": 0.0, "theta_offset_rad": 0.0}],
+        "lower_rad": [-3.0, -6.5, -1.75], "upper_rad": [3.0, 6.5, 1.75],
+        "max_velocity_rad_per_s": [0.5, 1.0, 1.0]}
+    cell = _write(tmp_path, d)
+    out = tmp_path / "plan.csv"
+    rc, err, _ = run_cli(["plan", cell, "--out", out])
+    assert rc == 0, err
+    _assert_plan_keeps_the_contract(d, _read_plan(out))

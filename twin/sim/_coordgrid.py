@@ -378,15 +378,20 @@ def grid_search(cell, prog, model, arm, hint=None, budgets=None, keep=None) -> G
         No sequence of grid states keeps the arm on the path within its limits.
     """
     pos = cell.positioner
-    axes, mesh = _grid(pos.lower, pos.upper, MAX_STATES)
-    shape = tuple(len(a) for a in axes)
-    h = np.array([a[1] - a[0] for a in axes])
-    stages = _stages(cell, prog, mesh)
     specs = {i: (s.schedule.auto or AutoSpec()) if s.schedule.kind == "auto" else AutoSpec()
              for i, s in enumerate(cell.segments)}
-    _evaluate(cell, prog, arm, stages, specs, shape, hint, _Turns(_turn_keys(axes, mesh)))
-    steps = _step_sets(cell, prog, arm, stages, specs, shape, h, budgets or {})
-    bottleneck = _bottleneck(prog, stages, steps)
+    # a finer grid only when the coarse one finds no way: with three joints 1400 states are
+    # steps of about 0.6 rad, which can miss every state the arm reaches at some stage
+    for states in (MAX_STATES,) + ((4 * MAX_STATES,) if pos.n_joints > 2 else ()):
+        axes, mesh = _grid(pos.lower, pos.upper, states)
+        shape = tuple(len(a) for a in axes)
+        h = np.array([a[1] - a[0] for a in axes])
+        stages = _stages(cell, prog, mesh)
+        _evaluate(cell, prog, arm, stages, specs, shape, hint, _Turns(_turn_keys(axes, mesh)))
+        steps = _step_sets(cell, prog, arm, stages, specs, shape, h, budgets or {})
+        bottleneck = _bottleneck(prog, stages, steps)
+        if bottleneck >= 0:
+            break
     if bottleneck < 0:
         _unreachable(cell, prog, stages)
     floor = (KEEP if keep is None else keep) * bottleneck
