@@ -293,3 +293,22 @@ def test_a_three_joint_positioner_auto_seam(tmp_path):
     rc, err, _ = run_cli(["plan", cell, "--out", out])
     assert rc == 0, err
     _assert_plan_keeps_the_contract(d, _read_plan(out))
+
+
+def test_a_slow_positioner_keeps_its_node_to_node_speeds(tmp_path):
+    """Positioner at 0.5 / 0.4 rad/s, 0.6 / 0.5 rad/s^2 under the hat, `--positioner auto`:
+    the brim's theta1 runs at its speed limit. The twin checks speeds node to node strictly;
+    SLSQP's 1e-6 on the limit read as past it and the twin slowed the seam (its feed check
+    then failed where the slow-down began). Chord speeds of plan.csv within the limits."""
+    d = copy.deepcopy(HAT)
+    d["positioner"]["max_velocity_rad_per_s"] = [0.5, 0.4]
+    d["positioner"]["max_acceleration_rad_per_s2"] = [0.6, 0.5]
+    cell = _write(tmp_path, d)
+    out = tmp_path / "plan.csv"
+    rc, err, _ = run_cli(["plan", cell, "--out", out, "--positioner", "auto"])
+    assert rc == 0, err
+    plan = _read_plan(out)
+    th = np.column_stack([plan["theta1"], plan["theta2"]])
+    chord = np.abs(np.diff(th, axis=0)) / np.diff(plan["t"])[:, None]
+    assert np.all(chord <= np.array([0.5, 0.4]))
+    assert chord[:, 0].max() > 0.49                 # the limit binds: the test can fail

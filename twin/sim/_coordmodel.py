@@ -41,6 +41,11 @@ TRANSITION_ROOM_RAD = 0.02
 #: blend, which takes the seam's end speed, bulges past a limit held at the nodes alone (the
 #: hat's blend before an auto brim on a 0.6 rad/s positioner: 0.6016 rad/s).
 FIXED_TRANSITION_SHARE = 0.98
+#: Share of the positioner's speed limit an auto seam's control polygon may use: SLSQP
+#: meets its constraints within about 1e-6, and a seam at its limit plus that read as past it
+#: to the twin (it checks node-to-node speeds strictly), which then slowed the seam and broke
+#: the feed's Jacobian check where the slow-down starts (hat, positioner at 0.5 rad/s).
+SEAM_SHARE = 1.0 - 1e-4
 
 
 def _clamped_knots(duration: float, spacing: float) -> np.ndarray:
@@ -258,7 +263,7 @@ class ThetaModel:
                 sl = self.coef_slice(i, j)
                 for k in range(sl.start, sl.stop):
                     bounds[k] = (lo[j], hi[j])
-                for Dk, lim in ((D1, vmax[j]), (D2 @ D1, amax[j])):
+                for Dk, lim in ((D1, SEAM_SHARE * vmax[j]), (D2 @ D1, amax[j])):
                     R = np.zeros((len(Dk), self.n_c))
                     R[:, sl] = Dk
                     rows.extend([-R, R])
