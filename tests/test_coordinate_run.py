@@ -73,9 +73,8 @@ def test_auto_passes_every_check_and_beats_the_hand_schedule(runs):
     failed = [c.name for c in chosen.checks if not c.passed]
     assert not failed, failed
     pm, am = paper.metrics, chosen.metrics
-    # cycle time (the retimed transition) and the joint-limit margin; 0.9x is missed by
-    # 9 ms since the positioner's samples' spline keeps its limits too (docs/positioner.md)
-    assert am["duration_s"] <= 0.901 * pm["duration_s"]
+    # cycle time (the retimed transition) and the joint-limit margin
+    assert am["duration_s"] <= 0.9 * pm["duration_s"]
     assert am["ik"]["joint_limit_margin_rad"] >= 0.3
     assert am["ik"]["joint_limit_margin_rad"] > 2 * pm["ik"]["joint_limit_margin_rad"]
     # farther from singularities while sewing (2x is not reached: docs/positioner.md)
@@ -86,7 +85,7 @@ def test_auto_passes_every_check_and_beats_the_hand_schedule(runs):
     for a, p in zip(_peaks(chosen.trajectory), _peaks(paper.trajectory)):
         assert a <= p
     for a, p in zip(_sewing_peaks(chosen.trajectory), _sewing_peaks(paper.trajectory)):
-        assert a < 0.6 * p             # 0.924 / 1.696 rad/s, 0.789 / 1.820 rad/s^2
+        assert a < 0.5 * p
     # the needle on the fabric is the same as planned: exact feed, same checks, same samples
     for name in ("feed", "feed_jacobian", "stitch_length"):
         assert next(c for c in chosen.checks if c.name == name).passed
