@@ -178,8 +178,10 @@ def make_auto(cell: Cell) -> Cell:
     return replace(cell, segments=tuple(segs))
 
 
-def apply_positioner_option(cell: Cell, option: str | None, progress=None):
-    """What ``--positioner`` does in the commands: resolve the cell's auto parts.
+def apply_positioner_option(cell: Cell, option: str | None, progress=None,
+                            transition_budget_s: float | None = None):
+    """What ``--positioner`` and ``--transition-budget`` do in the commands: resolve the
+    cell's auto parts.
 
     Parameters
     ----------
@@ -190,6 +192,10 @@ def apply_positioner_option(cell: Cell, option: str | None, progress=None):
         search's max-min pass, then the cost with every sewing node kept within 95 % of
         it); ``cell`` or None: only what the cell file marks ``auto``.
     progress : callable(str), optional
+    transition_budget_s : float, optional, s
+        With ``auto`` or ``max-min``: the start is the grid search, whose positioner steps
+        in every retimed transition are limited to what this many seconds allow
+        (:func:`coordinate_cell`).
 
     Returns
     -------
@@ -197,15 +203,33 @@ def apply_positioner_option(cell: Cell, option: str | None, progress=None):
         Resolved (unchanged when nothing is auto).
     report : dict or None
         :attr:`Coordination.report`, None when nothing was resolved.
+
+    Raises
+    ------
+    ConfigError
+        ``transition_budget_s`` not a positive finite number, or given without ``auto`` or
+        ``max-min``.
     """
     every = option in ("auto", "max-min")
+    if transition_budget_s is not None:
+        from sewtwin.errors import ConfigError
+
+        if not every:
+            raise ConfigError("expected with --positioner auto or max-min",
+                              field="--transition-budget")
+        if not 0.0 < transition_budget_s < math.inf:
+            raise ConfigError(f"expected a positive, finite number of seconds, got "
+                              f"{transition_budget_s!r}", field="--transition-budget")
     if not every and not needs_coordination(cell):
         return cell, None
     from sewtwin.plan_checks import located
 
+    start = "max-min" if option == "max-min" else "auto"
+    if transition_budget_s is not None and start == "auto":
+        start = "grid"
     with located(cell):                # an error naming a segment gets its line
-        co = coordinate_cell(cell, every_segment=every, progress=progress,
-                             start="max-min" if option == "max-min" else "auto")
+        co = coordinate_cell(cell, every_segment=every, progress=progress, start=start,
+                             transition_budget_s=transition_budget_s)
     return co.cell, co.report
 
 
@@ -780,6 +804,9 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     -------
     Coordination
 
+    When the ``grid`` or ``max-min`` start's motion cannot be timed within the limits, the
+    ``auto`` start is used instead and ``report["start"]`` says why.
+
     Raises
     ------
     ReachabilityError
@@ -790,7 +817,18 @@ def coordinate_cell(cell: Cell, *, every_segment: bool = False, progress=None,
     # hundreds of 3x3 and 6x6 products per call: BLAS threads only spin (on the hat 9.1 s
     # of CPU for 6.9 s of wall with two threads, 5.3 s for 5.8 s with one)
     with threadpool_limits(limits=1, user_api="blas"):
-        return _coordinate(cell, every_segment, progress, start, lift, transition_budget_s)
+        try:
+            return _coordinate(cell, every_segment, progress, start, lift, transition_budget_s)
+        except PlanningError as e:
+            if start not in ("grid", "max-min"):
+                raise
+            # the grid's motion can be one no timing keeps within the limits next to the
+            # seams' ends (seen on the hat with its positioner ranges widened): the default
+            # start is still a motion, and the report says why it was taken
+            co = _coordinate(cell, every_segment, progress, "auto", lift, None)
+            co.report["start"] = (f"{co.report.get('start', 'auto')} (the {start} start "
+                                  f"failed: {e})")
+            return co
 
 
 def _coordinate(cell, every_segment, progress, start, lift, transition_budget_s):
