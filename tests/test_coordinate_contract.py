@@ -312,3 +312,19 @@ def test_a_slow_positioner_keeps_its_node_to_node_speeds(tmp_path):
     chord = np.abs(np.diff(th, axis=0)) / np.diff(plan["t"])[:, None]
     assert np.all(chord <= np.array([0.5, 0.4]))
     assert chord[:, 0].max() > 0.49                 # the limit binds: the test can fail
+
+
+def test_a_redundant_arm_plans_with_auto(tmp_path):
+    """pybullet_data's KUKA iiwa (7 joints) under the hat, `--positioner auto`: least-norm IK
+    alone let joint 1 drift past its limit along the brim, so the cell's own schedule was no
+    start and the grid found no state ("no positioner angle on the grid keeps node 90")."""
+    d = copy.deepcopy(HAT)
+    d["arm"] = {"urdf": "pybullet_data:kuka_iiwa/model.urdf",
+                "base": {"position_m": [0.1, 0.2, 0.2], "quaternion_xyzw": [0, 0, 0, 1]},
+                "flange_link": "lbr_iiwa_link_7",
+                "tool": {"position_m": [0, 0, 0.2], "quaternion_xyzw": [0, 0, 0, 1]}}
+    cell = _write(tmp_path, d)
+    out = tmp_path / "plan.csv"
+    rc, err, _ = run_cli(["plan", cell, "--out", out, "--positioner", "auto"])
+    assert rc == 0, err
+    _assert_plan_keeps_the_contract(d, _read_plan(out))
