@@ -73,12 +73,29 @@ def test_bad_budget_is_one_line(argv, expected, tmp_path, capsys):
     assert not out.exists()
 
 
-def test_untimeable_grid_motion_falls_back_to_auto():
+def test_untimeable_grid_motion_falls_back_to_auto(monkeypatch):
     """The hat with its positioner ranges widened by 0.75 rad: max-min's motion has no timing
-    within the limits next to the seams' ends; the default start is used and says why."""
+    within the limits next to the seams' ends; the default start is used and says why.
+    (The retiming times that motion since posauto's qa13 changes, finer law spans and the
+    closest law where none holds the samples: the failure is forced on the first retiming,
+    max-min's, as the linear program's refusal it stands for.)"""
     from dataclasses import replace
 
+    import sewtwin.sim.coordinate as coordinate
     from sewtwin.cell import BUILTIN_HAT
+    from sewtwin.errors import PlanningError
+
+    real, calls = coordinate._timed_within_samples, []
+
+    def first_untimeable(cell, prog, i, *args, **kw):
+        calls.append(i)
+        if len(calls) == 1:
+            raise PlanningError(f"transition '{cell.segments[i].name}': no timing keeps the "
+                                f"path within its limits (HiGHS: infeasible)", file=cell.path,
+                                field=f"segments[{i}].duration_s")
+        return real(cell, prog, i, *args, **kw)
+
+    monkeypatch.setattr(coordinate, "_timed_within_samples", first_untimeable)
 
     hat = load_cell(BUILTIN_HAT)
     pos = hat.positioner

@@ -104,6 +104,10 @@ class _Turns:
 def _shift(shape, offset) -> tuple[np.ndarray, np.ndarray]:
     """For a grid offset: (destination indices, their source = destination - offset)."""
     idx = np.arange(int(np.prod(shape))).reshape(shape)
+    if any(abs(o) >= n for o, n in zip(offset, shape)):
+        # a step longer than the axis (a narrow range, a fast positioner): no pair; a
+        # negative stop would wrap the slice round instead
+        return np.zeros(0, int), np.zeros(0, int)
     dst = [slice(max(0, o), n + min(0, o)) for o, n in zip(offset, shape)]
     src = [slice(max(0, -o), n - max(0, o)) for o, n in zip(offset, shape)]
     return idx[tuple(dst)].ravel(), idx[tuple(src)].ravel()
@@ -167,6 +171,19 @@ def _seed(arm, cell, T: np.ndarray, order: np.ndarray, q_from) -> tuple[int, np.
     """Solve one candidate (tried in ``order``) from ``q_from`` or the cell's home."""
     from sewtwin.sim.coordinate import _first_solution
 
+    home = cell.arm.home
+    if q_from is None and home is not None:
+        # every candidate from the home in one batch first: one IK each instead of
+        # _first_solution's 32 starts each, candidate after candidate (a grid whose middle
+        # the arm cannot reach took 11 s)
+        H = np.repeat(np.asarray(home, float)[None], len(order), 0)
+        q, ok, _ = arm.solve(T[order], H, max_iter=300, max_dq=0.1, damping=1e-3,
+                             tol_pos=1e-6, tol_rot=1e-6)
+        q, ok2, _ = arm.solve(T[order], q, tol_pos=1e-10, tol_rot=1e-10)
+        inside = ok & ok2 & np.all((q >= arm.lower) & (q <= arm.upper), axis=1)
+        if inside.any():
+            j = int(np.argmax(inside))
+            return int(order[j]), q[j]
     for c0 in order:
         try:
             if q_from is None:
@@ -361,17 +378,22 @@ def grid_search(cell, prog, model, arm, hint=None, budgets=None, keep=None) -> G
         No sequence of grid states keeps the arm on the path within its limits.
     """
     pos = cell.positioner
-    axes, mesh = _grid(pos.lower, pos.upper, MAX_STATES)
-    shape = tuple(len(a) for a in axes)
-    h = np.array([a[1] - a[0] for a in axes])
-    stages = _stages(cell, prog, mesh)
     specs = {i: (s.schedule.auto or AutoSpec()) if s.schedule.kind == "auto" else AutoSpec()
              for i, s in enumerate(cell.segments)}
-    _evaluate(cell, prog, arm, stages, specs, shape, hint, _Turns(_turn_keys(axes, mesh)))
-    steps = _step_sets(cell, prog, arm, stages, specs, shape, h, budgets or {})
-    bottleneck = _bottleneck(prog, stages, steps)
+    # a finer grid only when the coarse one finds no way: with three joints 1400 states are
+    # steps of about 0.6 rad, which can miss every state the arm reaches at some stage
+    for states in (MAX_STATES,) + ((4 * MAX_STATES,) if pos.n_joints > 2 else ()):
+        axes, mesh = _grid(pos.lower, pos.upper, states)
+        shape = tuple(len(a) for a in axes)
+        h = np.array([a[1] - a[0] for a in axes])
+        stages = _stages(cell, prog, mesh)
+        _evaluate(cell, prog, arm, stages, specs, shape, hint, _Turns(_turn_keys(axes, mesh)))
+        steps = _step_sets(cell, prog, arm, stages, specs, shape, h, budgets or {})
+        bottleneck = _bottleneck(prog, stages, steps)
+        if bottleneck >= 0:
+            break
     if bottleneck < 0:
-        _unreachable(cell, stages)
+        _unreachable(cell, prog, stages)
     floor = (KEEP if keep is None else keep) * bottleneck
     if floor > 0:
         for st in stages:
@@ -465,10 +487,14 @@ def _cheapest(stages, steps) -> list[int]:
     return path[::-1]
 
 
-def _unreachable(cell, stages):
+def _unreachable(cell, prog, stages):
     dead = next((k for k, s in enumerate(stages) if not np.isfinite(s.cost).any()), None)
-    where = "" if dead is None else \
+    where = (": every stage has positioner angles that keep the arm within reach and limits, "
+             "but no sequence of them within 80 % of the positioner's speed limits keeps the "
+             "arm on one IK branch") if dead is None else \
         f": no positioner angle on the grid keeps node {stages[dead].node} (segment " \
-        f"'{cell.segments[stages[dead].seg].name}') within the arm's reach and limits"
+        f"'{cell.segments[stages[dead].seg].name}', {float(prog.local[stages[dead].node]):.2f} " \
+        f"s into it) within the arm's reach and limits"
     raise ReachabilityError("no positioner motion keeps the arm on its path" + where,
-                            file=cell.path, field="segments")
+                            file=cell.path,
+                            field="segments" if dead is None else f"segments[{stages[dead].seg}]")

@@ -36,6 +36,16 @@ TRANSITION_KNOT_SPACING_S = 0.5
 #: range (rad): between nodes (0.1 s apart, more of the reference clock once retimed) the
 #: curve can bulge by about a (dt/2)^2 / 2, a few thousandths at 2 rad/s^2.
 TRANSITION_ROOM_RAD = 0.02
+#: Share of the positioner's speed and acceleration limits a transition of fixed duration
+#: beside an auto seam may use at the optimiser's nodes (0.2 s apart): between them its
+#: blend, which takes the seam's end speed, bulges past a limit held at the nodes alone (the
+#: hat's blend before an auto brim on a 0.6 rad/s positioner: 0.6016 rad/s).
+FIXED_TRANSITION_SHARE = 0.98
+#: Share of the positioner's speed limit an auto seam's control polygon may use: SLSQP
+#: meets its constraints within about 1e-6, and a seam at its limit plus that read as past it
+#: to the twin (it checks node-to-node speeds strictly), which then slowed the seam and broke
+#: the feed's Jacobian check where the slow-down starts (hat, positioner at 0.5 rad/s).
+SEAM_SHARE = 1.0 - 1e-4
 
 
 def _clamped_knots(duration: float, spacing: float) -> np.ndarray:
@@ -219,7 +229,8 @@ class ThetaModel:
         return out
 
     # ---------------------------------------------------------------- constraints
-    def linear_constraints(self, retimed: set, transition_share: float = 1.0
+    def linear_constraints(self, retimed: set,
+                           transition_share: float = FIXED_TRANSITION_SHARE
                            ) -> tuple[tuple, tuple, list]:
         """Inequalities ``A c + a >= 0``, equalities ``E c + e = 0`` and bounds on c.
 
@@ -252,7 +263,7 @@ class ThetaModel:
                 sl = self.coef_slice(i, j)
                 for k in range(sl.start, sl.stop):
                     bounds[k] = (lo[j], hi[j])
-                for Dk, lim in ((D1, vmax[j]), (D2 @ D1, amax[j])):
+                for Dk, lim in ((D1, SEAM_SHARE * vmax[j]), (D2 @ D1, amax[j])):
                     R = np.zeros((len(Dk), self.n_c))
                     R[:, sl] = Dk
                     rows.extend([-R, R])

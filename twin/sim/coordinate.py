@@ -66,6 +66,10 @@ DEFAULT_ARM_ACCELERATION = 1.4
 SPEED_REF = 1.0
 ACCEL_REF = 1.0
 NORMAL_REF_RAD = 0.1
+#: With ``prefer_normal`` the optimiser first holds the cone as a constraint at its nodes,
+#: this far inside it (rad) so that the nodes between them stay inside too; where no motion
+#: it finds can, the cone is the soft ``normal`` term alone.
+CONE_ROOM_RAD = math.radians(0.5)
 #: An IK step this large (rad) between two cost evaluations at one node is a branch change.
 _BRANCH_JUMP = 1.0
 #: An IK batch solved from interpolated joints that lands this far (rad) from them has left
@@ -218,11 +222,14 @@ def apply_positioner_option(cell: Cell, option: str | None, progress=None,
                               f"{transition_budget_s!r}", field="--transition-budget")
     if not every and not needs_coordination(cell):
         return cell, None
+    from sewtwin.plan_checks import located
+
     start = "max-min" if option == "max-min" else "auto"
     if transition_budget_s is not None and start == "auto":
         start = "grid"
-    co = coordinate_cell(cell, every_segment=every, progress=progress, start=start,
-                         transition_budget_s=transition_budget_s)
+    with located(cell):                # an error naming a segment gets its line
+        co = coordinate_cell(cell, every_segment=every, progress=progress, start=start,
+                             transition_budget_s=transition_budget_s)
     return co.cell, co.report
 
 
@@ -240,6 +247,12 @@ def summary_lines(report: dict) -> list[str]:
         out.append(f"            limit margin {before['margin']:.3f} -> {after['margin']:.3f} rad, "
                    f"sigma_min sewing {before['sigma_min_sewing']:.3f} -> "
                    f"{after['sigma_min_sewing']:.3f}")
+        held = opt.get("normal_cone_held")
+        if held is not None:
+            out.append(f"            fabric normal {after['normal_max_deg']:.2f} deg at most from "
+                       f"prefer_normal at the optimiser's nodes ("
+                       + ("cone held as a constraint)" if held else
+                          "no motion found within the cone: soft term only)"))
     lift = report.get("lift") or {}
     if "sigma_after" in lift:
         out.append(f"            worst posture lifted: sigma_min sewing "
@@ -250,6 +263,9 @@ def summary_lines(report: dict) -> list[str]:
         out.append(f"transition  {tr['name']}: {tr['reference_duration_s']:.3f} s -> "
                    f"{tr['duration_s']:.3f} s (shortest within the limits; bound by "
                    f"{tr['binding']})")
+        if "sampled_ratio" in tr:
+            out.append(f"            the spline through its samples reaches "
+                       f"{tr['sampled_ratio']:.3f} of a joint limit (no timing holds it there)")
     return out
 
 
@@ -371,7 +387,7 @@ def _densify(arm, cell, prog_thin, prog, model, c, q_thin) -> np.ndarray:
     if solved < len(T):
         raise ReachabilityError(f"the chosen positioner motion loses the arm at node {solved} "
                                 f"(segment '{cell.segments[prog.seg[solved]].name}')",
-                                file=cell.path, field="segments")
+                                file=cell.path, field=f"segments[{prog.seg[solved]}]")
     return Q
 
 
@@ -564,6 +580,24 @@ class _Cost:
         out = self.evaluate(c)
         return out[0], out[1]
 
+    def cone_constraint(self, c: np.ndarray):
+        """``cone - room - alpha`` at the sewing nodes with a preferred normal (n,) and its
+        Jacobian (n, n_c): alpha the fabric normal's angle from ``prefer_normal`` (rad).
+        theta alone sets it (the needle's pbase normal is fixed), so no IK is needed."""
+        pos = self.cell.positioner
+        idx = np.flatnonzero(self.has_prefer)
+        theta = self.model.theta(c)
+        T_wp = self.cell.T_world_temp @ forward_kinematics(pos.dh, theta[idx], pos.T_last_pbase)
+        n = np.einsum("nij,nj->ni", T_wp[:, :3, :3], self.prog.n_pbase[idx])
+        p = self.prefer[idx]
+        alpha = np.arccos(np.clip(np.sum(n * p, axis=1), -1.0, 1.0))
+        X = self.twists(theta[idx], T_wp[:, :3, 3])
+        z = np.swapaxes(X[:, 3:, :], 1, 2)                   # (n, m, 3) joint axes
+        dn = np.cross(z, n[:, None, :])                      # dn/dtheta_j = z_j x n
+        dalpha = -np.einsum("nmk,nk->nm", dn, p) / np.maximum(np.sin(alpha), 1e-9)[:, None]
+        jac = np.einsum("nm,nmc->nc", dalpha, self.model.M[idx])
+        return self.cone[idx] - CONE_ROOM_RAD - alpha, -jac
+
     def sigma_constraint(self, c: np.ndarray, floor: float):
         """``sigma_i - floor`` at the sewing nodes (n_sew,) and its Jacobian (n_sew, n_c)."""
         _, _, sig, dsig = self.evaluate(c)
@@ -603,6 +637,23 @@ class _Cost:
         theta = self.model.theta(c)
         self.last = self.terms(q, theta, gradient=False)[0]
         return self.last
+
+
+def _cone_overshoot(cell: Cell, prog: _Program, theta: np.ndarray) -> float:
+    """Largest angle (rad) by which the fabric normal leaves its ``prefer_normal`` cone at
+    the sewing nodes of auto seams (<= 0: inside everywhere; -inf: no cone)."""
+    pos = cell.positioner
+    worst = -np.inf
+    for i, s in enumerate(cell.segments):
+        spec = s.schedule.auto if s.schedule.kind == "auto" else None
+        if spec is None or spec.prefer_normal is None:
+            continue
+        idx = np.flatnonzero((prog.seg == i) & prog.sewing)
+        T_wp = cell.T_world_temp @ forward_kinematics(pos.dh, theta[idx], pos.T_last_pbase)
+        n = np.einsum("nij,nj->ni", T_wp[:, :3, :3], prog.n_pbase[idx])
+        alpha = np.arccos(np.clip(n @ spec.prefer_normal, -1.0, 1.0))
+        worst = max(worst, float((alpha - math.radians(spec.cone_deg)).max(initial=-np.inf)))
+    return worst
 
 
 def _difference_matrices(t: np.ndarray) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
@@ -689,6 +740,12 @@ def _follow_nodes(arm, T_world_needle: np.ndarray, q_first: np.ndarray):
 
 def _first_solution(arm, cell: Cell, T: np.ndarray) -> np.ndarray:
     """IK of one pose from the cell's home (or from spread starts without one)."""
+    return _first_solutions(arm, cell, T)[0]
+
+
+def _first_solutions(arm, cell: Cell, T: np.ndarray) -> list[np.ndarray]:
+    """Distinct IK solutions (k,) of one pose within the arm's limits: the home's first
+    when it works, then by widest joint-limit margin (from 32 spread starts)."""
     home = cell.arm.home
     starts = [np.asarray(home, float)] if home is not None else []
     lo = np.where(np.isfinite(arm.lower), arm.lower, -np.pi)
@@ -704,11 +761,15 @@ def _first_solution(arm, cell: Cell, T: np.ndarray) -> np.ndarray:
         raise ReachabilityError("the first node of the program is out of the arm's reach "
                                 "for the chosen positioner start", file=cell.path,
                                 field="arm")
-    # the home's branch when it works, else the solution with the widest margin
-    if home is not None and inside[0]:
-        return q[0]
     cand = np.flatnonzero(inside)
-    return q[cand[np.argmax(arm.margins(q[cand]).min(axis=1))]]
+    order = list(cand[np.argsort(-arm.margins(q[cand]).min(axis=1), kind="stable")])
+    if home is not None and inside[0]:
+        order = [0] + [c for c in order if c != 0]
+    out: list[np.ndarray] = []
+    for c in order:
+        if all(np.abs(q[c] - o).max() > 0.1 for o in out):
+            out.append(q[c])
+    return out
 
 
 # --------------------------------------------------------------------------- main
@@ -861,6 +922,13 @@ def _lift(cell, resolved, arm, c, q, prog, report, paths) -> Cell:
     if info["sigma_after"] <= info["sigma_before"] + 1e-6:
         info["kept"] = False
         return resolved
+    if report.get("optimiser", {}).get("normal_cone_held"):
+        out = _cone_overshoot(fixed, prog2, model2.theta(c2))
+        if out > 0.0:
+            # the lift knows the cone only through its cost's tie-breaker
+            info.update(kept=False, reason=f"the fabric normal leaves its cone by "
+                                           f"{math.degrees(out):.2f} deg")
+            return resolved
     before = {tr["name"]: tr["duration_s"] for tr in report.get("transitions", [])}
     rep2: dict = {}
     paths2: dict = {}
@@ -876,6 +944,18 @@ def _lift(cell, resolved, arm, c, q, prog, report, paths) -> Cell:
     if slower:
         info["reason"] = "retimed longer: " + ", ".join(
             f"{tr['name']} {tr['duration_s']:.3f} s" for tr in slower)
+        return resolved
+    # nor may its seams' ends need more of the arm than before: where they do, the
+    # transition's limits are raised to match (the tilt-rotate cell's joint 6 to 2.5
+    # rad/s^2, a peak past the hand-written schedule's)
+    raised = {tr["name"]: tr.get("limits_raised", {}) for tr in report.get("transitions", [])}
+    a_arm0 = dict(zip(arm.names, arm_acceleration_limits(cell, arm.n)))
+    harder = [(tr["name"], j, a) for tr in rep2.get("transitions", [])
+              for j, a in tr.get("limits_raised", {}).items()
+              if a > 1.005 * raised.get(tr["name"], {}).get(j, a_arm0.get(j, np.inf))]
+    if harder:
+        info.update(kept=False, reason="its seams' ends need more acceleration: " + ", ".join(
+            f"{j} {a:.3f} rad/s^2 in {n}" for n, j, a in harder))
         return resolved
     report["transitions"] = rep2.get("transitions", [])
     paths.clear()
@@ -930,6 +1010,10 @@ def _start(cell, original, prog, model, arm, report, start="auto", budgets=None)
     from sewtwin.sim import _coordgrid
 
     hint = _own_theta(original, prog)
+    if model.n_c == 0:
+        # nothing auto but transition durations: the cell's own schedule is the motion, and
+        # the twin judges the arm's limits along it (no grid search can change it)
+        return _own_motion(cell, prog, model, arm, report) + (None,)
     own = _own_start(cell, prog, model, arm, hint) if start in ("own", "auto") else None
     if own is not None:
         report["start"] = "the cell's own schedule"
@@ -954,9 +1038,33 @@ def _start(cell, original, prog, model, arm, report, start="auto", budgets=None)
         raise ReachabilityError(
             f"no positioner motion found that keeps the arm on its path: after the grid "
             f"search the spline loses the arm at node {solved} (segment "
-            f"'{cell.segments[prog.seg[solved]].name}')", file=cell.path, field="segments")
+            f"'{cell.segments[prog.seg[solved]].name}')", file=cell.path,
+            field=f"segments[{prog.seg[solved]}]")
     report["start"] = "grid search" + (" (max-min)" if floor_share else "")
     return c, Q2, (grid.sigma_floor if floor_share else None)
+
+
+def _own_motion(cell, prog, model, arm, report):
+    """(no coefficients, joints (N, k)) along the cell's own schedules, the first pose's
+    branch that the arm follows farthest."""
+    c = np.zeros(0)
+    T = _needle_targets(cell, prog, model.theta(c))
+    best = None
+    for q_first in _first_solutions(arm, cell, T[0])[:8]:
+        Q, solved = _follow(arm, T, q_first)
+        if best is None or solved > best[1]:
+            best = (Q, solved)
+        if solved == len(T):
+            break
+    Q, solved = best
+    if solved < len(T):
+        i = int(prog.seg[solved])
+        raise ReachabilityError(f"the arm cannot follow the cell's own positioner schedule: it "
+                                f"loses the needle at node {solved} (segment "
+                                f"'{cell.segments[i].name}', {float(prog.local[solved]):.2f} s "
+                                f"into it)", file=cell.path, field=f"segments[{i}]")
+    report["start"] = "the cell's own schedule (nothing auto but transition durations)"
+    return c, Q
 
 
 def _own_start(cell, prog, model, arm, hint):
@@ -965,14 +1073,36 @@ def _own_start(cell, prog, model, arm, hint):
     if hint is None:
         return None
     c = model.fit(hint)
+    if not _within_positioner_limits(cell, model, c):
+        # a hand-written schedule past the positioner's range or speed (e.g. a brim turned
+        # further than a narrower range allows) is no start: SLSQP needs a feasible one
+        return None
     T = _needle_targets(cell, prog, model.theta(c))
     try:
-        Q, solved = _follow(arm, T, _first_solution(arm, cell, T[0]))
+        firsts = _first_solutions(arm, cell, T[0])
     except ReachabilityError:
         return None
-    if solved == len(T) and np.all((Q >= arm.lower) & (Q <= arm.upper)):
-        return c, Q
+    # with a home its branch only (the twin follows it); without, every distinct branch of
+    # the first pose in turn, as the twin's IK tries them (a redundant arm's widest-margin
+    # start can wander out of range where another does not)
+    for q_first in firsts[:1] if cell.arm.home is not None else firsts[:8]:
+        Q, solved = _follow(arm, T, q_first)
+        if solved == len(T) and np.all((Q >= arm.lower) & (Q <= arm.upper)):
+            return c, Q
     return None
+
+
+def _within_positioner_limits(cell, model, c, tol: float = 1e-6) -> bool:
+    """Whether coefficients c keep the optimiser's linear constraints (the positioner's
+    range, speed and acceleration on the control polygons, the joins)."""
+    retimed = {i for i, s in enumerate(cell.segments)
+               if isinstance(s, TransitionSegment) and s.duration_auto}
+    (A, a), (E, e), bounds = model.linear_constraints(retimed)
+    lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds])
+    hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
+    return bool(np.all(c >= lo - tol) and np.all(c <= hi + tol)
+                and (not len(A) or np.min(A @ c + a) >= -tol)
+                and (not len(E) or np.max(np.abs(E @ c + e)) <= tol))
 
 
 def _own_theta(cell: Cell, prog: _Program) -> np.ndarray | None:
@@ -1005,16 +1135,20 @@ def _optimise(cell, prog, model, arm, c0, q0, report, sigma_floor=None):
         report["optimiser"] = {"method": "none", "variables": 0}
         return c0, q0
     floors = [] if sigma_floor is None else [sigma_floor]
-    for floor in floors + [None]:
-        out = _slsqp(cell, prog, model, arm, c0, q0, floor)
+    cones = [True, False] if _Cost(cell, prog, model, arm).has_prefer.any() else [False]
+    for floor, cone in ((f, k) for f in floors + [None] for k in cones):
+        out = _slsqp(cell, prog, model, arm, c0, q0, floor, cone)
         if out is not None:
             break
     else:
-        raise PlanningError("the coordinated-motion optimiser found no feasible motion",
-                            file=cell.path, field="segments")
+        raise PlanningError("the coordinated-motion optimiser found no feasible motion: no "
+                            "step from its start kept the positioner within its limits and "
+                            "the arm on its path", file=cell.path, field="segments")
     c, q, res, cost, before, after = out
     report["optimiser"] = {"method": "SLSQP", "iterations": int(res.nit),
-                           "sigma_floor": floor, "evaluations": cost.evaluations,
+                           "sigma_floor": floor,
+                           "normal_cone_held": cone if cones[0] else None,
+                           "evaluations": cost.evaluations,
                            "ik_failures": cost.failures, "message": str(res.message),
                            "variables": int(model.n_c)}
     report["cost_before"] = before.__dict__
@@ -1022,8 +1156,9 @@ def _optimise(cell, prog, model, arm, c0, q0, report, sigma_floor=None):
     return c, q
 
 
-def _slsqp(cell, prog, model, arm, c0, q0, sigma_floor):
-    """One SLSQP run; None when no evaluated point met every constraint."""
+def _slsqp(cell, prog, model, arm, c0, q0, sigma_floor, cone=False):
+    """One SLSQP run (with ``cone``: the preferred normal's cone held at the sewing nodes);
+    None when no evaluated point met every constraint."""
     cost = _Cost(cell, prog, model, arm)
     before = cost.start(c0, q0)
     retimed = {i for i, s in enumerate(cell.segments)
@@ -1039,6 +1174,9 @@ def _slsqp(cell, prog, model, arm, c0, q0, sigma_floor):
         cons.append({"type": "ineq",
                      "fun": lambda x: cost.sigma_constraint(x, sigma_floor)[0],
                      "jac": lambda x: cost.sigma_constraint(x, sigma_floor)[1]})
+    if cone:
+        cons.append({"type": "ineq", "fun": lambda x: cost.cone_constraint(x)[0],
+                     "jac": lambda x: cost.cone_constraint(x)[1]})
     lo = np.array([b[0] if b[0] is not None else -np.inf for b in bounds])
     hi = np.array([b[1] if b[1] is not None else np.inf for b in bounds])
     x0 = np.clip(c0, lo, hi)
@@ -1053,6 +1191,8 @@ def _slsqp(cell, prog, model, arm, c0, q0, sigma_floor):
             ok &= bool(np.max(np.abs(E @ x + e)) <= tol)
         if sigma_floor is not None:
             ok &= bool(np.min(cost.sigma_constraint(x, sigma_floor)[0]) >= -tol)
+        if cone:
+            ok &= bool(np.min(cost.cone_constraint(x)[0]) >= -tol)
         return ok
 
     def fun(x):
@@ -1119,14 +1259,17 @@ def _retime(cell, arm, q, theta, prog, report, paths=None) -> Cell:
         D = plan.segments[i].path.duration
         near = np.flatnonzero((prog.seg >= i - 1) & (prog.seg <= i + 1))
         path = _joint_path(cell, arm, plan, i, prog, q, near)
-        a_lim, a_ends = _feasible_accelerations(path, D, vmax, amax, cell, i)
-        sol = _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, a_lim, a_ends)
+        a_lim, a_ends, spans = _feasible_accelerations(path, D, vmax, amax, cell, i)
+        sol, sampled = _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, a_lim, a_ends,
+                                    spans)
         segs[i] = replace(s, time_law=sol.law)
         if paths is not None:
             paths[i] = (path, D, vmax, a_lim)
         kind, col = sol.binding.split()
         entry = {"name": s.name, "reference_duration_s": D, "duration_s": sol.duration,
                  "binding": f"{names[int(col)]} {kind}", "limit_ratio": sol.ratio}
+        if sampled is not None:
+            entry["sampled_ratio"] = sampled
         raised = {names[j]: float(a_lim[j]) for j in np.flatnonzero(a_lim > amax)}
         if raised:
             entry["limits_raised"] = raised
@@ -1134,51 +1277,111 @@ def _retime(cell, arm, q, theta, prog, report, paths=None) -> Cell:
     return replace(cell, segments=tuple(segs))
 
 
+#: Knot spans of a transition's b(s) tried in turn (None: the law's default, 24): next to
+#: its pinned ends a cubic b bends only span by span, and a path whose acceleration rises
+#: close to an end (a slow positioner) needs finer spans, not higher limits.
+LAW_SPANS = (None, 48, 96)
+
+
 def _feasible_accelerations(path, D, vmax, amax, cell, i):
-    """The acceleration limits (d,) a timing of the path can keep: ``amax``, raised for a
-    joint whose seams already need more at the transition's ends (there the timing is
-    pinned to the seams' speed and acceleration); and what the ends need (d,)."""
+    """The acceleration limits (d,) a timing of the path can keep: ``amax``, raised for an
+    arm joint whose seams already need more at the transition's ends (there the timing is
+    pinned to the seams' speed and acceleration); what the ends need (d,); and the knot
+    spans of the law that keeps them (None: the default)."""
     from sewtwin.sim.timeopt import time_optimal_law
+
+    def spans_for(a):
+        for n in LAW_SPANS:
+            try:
+                time_optimal_law(path, D, vmax, a, n_spans=n)
+                return True, n
+            except ValueError:
+                pass
+        return False, None
 
     ends = np.concatenate([np.linspace(0.0, 0.1 * D, 41), np.linspace(0.9 * D, D, 41)])
     need = np.abs(np.asarray(path(ends, 2))).max(axis=0)
+    # the positioner's limits are hard (the plan refuses a schedule past them): what its
+    # ends pin is the acceleration at the ends themselves (b = 1, b' = 0), not the blend's
+    # inside the window, which raised them past the limit on a slow positioner
+    k = len(amax) - cell.positioner.n_joints
+    need[k:] = np.abs(np.asarray(path(np.array([0.0, D]), 2))).max(axis=0)[k:]
     if np.all(need <= amax):
-        return amax, need
+        ok, n = spans_for(amax)
+        if ok:
+            return amax, need, n
     # a quarter above what the ends need: room for the samples' spline to be tightened
     a = np.where(need > amax, 1.25 * need, amax)
     for _ in range(6):
-        try:
-            time_optimal_law(path, D, vmax, a)
-            return a, need
-        except ValueError:
-            a = np.where(a > amax, a * 1.25, a) if np.any(a > amax) else a * 1.25
+        ok, n = spans_for(a)
+        if ok:
+            return a, need, n
+        a = np.where(a > amax, a * 1.25, a) if np.any(a > amax) else a * 1.25
     raise PlanningError(f"transition '{cell.segments[i].name}': no timing keeps the joints "
                         f"within their speed and acceleration limits, even with the limits "
                         f"raised to what the seams' ends need ({np.round(a, 3).tolist()} "
                         f"rad/s^2)", file=cell.path, field=f"segments[{i}].duration_s")
 
 
-def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends):
+def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
+                          spans=None):
     """The time-optimal law, tightened until the spline through its samples (and the seams'
     nodes either side) keeps the limits too; never below what the ends need (``a_ends``),
-    where no timing can help."""
+    where no timing can help.
+
+    Where no timing keeps them (the law's limits are those of the continuous path; the
+    samples' spline bends between samples on its own), the law with the arm held and the
+    positioner's samples passing least, else the law whose samples pass least, is taken:
+    its continuous timing is within the limits (the positioner's schedule is what the plan
+    checks).
+
+    Returns
+    -------
+    sol : TimingSolution
+    sampled_ratio : float or None
+        None when the samples' spline holds every limit, else its largest ratio to one.
+    """
     from sewtwin.sim.timeopt import time_optimal_law
 
+    k = len(vmax) - cell.positioner.n_joints
     v_eff, a_eff = vmax.copy(), amax.copy()
     last = np.inf
-    for _ in range(10):
+    ok = prev = None                   # limits the law kept; the last that failed
+    best = None                        # (positioner's worst ratio, law) with the arm's held
+    closest = None                     # (worst ratio, law) of any
+    for _ in range(12):
         try:
-            sol = time_optimal_law(path, D, v_eff, a_eff)
+            sol = time_optimal_law(path, D, v_eff, a_eff, n_spans=spans)
         except ValueError as e:
-            raise PlanningError(f"transition '{cell.segments[i].name}': {e}", file=cell.path,
-                                field=f"segments[{i}].duration_s") from e
+            if ok is None:
+                raise PlanningError(f"transition '{cell.segments[i].name}': {e}",
+                                    file=cell.path, field=f"segments[{i}].duration_s") from e
+            # tightened past what the path next to its pinned ends allows
+            break
+        if not _sane(sol, D):
+            if ok is None:
+                raise PlanningError(f"transition '{cell.segments[i].name}': no timing keeps "
+                                    f"its joints within their limits (the law's duration is "
+                                    f"{sol.duration:g} s)", file=cell.path,
+                                    field=f"segments[{i}].duration_s")
+            break
+        ok = (v_eff, a_eff)
         rv, ra = _sampled_ratios(cell, prog, i, path, sol.law, q, theta, vmax, amax)
         worst = max(rv.max(), ra.max())
         pinned = (ra > 1.0 + 1e-6) & (a_eff <= 1.01 * a_ends * (1 + 1e-9))
-        if worst <= 1.0 + 1e-6 or (pinned.any() and rv.max() <= 1.0 + 1e-6 and
-                                   np.all(pinned | (ra <= 1.0 + 1e-6))):
-            # within the limits, or past them only where the seams' ends pin the timing
-            return sol
+        held = (rv <= 1.0 + 1e-6) & (pinned | (ra <= 1.0 + 1e-6))
+        if held.all():
+            # within the limits, or past them only where the seams' ends pin the timing;
+            # each tightening took a little more than its step needed: win some back
+            return _relaxed(sol, ok, prev, lambda v, a: _held_law(
+                cell, prog, i, path, D, q, theta, vmax, amax, a_ends, v, a, spans)), None
+        if held[:k].all():
+            pos_worst = max(rv[k:].max(), ra[k:].max())
+            if best is None or pos_worst < best[0]:
+                best = (pos_worst, sol)
+        if closest is None or worst < closest[0]:
+            closest = (worst, sol)
+        prev = (v_eff, a_eff)
         if worst > last - 1e-4:
             # the column passing its limit does not bind the law (the samples' spline
             # bends between them on its own): slow every joint instead
@@ -1189,18 +1392,59 @@ def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends):
             a_eff = a_eff / np.where(ra > 1.0, ra * 1.002, 1.0)
         a_eff = np.maximum(a_eff, 1.01 * a_ends)
         last = worst
-    raise PlanningError(f"transition '{cell.segments[i].name}': its sampled spline keeps "
-                        f"passing the joint limits ({worst:.4f} of a limit)", file=cell.path,
-                        field=f"segments[{i}].duration_s")
+    if best is not None:
+        return best[1], float(best[0])
+    # the arm's samples' spline cannot be held either (a redundant arm's joints next to a
+    # seam's end): the law closest to it, its continuous timing within the limits; the
+    # report gives the ratio (the arm's acceleration limit is a default, not the URDF's)
+    return closest[1], float(closest[0])
+
+
+def _sane(sol, D: float) -> bool:
+    """A law's duration is finite and not absurd (a near-zero b(s) from a degenerate
+    linear program would ask for billions of samples)."""
+    return bool(np.isfinite(sol.duration) and 0.0 < sol.duration <= 1e3 * max(D, 1.0))
+
+
+def _held_law(cell, prog, i, path, D, q, theta, vmax, amax, a_ends, v_eff, a_eff, spans):
+    """The law at limits (v_eff, a_eff) when its samples' spline holds every limit (as in
+    :func:`_timed_within_samples`), else None."""
+    from sewtwin.sim.timeopt import time_optimal_law
+
+    try:
+        sol = time_optimal_law(path, D, v_eff, a_eff, n_spans=spans)
+    except ValueError:
+        return None
+    if not _sane(sol, D):
+        return None
+    rv, ra = _sampled_ratios(cell, prog, i, path, sol.law, q, theta, vmax, amax)
+    pinned = (ra > 1.0 + 1e-6) & (a_eff <= 1.01 * a_ends * (1 + 1e-9))
+    return sol if np.all((rv <= 1.0 + 1e-6) & (pinned | (ra <= 1.0 + 1e-6))) else None
+
+
+def _relaxed(sol, held, failed, try_law, steps: int = 2):
+    """``sol`` (kept at limits ``held``) or a faster law half way (geometrically) towards
+    the limits ``failed`` whose samples passed them, bisected ``steps`` times."""
+    if failed is None:
+        return sol
+    lo, hi = held, failed
+    for _ in range(steps):
+        mid = (np.sqrt(lo[0] * hi[0]), np.sqrt(lo[1] * hi[1]))
+        cand = try_law(*mid)
+        if cand is not None and cand.duration < sol.duration:
+            sol, lo = cand, mid
+        else:
+            hi = mid
+    return sol
 
 
 def _sampled_ratios(cell, prog, i, path, law, q, theta, vmax, amax):
-    """Per joint column: largest speed and acceleration over the limit of the spline the
-    twin builds through the retimed transition's samples and three seam nodes each side."""
+    """Per joint column (the arm's, then the positioner's): largest speed and acceleration
+    over the limit of the spline the twin builds through the retimed transition's samples
+    and three seam nodes each side."""
     from sewtwin.path.transition import transition_times
     from sewtwin.sim.feasibility import joint_spline
 
-    k = q.shape[1]
     tk = transition_times(law.duration, cell.process.T)
     Xt = path(law(tk))
     prev = np.flatnonzero(prog.seg == i - 1)[-3:]
@@ -1211,10 +1455,12 @@ def _sampled_ratios(cell, prog, i, path, law, q, theta, vmax, amax):
                             np.column_stack([q[nxt], theta[nxt]])])
     sew = np.concatenate([np.ones(len(prev), bool), np.zeros(len(tk), bool),
                           np.ones(len(nxt), bool)])
-    sp = joint_spline(t_all, X_all[:, :k], sew)
+    # the positioner's columns too: its axes are driven through the same samples' spline
+    # (unchecked, the hat's theta1 passed its 2 rad/s^2 by 8 % between samples)
+    sp = joint_spline(t_all, X_all, sew)
     tt = np.linspace(0.0, law.duration, 2001)
-    rv = np.concatenate([np.abs(sp(tt, 1)).max(axis=0) / vmax[:k], np.zeros(len(vmax) - k)])
-    ra = np.concatenate([np.abs(sp(tt, 2)).max(axis=0) / amax[:k], np.zeros(len(amax) - k)])
+    rv = np.abs(sp(tt, 1)).max(axis=0) / vmax
+    ra = np.abs(sp(tt, 2)).max(axis=0) / amax
     return rv, ra
 
 
