@@ -88,10 +88,34 @@ def expected_needle_turns(needle_rate, seam_s):
 # 1. dbc: a controller from docs/drivers.md, the hat's nine axes
 
 
-def _check_nine_axes(tmp_path, applied, t, q, theta, sign=None, zero=None, slot_of=None):
+QUANTUM_TOL = 0.5e-6 + 1e-9      # half the dbc quantum of 1e-6 rad
+
+
+def match_samples(joint, t, q_ref, max_skip=41):
+    """The sample index of each streamed set: the first k after the previous one (at most
+    max_skip later) whose PCHIP value matches the set within half a quantum on every axis.
+
+    joint : (n, m) joint values received; q_ref : (n_samples, m) reference at k / RATE_HZ
+    (held at its last value past the end). Fails when a set matches no such sample.
+    """
+    ks, prev = [], -1
+    for row in joint:
+        window = q_ref[prev + 1: prev + 1 + max_skip]
+        err = np.max(np.abs(window - row[None, :]), axis=1)
+        ok = np.nonzero(err <= QUANTUM_TOL)[0]
+        assert ok.size, f"set {len(ks)} matches no sample after {prev}: off by {err.min()} rad"
+        prev = prev + 1 + int(ok[0])
+        ks.append(prev)
+    return np.array(ks)
+
+
+def _check_nine_axes(tmp_path, applied, t, q, theta, sign=None, zero=None, slot_of=None,
+                     skips=False):
     """Every applied set against the documented device values.
 
     slot_of[j]: the slot (0-based) of axis j (arm 0..5, positioner 6..7, needle 8).
+    skips: unbuffered, a missed period skips its sample (docs/drivers.md, "Deadline
+    policy"): each set is matched to a later sample instead of the next one.
     """
     sign = np.ones(9) if sign is None else np.asarray(sign, float)
     zero = np.zeros(9) if zero is None else np.asarray(zero, float)
@@ -100,20 +124,25 @@ def _check_nine_axes(tmp_path, applied, t, q, theta, sign=None, zero=None, slot_
     joint = np.empty_like(dev)
     for j in range(9):
         joint[:, j] = sign[j] * dev[:, slot_of[j]] + zero[j]     # q = sign * device + zero
-    tk = np.arange(len(dev)) / RATE_HZ
-    inside = tk <= t[-1] + 1e-9
-    ref = PchipInterpolator(t, np.hstack([q, theta]), axis=0)(tk[inside])
-    # Rest to rest: the stream is the PCHIP of the samples, each value to its 1e-6 rad quantum.
-    assert np.max(np.abs(joint[inside, :8] - ref)) <= 0.5e-6 + 1e-9
-    assert np.all(np.abs(joint[~inside, :8] - ref[-1]) <= 0.5e-6 + 1e-9)
+    n_ref = int(round(t[-1] * RATE_HZ)) + 1
+    grid = np.arange(n_ref + 100) / RATE_HZ
+    ref = PchipInterpolator(t, np.hstack([q, theta]), axis=0)(np.minimum(grid, t[-1]))
+    if skips:
+        ks = match_samples(joint[:, :8], t, ref)
+    else:
+        ks = np.arange(len(joint))
+        # Rest to rest: the stream is the PCHIP of the samples, each value to its quantum.
+        assert np.max(np.abs(joint[:, :8] - ref[ks])) <= QUANTUM_TOL
+    assert ks[-1] >= n_ref - 1                                   # streamed to the end
     phi = joint[:, 8]
     n_stitch = expected_needle_turns(600.0, 1.2)
     assert abs(phi[0]) < 1e-6 and abs(phi[-1] - TWO_PI * n_stitch) < 1e-6
     assert np.all(np.diff(phi) >= -1e-6)
     crossings = np.floor((phi - PENETRATION) / TWO_PI)
     assert int(crossings[-1] - crossings[0]) == n_stitch
-    omega = np.diff(phi) * RATE_HZ
+    omega = np.diff(phi) / (np.diff(ks) / RATE_HZ)
     assert omega.max() <= TWO_PI * HAT_NEEDLE_RATE / 60.0 * 1.02
+    return ks
 
 
 def test_dbc_controller_from_docs_streams_hat_axes(tmp_path):
@@ -140,3 +169,85 @@ def test_dbc_controller_from_docs_streams_hat_axes(tmp_path):
     assert len(hc_t) >= 10 and np.median(np.diff(hc_t)) == pytest.approx(0.05, abs=0.005)
     n_cmd = sum(1 for m in sent if m.arbitration_id == 0x104)
     assert n_cmd == len(rec.applied)
+
+
+CUSTOM_BUS = """\
+format: sewtwin-bus
+version: 1
+master: {protocol: dbc, heartbeat_ms: 40}
+defaults: {heartbeat_ms: 40}
+nodes:
+  shoulder: {role: arm, index: 1, dbc_slot: 3, sign: -1, zero_offset_rad: 0.25}
+  upper:    {role: arm, index: 2, dbc_slot: 1}
+  elbow:    {role: arm, index: 3, dbc_slot: 2, zero_offset_rad: -0.5}
+  wrist_1:  {role: arm, index: 4, dbc_slot: 6, sign: -1}
+  wrist_2:  {role: arm, index: 5, dbc_slot: 5}
+  wrist_3:  {role: arm, index: 6, dbc_slot: 4}
+  tilt:     {role: positioner, index: 2, dbc_slot: 7, sign: -1, zero_offset_rad: 0.1}
+  turn:     {role: positioner, index: 1, dbc_slot: 8}
+  shaft:    {role: needle, dbc_slot: 9, penetration_rad: 2.0}
+"""
+
+
+def test_dbc_bus_file_from_docs_slots_signs_offsets(tmp_path):
+    """A bus file written from the key table: other names, slots, signs and zero offsets."""
+    t, q, theta = write_trajectory(tmp_path / "traj.csv")
+    (tmp_path / "bus.yaml").write_text(CUSTOM_BUS)
+    sign = np.array([-1, 1, 1, -1, 1, 1, 1, -1, 1], float)        # q1..q6, theta1, theta2, needle
+    zero = np.array([0.25, 0, -0.5, 0, 0, 0, 0, 0.1, 0], float)
+    slot_of = [2, 0, 1, 5, 4, 3, 7, 6, 8]
+    joint0 = np.concatenate([q[0], theta[0], [0.0]])
+    initial = np.zeros(9)
+    for j in range(9):
+        initial[slot_of[j]] = sign[j] * (joint0[j] - zero[j])       # device = sign * (q - zero)
+    rc, out, err, ctrl = stream_to("qa-dbc-custom", initial,
+                                   [str(tmp_path / "traj.csv"), "--bus", str(tmp_path / "bus.yaml"),
+                                    "--buffer", "0", "--log", str(tmp_path / "c.log")])
+    assert rc == 0, out + err
+    assert ctrl.rec.host_control[0]["BUFFER_DEPTH"] == 0
+    _check_nine_axes(tmp_path, ctrl.rec.applied, t, q, theta, sign=sign, zero=zero,
+                     slot_of=slot_of, skips=True)
+    hc = [h for h in ctrl.rec.host_control]
+    assert len(hc) >= 2
+
+
+def test_dbc_eight_axes_needle_in_a_24_bit_slot(tmp_path):
+    """One positioner joint, the needle in slot 8: a seam that turns it past +-8.388 rad is
+    refused before anything is sent; a seam of one stitch streams."""
+    bus = """\
+nodes:
+  a1: {role: arm, index: 1, dbc_slot: 1}
+  a2: {role: arm, index: 2, dbc_slot: 2}
+  a3: {role: arm, index: 3, dbc_slot: 3}
+  a4: {role: arm, index: 4, dbc_slot: 4}
+  a5: {role: arm, index: 5, dbc_slot: 5}
+  a6: {role: arm, index: 6, dbc_slot: 6}
+  turn: {role: positioner, dbc_slot: 7}
+  needle: {role: needle, dbc_slot: 8}
+"""
+    (tmp_path / "bus.yaml").write_text(bus)
+    t, q, theta = write_trajectory(tmp_path / "long.csv", n_pos=1)
+    with can.Bus(interface="virtual", channel="qa-dbc-8") as spy:
+        rc, out, err = run_cli(["stream", str(tmp_path / "long.csv"), "--bus",
+                                str(tmp_path / "bus.yaml"), "--interface", "virtual",
+                                "--channel", "qa-dbc-8", "--no-progress"])
+        assert spy.recv(timeout=0.2) is None                        # nothing sent
+    assert rc == 2, out + err
+    # One line, nothing before it (the default log's note and the default-limits warning
+    # used to come first).
+    assert len(err.strip().splitlines()) == 1 and "needle" in err
+    assert err.startswith("sewtwin stream: error: ") and "does not fit the dbc frame" in err
+    t, q, theta = write_trajectory(tmp_path / "short.csv", n_pos=1, needle_rate=70.0)
+    initial = list(q[0]) + list(theta[0]) + [0.0]
+    rc, out, err, ctrl = stream_to("qa-dbc-8b", initial,
+                                   [str(tmp_path / "short.csv"), "--bus", str(tmp_path / "bus.yaml"),
+                                    "--log", str(tmp_path / "s.log")])
+    assert rc == 0, out + err
+    assert ctrl.rec.host_control[0]["N_AXES"] == 8
+    dev = np.array([e[2] for e in ctrl.rec.applied])
+    assert dev.shape[1] == 8
+    assert abs(dev[-1, 7] - TWO_PI * expected_needle_turns(70.0, 1.2)) < 1e-6
+    grid = np.arange(len(t) * 20) / RATE_HZ
+    ref = PchipInterpolator(t, np.hstack([q, theta]), axis=0)(np.minimum(grid, t[-1]))
+    match_samples(dev[:, :7], t, ref)                   # buffered: ks = 0, 1, 2, ... below
+    assert np.max(np.abs(dev[:, :7] - ref[: len(dev)])) <= QUANTUM_TOL

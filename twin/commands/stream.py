@@ -185,8 +185,7 @@ def _load_source(args):
             if args.space == "joint":
                 raise ConfigError(f"joint streaming needs the twin's IK, which is unavailable "
                                   f"({e}); use --space pose") from e
-            print(f"sewtwin stream: IK unavailable ({e}); streaming needle poses",
-                  file=sys.stderr)
+            args.notes.append(f"sewtwin stream: IK unavailable ({e}); streaming needle poses")
             return traj, None, note, cell
         traj = solve_trajectory(cell, traj)
         note += ", IK solved in the twin"
@@ -210,8 +209,9 @@ def _stream_limits(args, bus, limits, cell, traj, space):
     if limits is None:
         d = JointLimits.default(n_arm)
         limits = JointLimits(d.lower, d.upper, d.velocity, np.full(n_arm, args.max_acceleration))
-        print(f"sewtwin stream: no arm limits given: using defaults (+-2 pi rad, 2 rad/s, "
-              f"{args.max_acceleration:g} rad/s^2)", file=sys.stderr)
+        # Printed once the stream is accepted: a refused one is its one error line.
+        args.notes.append(f"sewtwin stream: no arm limits given: using defaults (+-2 pi rad, "
+                          f"2 rad/s, {args.max_acceleration:g} rad/s^2)")
     if len(limits) != n_arm:
         raise ConfigError(f"the limits give {len(limits)} arm joints, the bus file and the "
                           f"trajectory have {n_arm}", file=args.limits or bus.path, field="joints")
@@ -298,11 +298,13 @@ def run(args: argparse.Namespace) -> int:
     from sewtwin.drivers.streamer import StreamConfig, Streamer
 
     _check_args(args)
+    # Notes for stderr, printed once everything is checked: bad input is one line alone.
+    args.notes = []
     bus_cfg = _bus_file(args)
     if args.log is None and not args.mock:
         # Toward a real controller every frame is logged, asked for or not.
         args.log = Path(time.strftime("sewtwin-stream-%Y%m%d-%H%M%S.log", time.gmtime()))
-        print(f"log           {args.log} (every frame; --log FILE to choose)", file=sys.stderr)
+        args.notes.append(f"log           {args.log} (every frame; --log FILE to choose)")
     traj, limits, note, cell = _load_source(args)
     if args.limits is not None:
         from sewtwin.drivers.safety import JointLimits
@@ -347,6 +349,8 @@ def run(args: argparse.Namespace) -> int:
                 not ("velocity" in e.message or "acceleration" in e.message)
                 else " (--retime slows down locally instead)")
         raise SafetyError(e.message + hint) from e
+    for line in args.notes:
+        print(line, file=sys.stderr)
     _print_plan(args, note, plan, space, protocol, bus_cfg, cfg)
     return _run_stream(args, plan, protocol, limits, cfg, cell, space, n_axes)
 
