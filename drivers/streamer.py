@@ -749,10 +749,17 @@ class Streamer:
         here = fb.values[: len(first)].copy()
         if plan.space == "pose" and np.dot(here[3:], first[3:]) < 0:
             here[3:] *= -1                       # q and -q: the same orientation
-        err = np.max(np.abs(here - first))
+        off = np.abs(here - first)
+        err = float(np.max(off))
         if err > self.config.start_tolerance:
-            raise SafetyError(f"controller stands {err:.4g} away from the first command "
-                              f"(tolerance {self.config.start_tolerance:g}); nothing streamed")
+            # Name the axis and the unit: the user has to move that axis or fix its zero.
+            j = int(np.argmax(off))
+            names = list(self.protocol.axis_names()) if hasattr(self.protocol, "axis_names") else []
+            axis = names[j] if j < len(names) else f"value {j + 1}"
+            unit = "rad" if plan.space == "joint" else ("m" if j < 3 else "(quaternion)")
+            raise SafetyError(f"controller stands {err:.4g} {unit} away from the first command "
+                              f"on {axis} (tolerance {self.config.start_tolerance:g}); "
+                              f"nothing streamed")
         items = [(i, plan.values[i]) for i in range(start_index, len(plan))]
         return self._stream(plan, items, progress)
 

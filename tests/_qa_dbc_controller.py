@@ -40,6 +40,7 @@ class Record:
     stops: list = field(default_factory=list)          # STOP REASON values
     e2e_errors: list = field(default_factory=list)
     first_command_at: float | None = None
+    ignored: int = 0                                   # command sets while not READY/TRACKING
     order: list = field(default_factory=list)          # ("host_control"|"command"|"stop", t)
 
 
@@ -54,7 +55,8 @@ class DbcController:
         Device values (rad, after the bus file's sign and zero offset) per slot 1..n.
     """
 
-    def __init__(self, channel: str, initial, status_period_s: float = 0.02):
+    def __init__(self, channel: str, initial, status_period_s: float = 0.02,
+                 misbehave: str | None = None, at: int = 100):
         self.db = cantools.database.load_file(str(DBC_PATH))
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.actual = [float(v) for v in initial]
@@ -69,6 +71,12 @@ class DbcController:
         self.buffer_depth = 0
         self.divider_count = 0
         self.status_period_s = status_period_s
+        # misbehave: "estop" (ESTOP frame, state ESTOP), "silent" (heartbeat stops),
+        # "no-status" (STATUS stops, feedback goes on), "following" (axis 1 reported 0.2 rad off) after `at` applied sets.
+        self.misbehave = misbehave
+        self.at = at
+        self._silent = False
+        self._no_status = False
         self.rec = Record()
         self._pending: dict[int, tuple[int, int, list]] = {}
         self._last_counter: dict[int, int] = {}
@@ -85,6 +93,8 @@ class DbcController:
 
     # -- frames ---------------------------------------------------------------
     def _send(self, name: str, signals: dict) -> None:
+        if self._silent:
+            return
         msg = self.db.get_message_by_name(name)
         data = bytearray(msg.encode({**signals, "CRC": 0}, strict=False))
         data[-1] = crc8(msg.frame_id, bytes(data[:-1]))
@@ -99,6 +109,8 @@ class DbcController:
         return ids
 
     def _send_status(self) -> None:
+        if self._no_status:
+            return
         self.status_counter = (self.status_counter + 1) % 16
         self._send("STATUS", {"STATE": self.state, "FAULT": self.fault, "FAULT_AXIS": 0,
                               "BOOT_ID": self.boot_id, "COUNTER": self.status_counter})
@@ -188,6 +200,7 @@ class DbcController:
             flat = [v for s in sets[:4] for v in s[2]] + sets[4][2]
         entry = (counter, sets[0][1], flat)
         if self.state not in (READY, TRACKING):
+            self.rec.ignored += 1
             return
         if self.buffer_depth:
             self._buffer.append((self._arrived, entry))
@@ -205,6 +218,16 @@ class DbcController:
         self.last_ack = counter
         self.rec.applied.append(entry)
         self._set_state(TRACKING)
+        if self.misbehave and len(self.rec.applied) >= self.at:
+            if self.misbehave == "following":
+                self.actual[0] += 0.2
+            elif self.misbehave == "silent":
+                self._silent = True
+            elif self.misbehave == "no-status":
+                self._no_status = True
+            elif self.misbehave == "estop" and self.state != ESTOP:
+                self._send("ESTOP", {"SOURCE": 1, "COUNTER": 0})
+                self._set_state(ESTOP)
 
     def _after_apply(self, played=None) -> None:
         self.divider_count += 1

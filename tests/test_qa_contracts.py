@@ -251,3 +251,79 @@ nodes:
     ref = PchipInterpolator(t, np.hstack([q, theta]), axis=0)(np.minimum(grid, t[-1]))
     match_samples(dev[:, :7], t, ref)                   # buffered: ks = 0, 1, 2, ... below
     assert np.max(np.abs(dev[:, :7] - ref[: len(dev)])) <= QUANTUM_TOL
+
+
+@pytest.mark.parametrize("misbehave, word, reason", [
+    ("following", "following", 1),      # ramp to rest, then STOP REASON fault
+    ("estop", "estop", None),           # only the stop frames
+    ("silent", "feedback-timeout", None),
+    ("no-status", "heartbeat", None),
+])
+def test_dbc_controller_faults_stop_with_exit_1(tmp_path, misbehave, word, reason):
+    t, q, theta = write_trajectory(tmp_path / "traj.csv")
+    initial = list(q[0]) + list(theta[0]) + [0.0]
+    rc, out, err, ctrl = stream_to(f"qa-dbc-{misbehave}", initial,
+                                   [str(tmp_path / "traj.csv"), "--log", str(tmp_path / "f.log"),
+                                    "--buffer", "0"],
+                                   controller_kw={"misbehave": misbehave, "at": 150})
+    assert rc == 1, out + err
+    assert word in (out + err).lower()
+    log = [m for m in can.LogReader(str(tmp_path / "f.log")) if not m.is_rx]
+    stops = [m for m in log if m.arbitration_id == 0x020]
+    assert stops, "no STOP frame sent"
+    if reason is not None:
+        assert stops[-1].data[0] == reason
+    # The stream ended well before the plan's 501 sets.
+    assert len(ctrl.rec.applied) < 400
+
+
+def test_dbc_controller_not_at_first_command_is_refused(tmp_path):
+    """docs: the controller must stand at the first command within 1e-3 rad, else exit 2."""
+    t, q, theta = write_trajectory(tmp_path / "traj.csv")
+    initial = list(q[0]) + list(theta[0]) + [0.0]
+    initial[4] += 2e-3
+    rc, out, err, ctrl = stream_to("qa-dbc-off", initial,
+                                   [str(tmp_path / "traj.csv"), "--log", str(tmp_path / "o.log")])
+    assert rc == 2, out + err
+    assert len(err.strip().splitlines()) == 1, err
+    assert "0.002 rad" in err and "joint_5" in err
+    assert ctrl.rec.first_command_at is None                     # no command frame sent
+    assert ctrl.rec.host_control                                 # bring-up was tried
+
+
+BAD_BUS = [
+    # (bus file text, line the error names, field path it names)
+    ("nodes:\n  a: {role: arm, dbc_slot: 1}\n  b: {role: elbow, dbc_slot: 2}\n", 3, "nodes.b.role"),
+    ("master: {protocol: cia402}\nnodes:\n  a: {role: arm, node_id: 300}\n", 3, "nodes.a.node_id"),
+    ("nodes:\n  a: {role: arm, dbc_slot: 1}\n  b: {role: arm, index: 2, dbc_slot: 1}\n", 3,
+     "nodes.b.dbc_slot"),
+    ("nodes:\n  a: {role: arm, dbc_slot: 1, sign: 2}\n", 2, "nodes.a.sign"),
+    ("nodes:\n  a: {role: arm, dbc_slot: 1, colour: red}\n", 2, "nodes.a.colour"),
+    ("format: sewtwin-bus\nversion: 2\nnodes:\n  a: {role: arm, dbc_slot: 1}\n", 2, "version"),
+    ("master: {protocol: cia402, node_id: 5}\nnodes:\n  a: {role: arm, node_id: 5}\n", 3,
+     "nodes.a.node_id"),
+    ("nodes:\n  a: {role: arm, dbc_slot: 1}\n  a: {role: arm, index: 2, dbc_slot: 2}\n", 3, "nodes"),
+    ("nodes:\n  a: {role: needle, dbc_slot: 1, penetration_rad: 3.1}\n", 2,
+     "nodes.a.penetration_rad"),
+    ("nodes:\n  a: {role: arm, dbc_slot: 1, counts_per_rad: -5}\n", 2, "nodes.a.counts_per_rad"),
+    ("nodes:\n  a: {role: arm, node_id: 1, sdo: [{index: 0x6060, value: 8}]}\n"
+     "master: {protocol: cia402}\n", 2, "nodes.a.sdo"),
+]
+
+
+@pytest.mark.parametrize("text, line, field", BAD_BUS)
+def test_bad_bus_file_is_one_line_exit_2_nothing_sent(tmp_path, text, line, field):
+    """docs/drivers.md: `bus.yaml:27: nodes.joint_3.node_id: expected ...` (exit 2, nothing sent)."""
+    t, q, theta = write_trajectory(tmp_path / "traj.csv")
+    bus = tmp_path / "bus.yaml"
+    bus.write_text(text)
+    with can.Bus(interface="virtual", channel="qa-badbus") as spy:
+        rc, out, err = run_cli(["stream", str(tmp_path / "traj.csv"), "--bus", str(bus),
+                                "--interface", "virtual", "--channel", "qa-badbus",
+                                "--no-progress", "--log", str(tmp_path / "x.log")])
+        assert spy.recv(timeout=0.05) is None
+    assert rc == 2, out + err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert f"bus.yaml:{line}: {field}" in lines[0], lines[0]
+    assert not (tmp_path / "x.log").exists()

@@ -349,8 +349,10 @@ def run(args: argparse.Namespace) -> int:
                 not ("velocity" in e.message or "acceleration" in e.message)
                 else " (--retime slows down locally instead)")
         raise SafetyError(e.message + hint) from e
+    # On stdout with the plan: stderr stays the one error line of a stream refused later
+    # (bring-up, a controller away from the first command).
     for line in args.notes:
-        print(line, file=sys.stderr)
+        print(line)
     _print_plan(args, note, plan, space, protocol, bus_cfg, cfg)
     return _run_stream(args, plan, protocol, limits, cfg, cell, space, n_axes)
 
