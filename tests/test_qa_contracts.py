@@ -12,6 +12,7 @@ import contextlib
 import csv
 import io
 import math
+import struct
 import sys
 from pathlib import Path
 
@@ -91,7 +92,7 @@ def expected_needle_turns(needle_rate, seam_s):
 QUANTUM_TOL = 0.5e-6 + 1e-9      # half the dbc quantum of 1e-6 rad
 
 
-def match_samples(joint, t, q_ref, max_skip=41):
+def match_samples(joint, t, q_ref, max_skip=41, tol=QUANTUM_TOL):
     """The sample index of each streamed set: the first k after the previous one (at most
     max_skip later) whose PCHIP value matches the set within half a quantum on every axis.
 
@@ -102,7 +103,7 @@ def match_samples(joint, t, q_ref, max_skip=41):
     for row in joint:
         window = q_ref[prev + 1: prev + 1 + max_skip]
         err = np.max(np.abs(window - row[None, :]), axis=1)
-        ok = np.nonzero(err <= QUANTUM_TOL)[0]
+        ok = np.nonzero(err <= tol)[0]
         assert ok.size, f"set {len(ks)} matches no sample after {prev}: off by {err.min()} rad"
         prev = prev + 1 + int(ok[0])
         ks.append(prev)
@@ -133,7 +134,9 @@ def _check_nine_axes(tmp_path, applied, t, q, theta, sign=None, zero=None, slot_
         ks = np.arange(len(joint))
         # Rest to rest: the stream is the PCHIP of the samples, each value to its quantum.
         assert np.max(np.abs(joint[:, :8] - ref[ks])) <= QUANTUM_TOL
-    assert ks[-1] >= n_ref - 1                                   # streamed to the end
+    # Streamed to the end (matching takes the first sample of the final held still part).
+    assert np.max(np.abs(joint[-1, :8] - ref[-1])) <= QUANTUM_TOL
+    assert skips or ks[-1] >= n_ref - 1
     phi = joint[:, 8]
     n_stitch = expected_needle_turns(600.0, 1.2)
     assert abs(phi[0]) < 1e-6 and abs(phi[-1] - TWO_PI * n_stitch) < 1e-6
@@ -327,3 +330,83 @@ def test_bad_bus_file_is_one_line_exit_2_nothing_sent(tmp_path, text, line, fiel
     assert len(lines) == 1, err
     assert f"bus.yaml:{line}: {field}" in lines[0], lines[0]
     assert not (tmp_path / "x.log").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# 1b. cia402: drives from docs/drivers.md (canopen LocalNode + the docs' EDS)
+
+CIA_BUS = """\
+format: sewtwin-bus
+master: {protocol: cia402, node_id: 100, heartbeat_ms: 40}
+defaults: {heartbeat_ms: 40, host_loss: {reaction: fault, timeout_ms: 120}}
+nodes:
+  j1: {role: arm, index: 1, node_id: 21, sign: -1, zero_offset_rad: 0.3}
+  j2: {role: arm, index: 2, node_id: 12, counts_per_rad: 2.0e+6}
+  j3: {role: arm, index: 3, node_id: 13}
+  j4: {role: arm, index: 4, node_id: 14, encoder_counts_per_rev: 131072, gear_ratio: 50}
+  j5: {role: arm, index: 5, node_id: 15}
+  j6: {role: arm, index: 6, node_id: 16, sign: -1}
+  p1: {role: positioner, index: 1, node_id: 17}
+  p2: {role: positioner, index: 2, node_id: 18, zero_offset_rad: -0.2}
+  sh: {role: needle, node_id: 19, encoder_counts_per_rev: 16384, penetration_rad: 2.0}
+"""
+
+
+def test_cia402_drives_from_docs(tmp_path):
+    from _qa_cia402_drives import OE, SO, Cia402Drives
+
+    t, q, theta = write_trajectory(tmp_path / "traj.csv")
+    (tmp_path / "bus.yaml").write_text(CIA_BUS)
+    ids = [21, 12, 13, 14, 15, 16, 17, 18, 19]
+    sign = np.array([-1, 1, 1, 1, 1, -1, 1, 1, 1], float)
+    zero = np.array([0.3, 0, 0, 0, 0, 0, 0, -0.2, 0])
+    cpr = np.array([1e7, 2e6, 1e7, 131072 * 50 / TWO_PI, 1e7, 1e7, 1e7, 1e7, 16384 / TWO_PI])
+    j0 = np.concatenate([q[0], theta[0], [0.0]])
+    counts0 = np.round(sign * (j0 - zero) * cpr)
+    with Cia402Drives("qa-cia", ids, counts0, host_id=100) as drives:
+        rc, out, err = run_cli(["stream", str(tmp_path / "traj.csv"), "--bus",
+                                str(tmp_path / "bus.yaml"), "--interface", "virtual",
+                                "--channel", "qa-cia", "--no-progress", "--max-misses", "40",
+                                "--log", str(tmp_path / "c.log")])
+    assert rc == 0, out + err
+    # Bring-up, per drive, in the documented order and values.
+    for d in drives.drives:
+        w = [(i, s, b) for i, s, b in d.sdo_writes]
+        idx = [i for i, _, _ in w]
+        first = {k: idx.index(k) for k in (0x6060, 0x60C2, 0x1019, 0x1017, 0x1016, 0x6007)}
+        assert first[0x6060] < first[0x60C2] < first[0x1019] < first[0x1017]
+        val = {(i, s): b for i, s, b in w}
+        assert val[(0x6060, 0)] == bytes([8])
+        assert val[(0x60C2, 1)] == bytes([4]) and val[(0x60C2, 2)] == struct.pack("<b", -3)
+        n1006 = [b for i, s, b in w if i == 0x1006]
+        assert n1006[0] == struct.pack("<I", 0) and n1006[-1] == struct.pack("<I", 4000)
+        assert idx.index(0x1019) < len(idx) - 1 - idx[::-1].index(0x1006)
+        assert val[(0x1019, 0)] == bytes([240])
+        assert val[(0x1017, 0)] == struct.pack("<H", 40)
+        assert val[(0x1016, 1)] == struct.pack("<I", 100 << 16 | 120)
+        assert val[(0x6007, 0)] == struct.pack("<h", 1)             # reaction fault = 1
+        assert d.node.data_store[0x1400][2] == bytes([1])            # RPDO1 applied on SYNC
+        assert d.node.data_store[0x1800][2] == bytes([1])            # TPDO1 every SYNC
+        rmap = [struct.unpack("<I", d.node.data_store[0x1600][k])[0] for k in (1, 2)]
+        tmap = [struct.unpack("<I", d.node.data_store[0x1A00][k])[0] for k in (1, 2)]
+        assert rmap == [0x60400010, 0x607A0020] and tmap == [0x60410010, 0x60640020]
+        assert d.controlwords[:3] == [0x06, 0x07, 0x0F]              # shutdown, on, enable
+        assert d.state == SO                                          # disable operation at the end
+    hb = drives.host_heartbeats                       # 0x700 + master.node_id, state 0x05
+    assert len(hb) >= 10 and all(b == bytes([0x05]) for _, b in hb)
+    assert np.median(np.diff([ts for ts, _ in hb])) == pytest.approx(0.040, abs=0.005)
+    syncs = np.array(drives.sync_count)
+    assert syncs.min() >= 1 and syncs.max() <= 240
+    assert np.all(np.diff(syncs) % 240 == 1)          # its counter 1..240, +1 per SYNC sent
+    # Positions: q = sign * counts / counts_per_rad + zero, the PCHIP of the file.
+    n = min(len(d.applied) for d in drives.drives)
+    counts = np.array([d.applied[:n] for d in drives.drives]).T.astype(float)   # (n, 9)
+    joint = sign * counts / cpr + zero
+    grid = np.arange(len(t) * 20) / RATE_HZ
+    ref = PchipInterpolator(t, np.hstack([q, theta]), axis=0)(np.minimum(grid, t[-1]))
+    tol = float(np.max(0.5 / cpr[:8])) + 1e-9
+    ks = match_samples(joint[:, :8], t, ref, tol=tol)
+    # Streamed to the end (the file ends held still, so the end is its last value).
+    assert np.max(np.abs(joint[-1, :8] - ref[-1])) <= tol and len(ks) > 400
+    assert abs(joint[-1, 8] - TWO_PI * expected_needle_turns(600.0, 1.2)) <= 0.5 / cpr[8] + 1e-9
+    del OE
