@@ -69,6 +69,8 @@ class CameraIntrinsics:
     cov: np.ndarray | None = None
     n_points: int = 0
     s2_px2: float = float("nan")
+    #: (file, line) of ``image_size_px`` in the camera file it was read from, for errors.
+    size_at: tuple | None = field(default=None, compare=False, repr=False)
 
     @property
     def param_names(self) -> list[str]:
@@ -412,8 +414,9 @@ def load_intrinsics(path) -> CameraIntrinsics:
     views = d.get("views") or []
     if not isinstance(views, list):
         raise doc.error("views", "expected a list (informational per-view errors)")
+    size_at = (doc.file, doc.line("image_size_px")) if size is not None else None
     return CameraIntrinsics(K=K, dist=dist, size=size, rms_px=rms, per_view=list(views),
-                            cov=cov)
+                            cov=cov, size_at=size_at)
 
 
 def _load_covariance(doc, node, n_dist):

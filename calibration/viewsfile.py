@@ -67,7 +67,7 @@ class Session:
 
 def load_session(folder, layout: MarkerLayout, *, n_joints: int = 2, camera_matrix=None,
                  dist=None, image_size=None, joint_lower=None, joint_upper=None,
-                 progress: bool = False) -> Session:
+                 progress: bool = False, image_size_at=None) -> Session:
     """Read ``views.yaml`` and every image it lists in ``folder``, and detect the markers.
 
     views.yaml is checked whole before any image is read.
@@ -82,6 +82,9 @@ def load_session(folder, layout: MarkerLayout, *, n_joints: int = 2, camera_matr
         Intrinsics for the ChArUco interpolation.
     image_size : (int, int), optional
         Expected (width, height) px (from the intrinsics file).
+    image_size_at : (path, int or None), optional
+        Where ``image_size`` was read (the camera file and line): a mismatch is then a
+        ConfigError naming that field.
     joint_lower, joint_upper : (n_joints,) array_like, rad, optional
         The cell's positioner limits: an angle outside them is a ConfigError of its own.
     progress : bool
@@ -123,6 +126,11 @@ def load_session(folder, layout: MarkerLayout, *, n_joints: int = 2, camera_matr
         elif sz != size:
             raise CalibrationError(f"images of different sizes: {sz[0]}x{sz[1]} px here, "
                                    f"{size[0]}x{size[1]} px in {images[0].name}", file=path)
+        if image_size is not None and sz != tuple(image_size) and image_size_at is not None:
+            raise ConfigError(f"expected the images' size [{sz[0]}, {sz[1]}] ({path} is "
+                              f"{sz[0]}x{sz[1]} px), got [{image_size[0]}, {image_size[1]}]",
+                              file=image_size_at[0], line=image_size_at[1],
+                              field="image_size_px")
         if image_size is not None and sz != tuple(image_size):
             raise CalibrationError(f"image is {sz[0]}x{sz[1]} px but the intrinsics are for "
                                    f"{image_size[0]}x{image_size[1]} px", file=path)

@@ -12,6 +12,7 @@ import contextlib
 import csv
 import io
 import math
+import re
 import struct
 import sys
 from pathlib import Path
@@ -410,3 +411,159 @@ def test_cia402_drives_from_docs(tmp_path):
     assert np.max(np.abs(joint[-1, :8] - ref[-1])) <= tol and len(ks) > 400
     assert abs(joint[-1, 8] - TWO_PI * expected_needle_turns(600.0, 1.2)) <= 0.5 / cpr[8] + 1e-9
     del OE
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. calibrate: a camera file, a views.yaml and marker images written from docs/calibration.md
+
+CAL_K = np.array([[1000.0, 0.0, 641.3], [0.0, 1000.0, 478.9], [0.0, 0.0, 1.0]])
+CAL_SIZE = (1280, 960)
+
+
+@pytest.fixture(scope="module")
+def cal_session(tmp_path_factory):
+    """12 rendered views of the hat layout, fixed camera; (folder, truth T_world_temp)."""
+    import cv2
+    import yaml
+    from _qa_render import look_at, pose, render
+    from scipy.spatial.transform import Rotation
+
+    from sewtwin.cell import load_cell
+    from sewtwin.positioner import forward_kinematics
+
+    root = tmp_path_factory.mktemp("cal")
+    imgs = root / "imgs"
+    imgs.mkdir()
+    rng = np.random.default_rng(1234)
+    cell = load_cell(None)
+    layout = Path(sewtwin_root(), "calibration", "examples", "hat_markers.yaml")
+    lay = yaml.safe_load(layout.read_text())
+    boards = []
+    for b in lay["boards"]:
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, b["dictionary"]))
+        ids = np.arange(b["first_id"], b["first_id"] + b["squares"][0] * b["squares"][1] // 2)
+        cb = cv2.aruco.CharucoBoard(tuple(b["squares"]), b["square_m"], b["marker_m"], d, ids)
+        boards.append((cb, b["square_m"], pose(b["pose"]["position_m"],
+                                              b["pose"]["quaternion_xyzw"]), b["margin_m"]))
+    off = Rotation.from_euler("xyz", [0.5, -0.3, 0.8], degrees=True).as_quat()
+    truth = cell.T_world_temp @ pose([0.004, -0.003, 0.002], off)
+    dh, last = cell.positioner.dh, cell.positioner.T_last_pbase
+    centre = (truth @ forward_kinematics(dh, [0.0, 0.0], last))[:3, 3]
+    T_world_cam = look_at(centre + np.array([-0.35, 0.05, 0.45]), centre)
+    views = []
+    for k in range(12):
+        th = [2 * np.pi * k / 12 - np.pi, 0.4 * np.sin(k)]
+        T_world_pbase = truth @ forward_kinematics(dh, th, last)
+        img = render(CAL_K, CAL_SIZE, boards, np.linalg.inv(T_world_cam) @ T_world_pbase,
+                     s=2, rng=rng)
+        cv2.imwrite(str(imgs / f"view{k:02d}.png"), img)
+        views.append({"file": f"view{k:02d}.png", "theta_rad": [float(v) for v in th]})
+    q = Rotation.from_matrix(T_world_cam[:3, :3]).as_quat()
+    cam = {"T_world_cam": {"position_m": [float(v) for v in T_world_cam[:3, 3]],
+                           "quaternion_xyzw": [float(v) for v in q]}}
+    (imgs / "views.yaml").write_text(yaml.safe_dump({"camera": cam, "views": views},
+                                                    sort_keys=False))
+    (root / "camera.yaml").write_text(
+        "image_size_px: [1280, 960]\n"
+        "camera_matrix_px:\n"
+        "- [1000.0, 0.0, 641.3]\n- [0.0, 1000.0, 478.9]\n- [0.0, 0.0, 1.0]\n"
+        "dist_coeffs: none\n")
+    return root, truth
+
+
+def sewtwin_root():
+    import sewtwin.calibration
+
+    return Path(sewtwin.calibration.__file__).resolve().parent.parent
+
+
+def test_calibrate_own_images_recovers_truth_within_its_sigma(cal_session, tmp_path):
+    import yaml
+    from scipy.spatial.transform import Rotation
+
+    root, truth = cal_session
+    out = tmp_path / "result.yaml"
+    rc, stdout, err = run_cli(["calibrate", "--images", str(root / "imgs"), "--intrinsics",
+                               str(root / "camera.yaml"), "--out", str(out)])
+    assert rc == 0, stdout + err
+    res = yaml.safe_load(out.read_text())
+    p = np.array(res["T_world_temp"]["position_m"])
+    R_est = Rotation.from_quat(res["T_world_temp"]["quaternion_xyzw"])
+    # docs: covariance of [omega, v], T_true = (Exp(omega) R, t + v), omega about world axes.
+    omega = (Rotation.from_matrix(truth[:3, :3]) * R_est.inv()).as_rotvec()
+    v = truth[:3, 3] - p
+    x = np.concatenate([omega, v])
+    C = np.array(res["covariance_rad_m"])
+    sig = np.sqrt(np.diag(C))
+    assert np.all(np.abs(x) <= 3.5 * sig), (x / sig)
+    assert float(x @ np.linalg.solve(C, x)) < 22.5                # chi^2(6) at 99.9 %
+    assert np.max(np.abs(v)) < 5e-5 and np.degrees(np.max(np.abs(omega))) < 0.01
+    # The sigma block is the covariance's diagonal in mm and deg.
+    assert np.allclose(res["T_world_temp_sigma"]["position_mm"], 1e3 * sig[3:], rtol=1e-6)
+    assert np.allclose(res["T_world_temp_sigma"]["rotation_deg"], np.degrees(sig[:3]), rtol=1e-6)
+    assert res["mode"] == "fixed" and res["intrinsics_mode"] == "fixed"
+
+
+CAMERA_OK = ("image_size_px: [1280, 960]\ncamera_matrix_px:\n- [1000.0, 0.0, 641.3]\n"
+             "- [0.0, 1000.0, 478.9]\n- [0.0, 0.0, 1.0]\ndist_coeffs: none\n")
+BAD_CAMERA = [
+    (CAMERA_OK.replace("dist_coeffs: none\n", ""), "dist_coeffs"),
+    (CAMERA_OK.replace("none", "[0, 0, 0, 0, 0, 0]"), "dist_coeffs"),
+    (CAMERA_OK.replace("[1000.0, 0.0, 641.3]", "[.nan, 0.0, 641.3]"), "camera_matrix_px[0][0]"),
+    (CAMERA_OK.replace("- [0.0, 0.0, 1.0]\n", ""), "camera_matrix_px"),
+    (CAMERA_OK.replace("[1000.0, 0.0, 641.3]", "[-1000.0, 0.0, 641.3]"), "camera_matrix_px"),
+    (CAMERA_OK + "focal_mm: 8\n", "focal_mm"),
+    (CAMERA_OK.replace("[1280, 960]", "[1280, 720]"), "image_size_px"),
+    (CAMERA_OK.replace("none", "[0, 0, 0, 0, 0]") +
+     "covariance:\n  params: [fx, fy, cx, cy]\n  matrix: [[1, 0, 0, 0], [0, 1, 0, 0], "
+     "[0, 0, 1, 0], [0, 0, 0, 1]]\n", "covariance.params"),
+]
+
+
+@pytest.mark.parametrize("text, field", BAD_CAMERA)
+def test_bad_camera_file_is_one_line_exit_2(cal_session, tmp_path, text, field):
+    root, _ = cal_session
+    cam = tmp_path / "camera.yaml"
+    cam.write_text(text)
+    out = tmp_path / "result.yaml"
+    rc, stdout, err = run_cli(["calibrate", "--images", str(root / "imgs"), "--intrinsics",
+                               str(cam), "--out", str(out)])
+    assert rc == 2, stdout + err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert re.match(rf"sewtwin calibrate: error: {re.escape(str(cam))}:\d+: ", lines[0]), lines[0]
+    assert field in lines[0]
+    assert not out.exists()
+
+
+def _bad_image_folder(root, tmp_path, case):
+    import shutil
+
+    imgs = tmp_path / "imgs"
+    shutil.copytree(root / "imgs", imgs)
+    if case == "text":
+        (imgs / "view03.png").write_text("not an image\n")
+    elif case == "truncated":
+        data = (imgs / "view03.png").read_bytes()
+        (imgs / "view03.png").write_bytes(data[: len(data) // 3])
+    elif case == "missing":
+        (imgs / "view03.png").unlink()
+    elif case == "theta":
+        text = (imgs / "views.yaml").read_text()
+        (imgs / "views.yaml").write_text(text.replace("- -3.14159", "- -9.14159", 1))
+    return imgs
+
+
+@pytest.mark.parametrize("case", ["text", "truncated", "missing", "theta"])
+def test_bad_images_are_one_line_exit_2(cal_session, tmp_path, case):
+    root, _ = cal_session
+    imgs = _bad_image_folder(root, tmp_path, case)
+    out = tmp_path / "result.yaml"
+    rc, stdout, err = run_cli(["calibrate", "--images", str(imgs), "--intrinsics",
+                               str(root / "camera.yaml"), "--out", str(out)])
+    assert rc == 2, stdout + err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sewtwin calibrate: error: "), err
+    assert ("view03.png" in lines[0]) if case != "theta" else ("views[0]" in lines[0])
+    assert "Traceback" not in err
+    assert not out.exists()

@@ -257,7 +257,8 @@ def _run_solve(args) -> int:
     cam = CameraModel(intr.K, intr.dist, intr.size, intr.cov)
     sess = load_session(args.images, layout, n_joints=pos.n_joints, camera_matrix=intr.K,
                         dist=intr.dist if len(intr.dist) else None, image_size=intr.size,
-                        joint_lower=pos.lower, joint_upper=pos.upper, progress=True)
+                        joint_lower=pos.lower, joint_upper=pos.upper, progress=True,
+                        image_size_at=intr.size_at)
     if sess.unlisted:
         more = f" and {len(sess.unlisted) - 5} more" if len(sess.unlisted) > 5 else ""
         print(f"note: {len(sess.unlisted)} image(s) in {args.images} are not listed in "

@@ -1,0 +1,46 @@
+"""Marker images written from docs/calibration.md alone, for the contract tests.
+
+Each ChArUco board of a layout is OpenCV's own board image (``CharucoBoard.generateImage``,
+0.1 mm texels), warped by its exact homography ``K [r1 r2 t]`` (a pinhole without
+distortion) into an s-times supersampled canvas (pixel centres kept: canvas = s * image +
+(s - 1) / 2), then ``INTER_AREA`` to the sensor, a Gaussian blur and grey noise.
+"""
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation as R
+
+def pose(position, quat):
+    """4 x 4 transform from a position (m) and a scalar-last quaternion."""
+    T = np.eye(4); T[:3, :3] = R.from_quat(quat).as_matrix(); T[:3, 3] = position; return T
+
+def look_at(eye, target, up=(0, 0, 1)):
+    """T_world_cam of an OpenCV camera (z forward, y down the image) at eye aimed at target."""
+    z = np.asarray(target, float) - eye; z /= np.linalg.norm(z)
+    x = np.cross(z, up); x /= np.linalg.norm(x); y = np.cross(z, x)
+    T = np.eye(4); T[:3, :3] = np.column_stack([x, y, z]); T[:3, 3] = eye; return T
+
+def render(K, size, boards, T_cam_pbase, s=3, ppm=10000, rng=None, noise=2.0, blur=0.5):
+    """One grey image (h, w) uint8.
+
+    K : (3, 3) px; size : (w, h) px; boards : list of (CharucoBoard, square_m,
+    T_pbase_board (4, 4), margin_m); T_cam_pbase : (4, 4) m; ppm : texels per metre.
+    """
+    w, h = size
+    canvas = np.full((h * s, w * s), 150.0)
+    A = np.array([[s, 0, (s - 1) / 2], [0, s, (s - 1) / 2], [0, 0, 1.0]])
+    for board, sq, T_pb, margin in boards:
+        cols, rows = board.getChessboardSize()
+        mpx = int(round(margin * ppm))
+        tex = board.generateImage((int(round(cols * sq * ppm)) + 2 * mpx, int(round(rows * sq * ppm)) + 2 * mpx), marginSize=mpx)
+        B = np.array([[1 / ppm, 0, (0.5 - mpx) / ppm], [0, 1 / ppm, (0.5 - mpx) / ppm], [0, 0, 1.0]])
+        T = T_cam_pbase @ T_pb
+        H = A @ K @ np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]]) @ B
+        warped = cv2.warpPerspective(tex.astype(np.float32), H, (w * s, h * s), flags=cv2.INTER_LINEAR)
+        mask = cv2.warpPerspective(np.ones_like(tex, np.float32), H, (w * s, h * s), flags=cv2.INTER_LINEAR)
+        canvas = canvas * (1 - mask) + warped
+    img = cv2.resize(canvas, (w, h), interpolation=cv2.INTER_AREA)
+    if blur:
+        img = cv2.GaussianBlur(img, (0, 0), blur)
+    if rng is not None:
+        img = img + rng.normal(0, noise, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
