@@ -567,3 +567,179 @@ def test_bad_images_are_one_line_exit_2(cal_session, tmp_path, case):
     assert ("view03.png" in lines[0]) if case != "theta" else ("views[0]" in lines[0])
     assert "Traceback" not in err
     assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. cells written from README's cell-file table alone: a mesh template (STL in mm), seams on
+#    its surface with both kinds of key poses, a turning positioner, a second arm's URDF
+
+DRUM_CELL = """\
+name: drum
+arm:
+  urdf: {urdf}
+  base: {{position_m: [0, 0, 0], quaternion_xyzw: [0, 0, 0, 1]}}
+  flange_link: {flange}
+  tool: {{position_m: [0, 0, 0.2], quaternion_xyzw: [0, 0, 0, 1]}}
+  home_rad: {home}
+positioner:
+  dh:
+    - {{alpha_rad: -pi/2, a_m: 0.0, d_m: 0.1, theta_offset_rad: 0.0}}
+    - {{alpha_rad: pi/2, a_m: 0.0, d_m: 0.0, theta_offset_rad: 0.0}}
+  pbase: {{position_m: [0, 0, 0], quaternion_xyzw: [0, 0, 0, 1]}}
+  lower_rad: [-6.5, -1.75]
+  upper_rad: [6.5, 1.75]
+  max_velocity_rad_per_s: [1.0, 1.0]
+T_world_temp: {{position_m: {temp}, quaternion_xyzw: [0, 0, 0, 1]}}
+template: {{kind: mesh, mesh: drum_mm.stl, unit: mm}}
+process:
+  sampling_time_s: 0.1
+  stitch_length_m: 0.003
+  feed_m_per_s: 0.04
+  nurbs_degree: 3
+  fit: interpolate
+  parametrization: chord
+  feed_method: exact
+  orientation: spline
+  transition_speed_m_per_s: 0.05
+segments:
+  - name: top
+    kind: sew
+    on_surface: true
+    positioner: {{hold_rad: [0, 0]}}
+    points_m:
+      - [0.05, 0.0, 0.1005]
+      - [0.035, 0.035, 0.0995]
+      - [0.0, 0.05, 0.1]
+      - [-0.035, 0.035, 0.1]
+      - [-0.05, 0.0, 0.1]
+    key_poses: {{every_m: 0.03}}
+  - name: over
+    kind: transition
+    positioner: {{hold_rad: previous}}
+    lift_m: 0.01
+  - name: back
+    kind: sew
+    on_surface: true
+    positioner: {{velocity: {{start_rad: previous, rate_rad_per_s: [0.2, 0]}}}}
+    points_m:
+      - [-0.03, -0.02, 0.1]
+      - [0.0, -0.03, 0.1]
+      - [0.03, -0.02, 0.1]
+      - [0.045, 0.0, 0.1]
+    key_poses:
+      - {{point: 0, label: start, normal: [0, 0, 1]}}
+      - {{point: 3}}
+"""
+
+ARMS = {
+    "builtin": dict(urdf="builtin:sewtwin_arm.urdf", flange="flange",
+                    home="[-0.4, 0.7, -0.5, 0.0, 1.4, 2.7]", temp="[0.70, -0.30, 0.25]"),
+    "xarm6": dict(urdf="pybullet_data:xarm/xarm6_robot.urdf", flange="link6",
+                  home="[0.0, -0.3, -0.6, 0.0, 0.9, 0.0]", temp="[0.45, -0.10, 0.0]"),
+}
+
+
+def _drum_cell(folder, arm):
+    import trimesh
+
+    mesh = trimesh.creation.cylinder(radius=80.0, height=100.0, sections=128)
+    mesh.apply_translation([0.0, 0.0, 50.0])        # mm: the drum stands on pbase z = 0
+    mesh.export(folder / "drum_mm.stl")
+    cell = folder / f"drum_{arm}.yaml"
+    cell.write_text(DRUM_CELL.format(**ARMS[arm]))
+    return cell
+
+
+def _read_csv(path):
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    cols = {k: [r[k] for r in rows] for k in rows[0]}
+    num = {k: np.array(v, dtype=float) for k, v in cols.items() if k != "segment"}
+    return num, np.array(cols["segment"])
+
+
+@pytest.mark.parametrize("arm", ["builtin", "xarm6"])
+def test_cell_from_readme_table_plans_on_the_mesh(tmp_path, arm):
+    from scipy.spatial.transform import Rotation
+
+    from sewtwin.positioner import forward_kinematics
+
+    cell = _drum_cell(tmp_path, arm)
+    out = tmp_path / "plan.csv"
+    rc, stdout, err = run_cli(["plan", str(cell), "--joints", "--out", str(out)])
+    assert rc == 0, stdout + err
+    c, seg = _read_csv(out)
+    sew = c["sewing"] == 1
+    assert set(seg[sew]) == {"top", "back"} and set(seg[~sew]) == {"over"}
+    # On the drum's top face (z = 0.1 m; points given 0.5 mm off), needle Z = -normal.
+    assert np.max(np.abs(c["pz"][sew] - 0.1)) <= 2e-5
+    Rp = Rotation.from_quat(np.column_stack([c["pqx"], c["pqy"], c["pqz"], c["pqw"]]))
+    z = Rp.apply([0.0, 0.0, 1.0])
+    assert np.degrees(np.max(np.arccos(np.clip(-z[sew, 2], -1, 1)))) < 0.01
+    # Constant feed V = 0.04 m/s relative to the template: each sewing step is V T long
+    # (a chord of a curve of radius ~5 cm is shorter than its arc by (V T / r)^2 / 24, 3e-4).
+    for name in ("top", "back"):
+        p = np.column_stack([c["px"], c["py"], c["pz"]])[seg == name]
+        step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        assert np.allclose(step[:-1], 0.04 * 0.1, rtol=1e-3), (name, step.min(), step.max())
+        assert step[-1] <= 0.04 * 0.1 * (1 + 1e-3)          # the remainder step
+    # Positioner: hold [0, 0] on top and through the transition, then 0.2 rad/s on 'back'.
+    assert np.all(c["theta1"][seg == "top"] == 0.0) and np.all(c["theta2"] == 0.0)
+    tb, thb = c["t"][seg == "back"], c["theta1"][seg == "back"]
+    assert np.allclose(np.diff(thb) / np.diff(tb), 0.2, rtol=1e-9)
+    # eq. 18: x = T_world_temp FK(theta) T_last_pbase p, world orientation likewise.
+    T_wt = np.eye(4)
+    T_wt[:3, 3] = [float(v) for v in ARMS[arm]["temp"].strip("[]").split(",")]
+    dh = np.array([[-np.pi / 2, 0.0, 0.1, 0.0], [np.pi / 2, 0.0, 0.0, 0.0]])
+    T = T_wt @ forward_kinematics(dh, np.column_stack([c["theta1"], c["theta2"]]))
+    p_h = np.column_stack([c["px"], c["py"], c["pz"], np.ones(len(c["t"]))])
+    x = np.einsum("nij,nj->ni", T, p_h)[:, :3]
+    assert np.max(np.abs(x - np.column_stack([c["x"], c["y"], c["z"]]))) < 1e-12
+    Rw = Rotation.from_quat(np.column_stack([c["qx"], c["qy"], c["qz"], c["qw"]]))
+    d = (Rotation.from_matrix(T[:, :3, :3]) * Rp * Rw.inv()).magnitude()
+    assert np.max(d) < 1e-9
+    # The arm's joints reach the world pose: pybullet's own FK of q (float32 inside).
+    _check_fk_pybullet(cell, arm, c)
+
+
+def _check_fk_pybullet(cell_path, arm, c):
+    import pybullet as pb
+    import pybullet_data
+    from scipy.spatial.transform import Rotation
+
+    urdf = (Path(sewtwin_root()) / "urdf" / "sewtwin_arm.urdf" if arm == "builtin"
+            else Path(pybullet_data.getDataPath()) / "xarm" / "xarm6_robot.urdf")
+    flange = ARMS[arm]["flange"]
+    cid = pb.connect(pb.DIRECT)
+    try:
+        rid = pb.loadURDF(str(urdf), useFixedBase=True, physicsClientId=cid)
+        joints, link = [], None
+        for j in range(pb.getNumJoints(rid, physicsClientId=cid)):
+            info = pb.getJointInfo(rid, j, physicsClientId=cid)
+            if info[2] != pb.JOINT_FIXED:
+                joints.append(j)
+            if info[12].decode() == flange:
+                link = j
+        qcols = np.column_stack([c[f"q{i + 1}"] for i in range(len(joints))])
+        worst = 0.0
+        for k in range(0, len(qcols), 6):
+            for j, v in zip(joints, qcols[k]):
+                pb.resetJointState(rid, j, v, physicsClientId=cid)
+            st = pb.getLinkState(rid, link, computeForwardKinematics=True, physicsClientId=cid)
+            R_f = Rotation.from_quat(st[5])
+            tip = np.array(st[4]) + R_f.apply([0.0, 0.0, 0.2])      # T_flange_needle
+            worst = max(worst, float(np.linalg.norm(tip - [c["x"][k], c["y"][k], c["z"][k]])))
+        assert worst < 1e-5, worst
+    finally:
+        pb.disconnect(cid)
+
+
+def test_cell_from_readme_table_checks_reach(tmp_path):
+    cell = _drum_cell(tmp_path, "xarm6")
+    rc, stdout, err = run_cli(["check", str(cell)])
+    assert rc == 0, stdout + err
+    far = tmp_path / "far.yaml"
+    far.write_text(cell.read_text().replace("[0.45, -0.10, 0.0]", "[1.6, -0.10, 0.0]"))
+    rc, stdout, err = run_cli(["check", str(far)])
+    assert rc == 1, stdout + err
+    assert "reach" in (stdout + err).lower()
