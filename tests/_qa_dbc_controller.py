@@ -69,6 +69,7 @@ class DbcController:
         self.last_ack = 0
         self.period_s = 0.004
         self.buffer_depth = 0
+        self.fd = False
         self.divider_count = 0
         self.status_period_s = status_period_s
         # misbehave: "estop" (ESTOP frame, state ESTOP), "silent" (heartbeat stops),
@@ -98,8 +99,9 @@ class DbcController:
         msg = self.db.get_message_by_name(name)
         data = bytearray(msg.encode({**signals, "CRC": 0}, strict=False))
         data[-1] = crc8(msg.frame_id, bytes(data[:-1]))
+        fd = len(data) > 8
         self.bus.send(can.Message(arbitration_id=msg.frame_id, data=bytes(data),
-                                  is_extended_id=False))
+                                  is_extended_id=False, is_fd=fd, bitrate_switch=fd))
 
     def _cmd_frames(self) -> list[int]:
         n = self.n_axes
@@ -117,6 +119,12 @@ class DbcController:
 
     def _send_feedback(self) -> None:
         self.fb_counter = (self.fb_counter + 1) % 16
+        if self.fd:
+            sig = {"COUNTER": self.fb_counter, "ACK": self.last_ack}
+            for j in range(9):
+                sig[f"Q{j + 1}_ACT"] = self.actual[j] if j < self.n_axes else 0.0
+            self._send("JOINT_FB_FD", sig)
+            return
         for fid in self._cmd_frames():
             k = fid - 0x100
             msg = self.db.get_message_by_frame_id(0x180 + k)
@@ -154,6 +162,7 @@ class DbcController:
             self.rec.order.append(("host_control", now))
             self.period_s = sig["PERIOD_US"] * 1e-6 or self.period_s
             self.buffer_depth = int(sig["BUFFER_DEPTH"])
+            self.fd = bool(sig["FD"])
             if sig["COMMAND"] == 3 and self.state in (FAULT, ESTOP, HOLDING):
                 self.fault = FAULT_NONE
                 self._set_state(READY)
@@ -170,7 +179,9 @@ class DbcController:
             else:
                 self._set_state(HOLDING)
             return
-        if msg.name.startswith("JOINT_CMD_") and msg.name != "JOINT_CMD_FD":
+        if msg.name == "JOINT_CMD_FD" and self.fd:
+            self._on_fd_command(fid, sig, now)
+        elif msg.name.startswith("JOINT_CMD_") and msg.name != "JOINT_CMD_FD" and not self.fd:
             self._on_command(fid, sig, now)
 
     def _on_command(self, fid: int, sig: dict, now: float) -> None:
@@ -196,9 +207,24 @@ class DbcController:
             self._fault(FAULT_E2E)
             return
         flat = [v for s in sets for v in s[2]][: self.n_axes]
-        if self.n_axes == 9:
-            flat = [v for s in sets[:4] for v in s[2]] + sets[4][2]
-        entry = (counter, sets[0][1], flat)
+        self._accept((counter, sets[0][1], flat), now)
+
+    def _on_fd_command(self, fid: int, sig: dict, now: float) -> None:
+        """CAN FD layout: every slot of one sample in JOINT_CMD_FD (a set in one frame)."""
+        counter = int(sig["COUNTER"])
+        prev = self._last_counter.get(fid)
+        if prev is not None and counter != (prev + 1) % 16:
+            self.rec.e2e_errors.append(("counter", fid, prev, counter))
+            self._fault(FAULT_E2E)
+            return
+        self._last_counter[fid] = counter
+        if self.rec.first_command_at is None:
+            self.rec.first_command_at = now
+            self.rec.order.append(("command", now))
+        values = [sig[f"Q{j + 1}"] for j in range(self.n_axes)]
+        self._accept((counter, int(sig["MODE"]), values), now)
+
+    def _accept(self, entry, now: float) -> None:
         if self.state not in (READY, TRACKING):
             self.rec.ignored += 1
             return

@@ -743,3 +743,39 @@ def test_cell_from_readme_table_checks_reach(tmp_path):
     rc, stdout, err = run_cli(["check", str(far)])
     assert rc == 1, stdout + err
     assert "reach" in (stdout + err).lower()
+
+
+def test_dbc_fd_layout_at_1khz(tmp_path):
+    """--fd: one 32-byte JOINT_CMD_FD per sample each way; nine axes at 1 kHz (docs table)."""
+    t, q, theta = write_trajectory(tmp_path / "traj.csv", duration=1.0, seam=(0.3, 0.7))
+    initial = list(q[0]) + list(theta[0]) + [0.0]
+    rc, out, err, ctrl = stream_to("qa-dbc-fd", initial,
+                                   [str(tmp_path / "traj.csv"), "--fd", "--rate", "1000",
+                                    "--log", str(tmp_path / "fd.log")])
+    assert rc == 0, out + err
+    hc = ctrl.rec.host_control[0]
+    assert hc["FD"] == 1 and hc["PERIOD_US"] == 1000 and hc["BUFFER_DEPTH"] == 127
+    assert ctrl.rec.e2e_errors == []
+    dev = np.array([e[2] for e in ctrl.rec.applied])
+    grid = np.arange(len(dev)) / 1000.0
+    ref = PchipInterpolator(t, np.hstack([q, theta]), axis=0)(np.minimum(grid, t[-1]))
+    assert np.max(np.abs(dev[:, :8] - ref)) <= QUANTUM_TOL
+    assert grid[-1] >= t[-1] - 1e-9
+    n = expected_needle_turns(600.0, 0.4)
+    assert abs(dev[-1, 8] - TWO_PI * n) < 1e-6
+    sent = [m for m in can.LogReader(str(tmp_path / "fd.log")) if not m.is_rx]
+    cmd = [m for m in sent if m.arbitration_id == 0x108]
+    assert len(cmd) == len(dev) and all(m.is_fd and m.bitrate_switch and len(m.data) == 32
+                                        for m in cmd)
+    assert not any(0x100 <= m.arbitration_id <= 0x104 for m in sent)
+
+
+def test_dbc_divider_not_known_to_controller(tmp_path):
+    """HOST_CONTROL carries no feedback divider: a controller answering every set still works."""
+    t, q, theta = write_trajectory(tmp_path / "traj.csv", duration=1.0, seam=(0.3, 0.7))
+    initial = list(q[0]) + list(theta[0]) + [0.0]
+    rc, out, err, ctrl = stream_to("qa-dbc-div", initial,
+                                   [str(tmp_path / "traj.csv"), "--feedback-divider", "2",
+                                    "--log", str(tmp_path / "d.log")])
+    assert rc == 0, out + err
+    assert ctrl.rec.e2e_errors == [] and ctrl.rec.stops == [0]
