@@ -311,6 +311,16 @@ class _Fault(Exception):
         self.detail = detail
 
 
+def _first_per_axis(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(sample, axis) of each axis's first True in ``mask`` (m, k), first in time first.
+
+    An axis out of its frame is so for a stretch of samples: one line per axis says more
+    than five neighbouring samples of the same axis.
+    """
+    firsts = [(int(np.argmax(mask[:, j])), j) for j in range(mask.shape[1]) if mask[:, j].any()]
+    return sorted(firsts)
+
+
 class Streamer:
     """Streams a :class:`CommandPlan` through a protocol on an open bus.
 
@@ -425,10 +435,11 @@ class Streamer:
         for j, fn in (exact or {}).items():
             outside[:, j] = False
         if outside.any():
-            i, j = np.argwhere(outside)[0]
-            raise SafetyError(f"refused before the first frame: {lim.names[j]} sample {i} "
-                              f"(t={t[i]:.6g} s): position {values[i, j]:.6g} {lim.units[j]} "
-                              f"outside [{lim.lower[j]:.6g}, {lim.upper[j]:.6g}]")
+            # The first five, first in time, as check_limits lists them (docs/drivers.md).
+            bad = [f"{lim.names[j]} sample {i} (t={t[i]:.6g} s): position {values[i, j]:.6g} "
+                   f"{lim.units[j]} outside [{lim.lower[j]:.6g}, {lim.upper[j]:.6g}]"
+                   for i, j in np.argwhere(outside)[:5]]
+            raise SafetyError("refused before the first frame: " + "; ".join(bad))
         t = t[0] + (t - t[0]) * time_scale
         period = self.config.period
         speed = None
@@ -445,11 +456,11 @@ class Streamer:
         lo, hi = self.protocol.value_range()
         out = (q < lo) | (q > hi)
         if out.any():
-            i, j = np.argwhere(out)[0]
-            name = self.protocol.axis_names()[j]
-            raise SafetyError(f"refused before the first frame: {name} sample {i} = "
-                              f"{q[i, j]:.6g} does not fit the {self.protocol.name} frame "
-                              f"([{lo[j]:.6g}, {hi[j]:.6g}] after sign and zero offset)")
+            names = self.protocol.axis_names()
+            bad = [f"{names[j]} sample {i} = {q[i, j]:.6g} does not fit the "
+                   f"{self.protocol.name} frame ([{lo[j]:.6g}, {hi[j]:.6g}] after sign and "
+                   f"zero offset)" for i, j in _first_per_axis(out)[:5]]
+            raise SafetyError("refused before the first frame: " + "; ".join(bad))
         load = self.bus_load()
         if load > self.config.max_bus_load:
             raise SafetyError(self._load_refusal(load))

@@ -8,6 +8,8 @@ python-can's virtual bus. A perfect follower: the actual position is the applied
 from __future__ import annotations
 
 import math
+import os
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -78,6 +80,7 @@ class DbcController:
         self.at = at
         self._silent = False
         self._no_status = False
+        self._signalled = False
         self.rec = Record()
         self._pending: dict[int, tuple[int, int, list]] = {}
         self._last_counter: dict[int, int] = {}
@@ -251,6 +254,10 @@ class DbcController:
                 self._silent = True
             elif self.misbehave == "no-status":
                 self._no_status = True
+            elif self.misbehave == "sigint" and not self._silent and not self._signalled:
+                # The user's Ctrl-C, while the stream certainly runs.
+                self._signalled = True
+                os.kill(os.getpid(), signal.SIGINT)
             elif self.misbehave == "estop" and self.state != ESTOP:
                 self._send("ESTOP", {"SOURCE": 1, "COUNTER": 0})
                 self._set_state(ESTOP)

@@ -348,7 +348,10 @@ def test_cli_logs_every_frame_toward_a_real_controller_without_being_asked(
     assert code == 2  # nobody answers on this bus: a timeout during bring-up
     logs = list(tmp_path.glob("sewtwin-stream-*.log"))
     assert len(logs) == 1
-    assert f"log           {logs[0].name}" in capsys.readouterr().err
+    # The note is on stdout: stderr is the one error line of the refused bring-up.
+    cap = capsys.readouterr()
+    assert f"log           {logs[0].name}" in cap.out
+    assert len(cap.err.strip().splitlines()) == 1
     sent = [m for m in can.LogReader(str(logs[0])) if not m.is_rx]
     assert heard and [(m.arbitration_id, bytes(m.data)) for m in sent] == \
         [(m.arbitration_id, bytes(m.data)) for m in heard]

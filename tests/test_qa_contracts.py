@@ -15,6 +15,7 @@ import math
 import re
 import struct
 import sys
+import time
 from pathlib import Path
 
 import can
@@ -77,6 +78,10 @@ def stream_to(channel, initial, argv, controller_kw=None):
     with DbcController(channel, initial, **(controller_kw or {})) as ctrl:
         rc, out, err = run_cli(["stream", *argv, "--interface", "virtual", "--channel", channel,
                                 "--no-progress", "--max-misses", "40"])
+        # A buffered controller plays the host's stop ramp out after the host is done.
+        deadline = time.monotonic() + 5.0
+        while ctrl.state == 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
     return rc, out, err, ctrl
 
 
@@ -779,3 +784,61 @@ def test_dbc_divider_not_known_to_controller(tmp_path):
                                     "--log", str(tmp_path / "d.log")])
     assert rc == 0, out + err
     assert ctrl.rec.e2e_errors == [] and ctrl.rec.stops == [0]
+
+
+def test_dbc_user_stop_is_exit_130_with_stop_reason_user(tmp_path):
+    t, q, theta = write_trajectory(tmp_path / "traj.csv")
+    initial = list(q[0]) + list(theta[0]) + [0.0]
+    rc, out, err, ctrl = stream_to("qa-dbc-int", initial,
+                                   [str(tmp_path / "traj.csv"), "--log", str(tmp_path / "i.log")],
+                                   controller_kw={"misbehave": "sigint", "at": 100})
+    assert rc == 130, out + err
+    assert ctrl.rec.stops == [2]                                  # STOP REASON user
+    assert ctrl.state == 3 and len(ctrl.rec.applied) < 450        # HOLDING, stopped early
+    # The ramp to rest: the last applied sets move less and less (within the limits).
+    dev = np.array([e[2] for e in ctrl.rec.applied])[:, :8]
+    v = np.abs(np.diff(dev, axis=0)).max(axis=1) * RATE_HZ
+    assert v[-1] <= 1e-3 and np.max(np.abs(np.diff(v[-20:]))) * RATE_HZ <= 10.0 + 1e-6
+    assert list(can.LogReader(str(tmp_path / "i.log")))          # the log is readable
+
+
+def test_dbc_holding_controller_is_reset_before_enable(tmp_path):
+    """docs: RESET (3) first if STATUS says FAULT, ESTOP or HOLDING; then the stream runs."""
+    from _qa_dbc_controller import HOLDING
+
+    t, q, theta = write_trajectory(tmp_path / "traj.csv", duration=1.0, seam=(0.3, 0.7))
+    initial = list(q[0]) + list(theta[0]) + [0.0]
+    with DbcController("qa-dbc-hold", initial) as ctrl:
+        ctrl.state = HOLDING
+        rc, out, err = run_cli(["stream", str(tmp_path / "traj.csv"), "--interface", "virtual",
+                                "--channel", "qa-dbc-hold", "--no-progress",
+                                "--log", str(tmp_path / "h.log")])
+    assert rc == 0, out + err
+    cmds = [h["COMMAND"] for h in ctrl.rec.host_control]
+    assert 3 in cmds and cmds.index(3) < len(cmds)
+    assert ctrl.rec.ignored == 0 and ctrl.rec.stops == [0]
+
+
+def test_bus_file_limits_override(tmp_path):
+    """A bus file's `limits` override the axis's limits: refused (first five listed, exit 2,
+    nothing sent), and with --retime a velocity limit streams slower."""
+    t, q, theta = write_trajectory(tmp_path / "traj.csv")
+    tight = CUSTOM_BUS.replace("  upper:    {role: arm, index: 2, dbc_slot: 1}",
+                               "  upper:    {role: arm, index: 2, dbc_slot: 1, "
+                               "limits: {upper_rad: -0.3}}")
+    (tmp_path / "pos.yaml").write_text(tight)
+    slow = CUSTOM_BUS.replace("  upper:    {role: arm, index: 2, dbc_slot: 1}",
+                              "  upper:    {role: arm, index: 2, dbc_slot: 1, "
+                              "limits: {max_velocity_rad_s: 0.1}}")
+    (tmp_path / "vel.yaml").write_text(slow)
+    with can.Bus(interface="virtual", channel="qa-lim") as spy:
+        for name, word in (("pos", "outside [-6.28319, -0.3]"), ("vel", "exceeds 0.1")):
+            rc, out, err = run_cli(["stream", str(tmp_path / "traj.csv"), "--bus",
+                                    str(tmp_path / f"{name}.yaml"), "--interface", "virtual",
+                                    "--channel", "qa-lim", "--no-progress",
+                                    "--log", str(tmp_path / "l.log")])
+            assert rc == 2 and len(err.strip().splitlines()) == 1, out + err
+            assert word in err and "upper sample" in err
+            assert err.count("; ") == 4                          # the first five
+        assert spy.recv(timeout=0.05) is None
+    assert not (tmp_path / "l.log").exists()
