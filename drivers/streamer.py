@@ -717,9 +717,12 @@ class Streamer:
                                                 f"{fb.velocities[j]:.4g} rad/s exceeds "
                                                 f"{self.limits.velocity[j]:.4g}")
         # Following error against the commands around the acknowledged one (a drive may lag
-        # its command by a tick or two).
+        # its command by a tick or two). Buffered, the acknowledgement is STREAM_STATUS, sent
+        # after its feedback set: a drain that ends between the two holds a feedback set one
+        # ahead of the last PLAYED read (seen on a loaded host: the needle 0.25 rad "off").
+        ahead = 1 if K else 0
         near = [v for seq, _, v in self._sent_hist
-                if self._last_acked_seq - 2 <= seq <= self._last_acked_seq]
+                if self._last_acked_seq - 2 <= seq <= self._last_acked_seq + ahead]
         if near:
             errs = [float(np.max(np.abs(act - v[:n]))) for v in near]
             err = min(errs)

@@ -21,11 +21,20 @@ REMOTE = 0x0200
 
 
 class Drive:
-    def __init__(self, network, node_id: int, counts: int):
+    def __init__(self, network, node_id: int, counts: int, start_state: int = SOD,
+                 mode_display: int | None = None, abort: dict | None = None,
+                 events: dict | None = None):
+        """start_state: statusword state at power-up; mode_display: what 0x6061 reads
+        (default the mode set); abort: {index: SDO abort code} for writes; events:
+        {sync number: ("emcy", code, register) | ("fault",) | ("silent",)}."""
+        self.start_state = start_state
+        self.mode_display = mode_display
+        self.abort = abort or {}
+        self.events = events or {}
         self.node = canopen.LocalNode(node_id, str(EDS))
         self.id = node_id
         self.network = network
-        self.state = SOD
+        self.state = start_state
         self.position = int(counts)
         self.target = int(counts)
         self.mode = 0
@@ -46,10 +55,12 @@ class Drive:
         if index == 0x6064:
             return self.position
         if index == 0x6061:
-            return self.mode
+            return self.mode if self.mode_display is None else self.mode_display
         return None
 
     def _write(self, index, subindex, od, data):
+        if index in self.abort:
+            raise canopen.SdoAbortedError(self.abort[index])
         self.sdo_writes.append((index, subindex, bytes(data)))
         if index == 0x6040:
             self._controlword(struct.unpack("<H", data)[0])
@@ -97,6 +108,15 @@ class Drive:
         if self.state == OE:
             self.position = self.target
             self.applied.append(self.position)
+        ev = self.events.get(len(self.applied)) if self.state == OE else None
+        if ev is not None:
+            del self.events[len(self.applied)]
+            if ev[0] == "emcy":
+                self.node.emcy.send(ev[1], ev[2])
+            elif ev[0] == "fault":
+                self.state = FAULT
+            elif ev[0] == "silent":
+                self.node.nmt.stop_heartbeat()
         ttype = self.node.data_store.get(0x1800, {}).get(2)
         divider = ttype[0] if ttype else 1
         if 1 <= divider <= 240 and self.syncs % divider == 0:
@@ -107,10 +127,13 @@ class Drive:
 class Cia402Drives:
     """Drives on one python-can virtual channel; ``counts`` the initial device positions."""
 
-    def __init__(self, channel: str, node_ids, counts, host_id: int = 127):
+    def __init__(self, channel: str, node_ids, counts, host_id: int = 127, per_drive=None):
+        """per_drive: {node id: Drive keyword arguments} (faults, start states)."""
         self.network = canopen.Network()
         self.network.connect(interface="virtual", channel=channel)
-        self.drives = [Drive(self.network, i, c) for i, c in zip(node_ids, counts)]
+        per_drive = per_drive or {}
+        self.drives = [Drive(self.network, i, c, **per_drive.get(i, {}))
+                       for i, c in zip(node_ids, counts)]
         self.sync_count: list[int] = []
         self.network.subscribe(0x080, self._on_sync)
         self.host_heartbeats: list[tuple[float, bytes]] = []

@@ -81,6 +81,7 @@ class DbcController:
         self._silent = False
         self._no_status = False
         self._signalled = False
+        self._held_status = None
         self.rec = Record()
         self._pending: dict[int, tuple[int, int, list]] = {}
         self._last_counter: dict[int, int] = {}
@@ -268,9 +269,15 @@ class DbcController:
         if self.divider_count % divider == 0:
             self._send_feedback()
             if self.buffer_depth:
-                self._send("STREAM_STATUS", {"PLAYED": played % 65536, "LEVEL": len(self._buffer),
-                                             "UNDERRUNS": self._underruns % 256,
-                                             "COUNTER": self.fb_counter})
+                status = {"PLAYED": played % 65536, "LEVEL": len(self._buffer),
+                          "UNDERRUNS": self._underruns % 256, "COUNTER": self.fb_counter}
+                if self.misbehave == "late-stream-status":
+                    # Each STREAM_STATUS one set late (after the next feedback set): what a
+                    # host sees when its drain ends between a feedback set and its status.
+                    status, self._held_status = self._held_status, status
+                    if status is None:
+                        return
+                self._send("STREAM_STATUS", status)
 
     def _tick(self, now: float) -> None:
         while self._playing and self._next_tick is not None and now >= self._next_tick:
@@ -282,10 +289,19 @@ class DbcController:
                 self._after_apply(played=number)
             else:
                 if self._draining:
+                    if self._held_status is not None:
+                        self._send("STREAM_STATUS", self._held_status)
+                        self._held_status = None
                     self._playing = False
                     self._draining = False
                     self._set_state(HOLDING)
                     return
+                if self._held_status is not None:          # late by a tick at most
+                    self._send_feedback()                      # a status follows a set
+                    self._held_status["COUNTER"] = self.fb_counter
+                    self._send("STREAM_STATUS", self._held_status)
+                    self._held_status = None
+                    continue
                 self._underruns += 1
                 self._empty_ticks += 1
 

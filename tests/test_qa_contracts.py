@@ -73,8 +73,29 @@ def write_trajectory(path, n_arm=6, n_pos=2, duration=2.0, dt=0.02, needle_rate=
     return t, q, theta
 
 
+def slow_hat_bus(folder):
+    """The hat's bus file with the drives' heartbeat at 200 ms (host timeout 500 ms).
+
+    The controllers here are Python threads of the test process: on a loaded machine a
+    50 ms heartbeat (125 ms timeout) can be late for reasons that are not the protocol's.
+    """
+    from sewtwin.drivers.busfile import HAT_BUS
+
+    text = Path(HAT_BUS).read_text()
+    assert "  heartbeat_ms: 50          # drive heartbeat" in text
+    path = Path(folder) / "hat_slow_bus.yaml"
+    path.write_text(text.replace("  heartbeat_ms: 50          # drive heartbeat",
+                                 "  heartbeat_ms: 200         # drive heartbeat"))
+    return path
+
+
 def stream_to(channel, initial, argv, controller_kw=None):
-    """Run `sewtwin stream ARGV --interface virtual --channel CHANNEL` against the docs' controller."""
+    """Run `sewtwin stream ARGV --interface virtual --channel CHANNEL` against the docs'
+    controller (with the slow-heartbeat hat bus unless ARGV names a bus file)."""
+    argv = list(argv)
+    if "--bus" not in argv:
+        folder = Path(argv[argv.index("--log") + 1]).parent if "--log" in argv else Path(".")
+        argv += ["--bus", str(slow_hat_bus(folder))]
     with DbcController(channel, initial, **(controller_kw or {})) as ctrl:
         rc, out, err = run_cli(["stream", *argv, "--interface", "virtual", "--channel", channel,
                                 "--no-progress", "--max-misses", "40"])
@@ -184,7 +205,7 @@ CUSTOM_BUS = """\
 format: sewtwin-bus
 version: 1
 master: {protocol: dbc, heartbeat_ms: 40}
-defaults: {heartbeat_ms: 40}
+defaults: {heartbeat_ms: 200}
 nodes:
   shoulder: {role: arm, index: 1, dbc_slot: 3, sign: -1, zero_offset_rad: 0.25}
   upper:    {role: arm, index: 2, dbc_slot: 1}
@@ -211,7 +232,8 @@ def test_dbc_bus_file_from_docs_slots_signs_offsets(tmp_path):
         initial[slot_of[j]] = sign[j] * (joint0[j] - zero[j])       # device = sign * (q - zero)
     rc, out, err, ctrl = stream_to("qa-dbc-custom", initial,
                                    [str(tmp_path / "traj.csv"), "--bus", str(tmp_path / "bus.yaml"),
-                                    "--buffer", "0", "--log", str(tmp_path / "c.log")])
+                                    "--buffer", "0", "--log", str(tmp_path / "c.log"),
+                                    *UNBUFFERED_DIVIDER])
     assert rc == 0, out + err
     assert ctrl.rec.host_control[0]["BUFFER_DEPTH"] == 0
     _check_nine_axes(tmp_path, ctrl.rec.applied, t, q, theta, sign=sign, zero=zero,
@@ -273,7 +295,7 @@ def test_dbc_controller_faults_stop_with_exit_1(tmp_path, misbehave, word, reaso
     initial = list(q[0]) + list(theta[0]) + [0.0]
     rc, out, err, ctrl = stream_to(f"qa-dbc-{misbehave}", initial,
                                    [str(tmp_path / "traj.csv"), "--log", str(tmp_path / "f.log"),
-                                    "--buffer", "0"],
+                                    "--buffer", "0", *UNBUFFERED_DIVIDER],
                                    controller_kw={"misbehave": misbehave, "at": 150})
     assert rc == 1, out + err
     assert word in (out + err).lower()
@@ -344,7 +366,7 @@ def test_bad_bus_file_is_one_line_exit_2_nothing_sent(tmp_path, text, line, fiel
 CIA_BUS = """\
 format: sewtwin-bus
 master: {protocol: cia402, node_id: 100, heartbeat_ms: 40}
-defaults: {heartbeat_ms: 40, host_loss: {reaction: fault, timeout_ms: 120}}
+defaults: {heartbeat_ms: 200, host_loss: {reaction: fault, timeout_ms: 120}}
 nodes:
   j1: {role: arm, index: 1, node_id: 21, sign: -1, zero_offset_rad: 0.3}
   j2: {role: arm, index: 2, node_id: 12, counts_per_rad: 2.0e+6}
@@ -356,6 +378,13 @@ nodes:
   p2: {role: positioner, index: 2, node_id: 18, zero_offset_rad: -0.2}
   sh: {role: needle, node_id: 19, encoder_counts_per_rev: 16384, penetration_rad: 2.0}
 """
+
+
+# Drives and dbc controllers here are Python threads in the test process: on a loaded
+# machine they may answer late. Unbuffered streams therefore run with a feedback divider
+# (the allowed acknowledgement lag is 2 + divider - 1 periods), so a late answer is not a
+# feedback timeout; the protocol is the same.
+UNBUFFERED_DIVIDER = ["--feedback-divider", "5"]
 
 
 def test_cia402_drives_from_docs(tmp_path):
@@ -373,7 +402,7 @@ def test_cia402_drives_from_docs(tmp_path):
         rc, out, err = run_cli(["stream", str(tmp_path / "traj.csv"), "--bus",
                                 str(tmp_path / "bus.yaml"), "--interface", "virtual",
                                 "--channel", "qa-cia", "--no-progress", "--max-misses", "40",
-                                "--log", str(tmp_path / "c.log")])
+                                "--feedback-divider", "10", "--log", str(tmp_path / "c.log")])
     assert rc == 0, out + err
     # Bring-up, per drive, in the documented order and values.
     for d in drives.drives:
@@ -388,11 +417,11 @@ def test_cia402_drives_from_docs(tmp_path):
         assert n1006[0] == struct.pack("<I", 0) and n1006[-1] == struct.pack("<I", 4000)
         assert idx.index(0x1019) < len(idx) - 1 - idx[::-1].index(0x1006)
         assert val[(0x1019, 0)] == bytes([240])
-        assert val[(0x1017, 0)] == struct.pack("<H", 40)
+        assert val[(0x1017, 0)] == struct.pack("<H", 200)
         assert val[(0x1016, 1)] == struct.pack("<I", 100 << 16 | 120)
         assert val[(0x6007, 0)] == struct.pack("<h", 1)             # reaction fault = 1
         assert d.node.data_store[0x1400][2] == bytes([1])            # RPDO1 applied on SYNC
-        assert d.node.data_store[0x1800][2] == bytes([1])            # TPDO1 every SYNC
+        assert d.node.data_store[0x1800][2] == bytes([10])           # TPDO1 = the divider
         rmap = [struct.unpack("<I", d.node.data_store[0x1600][k])[0] for k in (1, 2)]
         tmap = [struct.unpack("<I", d.node.data_store[0x1A00][k])[0] for k in (1, 2)]
         assert rmap == [0x60400010, 0x607A0020] and tmap == [0x60410010, 0x60640020]
@@ -811,6 +840,7 @@ def test_dbc_holding_controller_is_reset_before_enable(tmp_path):
     with DbcController("qa-dbc-hold", initial) as ctrl:
         ctrl.state = HOLDING
         rc, out, err = run_cli(["stream", str(tmp_path / "traj.csv"), "--interface", "virtual",
+                                "--bus", str(slow_hat_bus(tmp_path)),
                                 "--channel", "qa-dbc-hold", "--no-progress",
                                 "--log", str(tmp_path / "h.log")])
     assert rc == 0, out + err
@@ -842,3 +872,68 @@ def test_bus_file_limits_override(tmp_path):
             assert err.count("; ") == 4                          # the first five
         assert spy.recv(timeout=0.05) is None
     assert not (tmp_path / "l.log").exists()
+
+
+CIA_CASES = {
+    # name: (per-drive behaviour, exit code, text of the one outcome line, drive, final state)
+    "emcy-warning": ({3: dict(events={50: ("emcy", 0x4210, 0)})}, 0,
+                     "warning       drive 3 EMCY 0x4210", 3, 0x33),
+    "emcy-following": ({3: dict(events={50: ("emcy", 0x8611, 0x20)})}, 1,
+                       "following-error: drive 3 EMCY 0x8611", 3, 0x17),
+    "fault-bit": ({4: dict(events={50: ("fault",)})}, 1, "drive 4 in FAULT", 4, 0x08),
+    "heartbeat": ({5: dict(events={30: ("silent",)})}, 1, "heartbeat-loss: no drive 5", 5, 0x17),
+    "sdo-abort": ({2: dict(abort={0x1019: 0x08000022})}, 2,
+                  "drive 2: SDO write 0x1019 = 240 aborted with 0x08000022", 2, 0x40),
+    "mode-display": ({6: dict(mode_display=1)}, 2, "drive 6: modes of operation display", 6,
+                     0x33),
+    "start-states": ({1: dict(start_state=0x08), 2: dict(start_state=0x37),
+                      3: dict(start_state=0x17)}, 0, "completed", 1, 0x33),
+}
+
+
+@pytest.mark.parametrize("case", list(CIA_CASES))
+def test_cia402_drive_behaviours_from_docs(tmp_path, case):
+    """Warnings go on; EMCY, statusword fault and heartbeat loss stop (exit 1, quick stop
+    0x0002 to a drive that still follows); an SDO abort and a wrong 0x6061 are one line,
+    exit 2, nothing enabled; drives found in FAULT / OPERATION ENABLED / QUICK STOP are
+    brought up from there."""
+    from _qa_cia402_drives import Cia402Drives
+
+    per, code, text, node, final = CIA_CASES[case]
+    t, q, theta = write_trajectory(tmp_path / "traj.csv", duration=1.0, seam=(0.3, 0.7))
+    j0 = np.concatenate([q[0], theta[0], [0.0]])
+    cpr = np.array([1e7] * 8 + [16384 / TWO_PI])
+    with Cia402Drives(f"qa-cia-{case}", range(1, 10), np.round(j0 * cpr),
+                      per_drive=per) as drives:
+        rc, out, err = run_cli(["stream", str(tmp_path / "traj.csv"), "--protocol", "cia402",
+                                "--bus", str(slow_hat_bus(tmp_path)),
+                                "--interface", "virtual", "--channel", f"qa-cia-{case}",
+                                "--no-progress", "--max-misses", "40", "--feedback-divider", "10",
+                                "--log", str(tmp_path / "c.log")])
+    assert rc == code, out + err
+    assert text in out + err
+    d = drives.drives[node - 1]
+    assert d.state == final, hex(d.state)
+    if code == 2:
+        assert len(err.strip().splitlines()) == 1 and err.startswith("sewtwin stream: error: ")
+        assert all(not dd.applied for dd in drives.drives)       # nothing streamed
+    if code == 1:
+        assert d.controlwords[-1] == 0x0002 or final == 0x08      # quick stop
+    if case == "start-states":
+        assert drives.drives[0].controlwords[:2] == [0x00, 0x80]  # fault reset
+        assert drives.drives[1].controlwords[0] == 0x07           # disable operation first
+        assert all(dd.state == 0x33 for dd in drives.drives)
+
+
+def test_dbc_buffered_feedback_ahead_of_its_stream_status(tmp_path):
+    """Regression: buffered, a feedback set read before its STREAM_STATUS (a drain that ends
+    between the two, seen under load) was compared with the previous command: the needle,
+    0.25 rad per period, stopped the stream as a following error. The controller here sends
+    every STREAM_STATUS one set late."""
+    t, q, theta = write_trajectory(tmp_path / "traj.csv", duration=1.0, seam=(0.3, 0.7))
+    initial = list(q[0]) + list(theta[0]) + [0.0]
+    rc, out, err, ctrl = stream_to("qa-dbc-late", initial,
+                                   [str(tmp_path / "traj.csv"), "--log", str(tmp_path / "l.log")],
+                                   controller_kw={"misbehave": "late-stream-status", "at": 0})
+    assert rc == 0, out + err
+    assert ctrl.rec.stops == [0] and ctrl.rec.e2e_errors == []
