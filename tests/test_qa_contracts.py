@@ -959,3 +959,29 @@ def test_dbc_buffered_feedback_ahead_of_its_stream_status(tmp_path):
                                    controller_kw={"misbehave": "late-stream-status", "at": 0})
     assert rc == 0, out + err
     assert ctrl.rec.stops == [0] and ctrl.rec.e2e_errors == []
+
+
+def test_calibrate_write_edits_only_the_pose_block(cal_session, tmp_path):
+    """docs/calibration.md "Cell file edits": only T_world_temp (+ its sigma) replaced, the
+    original backed up (.bak, then .bak.1), the edited cell loads with the new pose."""
+    from sewtwin.cell import BUILTIN_HAT, load_cell
+
+    root, truth = cal_session
+    cell = tmp_path / "cell.yaml"
+    original = Path(BUILTIN_HAT).read_text()
+    cell.write_text(original)
+    argv = ["calibrate", "--images", str(root / "imgs"), "--intrinsics",
+            str(root / "camera.yaml"), "--cell", str(cell), "--write"]
+    rc, out, err = run_cli(argv)
+    assert rc == 0, out + err
+    assert (tmp_path / "cell.yaml.bak").read_text() == original
+    new = cell.read_text()
+    kept_old = [ln for ln in original.splitlines() if not ln.startswith(("T_world_temp", "  "))]
+    kept_new = [ln for ln in new.splitlines() if not ln.startswith(("T_world_temp", "  "))]
+    assert kept_old == kept_new                                  # top-level lines untouched
+    assert new.splitlines()[:29] == original.splitlines()[:29]
+    T = load_cell(cell).T_world_temp
+    assert np.max(np.abs(T[:3, 3] - truth[:3, 3])) < 5e-5
+    rc, out, err = run_cli(argv)
+    assert rc == 0 and (tmp_path / "cell.yaml.bak.1").read_text() == new
+    assert (tmp_path / "cell.yaml.bak").read_text() == original   # first backup kept
