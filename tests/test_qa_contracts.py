@@ -985,3 +985,66 @@ def test_calibrate_write_edits_only_the_pose_block(cal_session, tmp_path):
     rc, out, err = run_cli(argv)
     assert rc == 0 and (tmp_path / "cell.yaml.bak.1").read_text() == new
     assert (tmp_path / "cell.yaml.bak").read_text() == original   # first backup kept
+
+
+def test_calibrate_eye_in_hand_from_docs(tmp_path):
+    """views.yaml with T_world_flange per view (camera on the flange, T_flange_cam unknown to
+    sewtwin): T_world_temp within its covariance and T_flange_cam recovered."""
+    import cv2
+    import yaml
+    from _qa_render import look_at, pose, render
+    from scipy.spatial.transform import Rotation
+
+    from sewtwin.cell import load_cell
+    from sewtwin.positioner import forward_kinematics
+
+    rng = np.random.default_rng(1234)
+    cell = load_cell(None)
+    lay = yaml.safe_load(Path(sewtwin_root(), "calibration", "examples",
+                              "hat_markers.yaml").read_text())
+    boards = []
+    for b in lay["boards"]:
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, b["dictionary"]))
+        ids = np.arange(b["first_id"], b["first_id"] + b["squares"][0] * b["squares"][1] // 2)
+        cb = cv2.aruco.CharucoBoard(tuple(b["squares"]), b["square_m"], b["marker_m"], d, ids)
+        boards.append((cb, b["square_m"], pose(b["pose"]["position_m"],
+                                              b["pose"]["quaternion_xyzw"]), b["margin_m"]))
+    rot = Rotation.from_euler
+    truth = cell.T_world_temp @ pose([0.004, -0.003, 0.002],
+                                     rot("xyz", [0.5, -0.3, 0.8], degrees=True).as_quat())
+    T_flange_cam = pose([0.03, -0.02, 0.05], rot("xyz", [2, -3, 90], degrees=True).as_quat())
+    dh, last = cell.positioner.dh, cell.positioner.T_last_pbase
+    centre = (truth @ forward_kinematics(dh, [0.0, 0.0], last))[:3, 3]
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    views = []
+    for k in range(12):                      # the recipe: once round, 30 deg apart, rolled
+        a = 2 * np.pi * k / 12
+        th = [0.3 * k - 1.5, 0.3 * np.sin(2 * k)]
+        T_wc = look_at(centre + np.array([0.35 * np.cos(a), 0.35 * np.sin(a), 0.4]), centre)
+        T_wc = T_wc @ pose([0, 0, 0], rot("z", 37 * k, degrees=True).as_quat())
+        T_wf = T_wc @ np.linalg.inv(T_flange_cam)
+        img = render(CAL_K, CAL_SIZE, boards,
+                     np.linalg.inv(T_wc) @ truth @ forward_kinematics(dh, th, last), s=2, rng=rng)
+        cv2.imwrite(str(imgs / f"view{k:02d}.png"), img)
+        q = Rotation.from_matrix(T_wf[:3, :3]).as_quat()
+        views.append({"file": f"view{k:02d}.png", "theta_rad": [float(v) for v in th],
+                      "T_world_flange": {"position_m": [float(v) for v in T_wf[:3, 3]],
+                                         "quaternion_xyzw": [float(v) for v in q]}})
+    (imgs / "views.yaml").write_text(yaml.safe_dump({"views": views}, sort_keys=False))
+    (tmp_path / "camera.yaml").write_text(CAMERA_OK)
+    out = tmp_path / "r.yaml"
+    rc, stdout, err = run_cli(["calibrate", "--images", str(imgs), "--intrinsics",
+                               str(tmp_path / "camera.yaml"), "--out", str(out)])
+    assert rc == 0, stdout + err
+    res = yaml.safe_load(out.read_text())
+    assert res["mode"] == "eye_in_hand"
+    R_est = Rotation.from_quat(res["T_world_temp"]["quaternion_xyzw"])
+    x = np.concatenate([(Rotation.from_matrix(truth[:3, :3]) * R_est.inv()).as_rotvec(),
+                        truth[:3, 3] - np.array(res["T_world_temp"]["position_m"])])
+    sig = np.sqrt(np.diag(np.array(res["covariance_rad_m"])))
+    assert np.all(np.abs(x) <= 3.5 * sig), x / sig
+    fc = res["T_flange_cam"]
+    assert np.max(np.abs(np.array(fc["position_m"]) - T_flange_cam[:3, 3])) < 1e-4
+    d = Rotation.from_quat(fc["quaternion_xyzw"]) * Rotation.from_matrix(T_flange_cam[:3, :3]).inv()
+    assert np.degrees(d.magnitude()) < 0.02
