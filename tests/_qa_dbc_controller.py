@@ -72,6 +72,7 @@ class DbcController:
         self.period_s = 0.004
         self.buffer_depth = 0
         self.fd = False
+        self.space = 0                     # 0 joint, 1 pose (HOST_CONTROL SPACE)
         self.divider_count = 0
         self.status_period_s = status_period_s
         # misbehave: "estop" (ESTOP frame, state ESTOP), "silent" (heartbeat stops),
@@ -123,6 +124,15 @@ class DbcController:
 
     def _send_feedback(self) -> None:
         self.fb_counter = (self.fb_counter + 1) % 16
+        if self.space == 1:
+            x, y, z, qx, qy, qz, qw = self.actual[:7]
+            if qw < 0:                                  # QW >= 0 implied
+                qx, qy, qz = -qx, -qy, -qz
+            base = {"COUNTER": self.fb_counter, "ACK": self.last_ack}
+            self._send("POSE_FB_1", {**base, "X_ACT": x, "Y_ACT": y})
+            self._send("POSE_FB_2", {**base, "Z_ACT": z, "QX_ACT": qx})
+            self._send("POSE_FB_3", {**base, "QY_ACT": qy, "QZ_ACT": qz})
+            return
         if self.fd:
             sig = {"COUNTER": self.fb_counter, "ACK": self.last_ack}
             for j in range(9):
@@ -167,6 +177,7 @@ class DbcController:
             self.period_s = sig["PERIOD_US"] * 1e-6 or self.period_s
             self.buffer_depth = int(sig["BUFFER_DEPTH"])
             self.fd = bool(sig["FD"])
+            self.space = int(sig["SPACE"])
             if sig["COMMAND"] == 3 and self.state in (FAULT, ESTOP, HOLDING):
                 self.fault = FAULT_NONE
                 self._set_state(READY)
@@ -183,7 +194,9 @@ class DbcController:
             else:
                 self._set_state(HOLDING)
             return
-        if msg.name == "JOINT_CMD_FD" and self.fd:
+        if msg.name.startswith("POSE_CMD_") and self.space == 1:
+            self._on_pose_command(fid, sig, now)
+        elif msg.name == "JOINT_CMD_FD" and self.fd:
             self._on_fd_command(fid, sig, now)
         elif msg.name.startswith("JOINT_CMD_") and msg.name != "JOINT_CMD_FD" and not self.fd:
             self._on_command(fid, sig, now)
@@ -212,6 +225,33 @@ class DbcController:
             return
         flat = [v for s in sets for v in s[2]][: self.n_axes]
         self._accept((counter, sets[0][1], flat), now)
+
+    def _on_pose_command(self, fid: int, sig: dict, now: float) -> None:
+        """Pose space: POSE_CMD_1..3 = (X, Y), (Z, QA), (QB, QC); QDROP names the left-out
+        largest quaternion component, sent positive (docs/drivers.md, DBC comments)."""
+        counter = int(sig["COUNTER"])
+        prev = self._last_counter.get(fid)
+        if prev is not None and counter != (prev + 1) % 16:
+            self.rec.e2e_errors.append(("counter", fid, prev, counter))
+            self._fault(FAULT_E2E)
+            return
+        self._last_counter[fid] = counter
+        if self.rec.first_command_at is None:
+            self.rec.first_command_at = now
+            self.rec.order.append(("command", now))
+        self._pending[fid] = (counter, sig)
+        if fid != 0x112 or any(i not in self._pending for i in (0x110, 0x111, 0x112)):
+            return
+        (c1, s1), (c2, s2), (c3, s3) = (self._pending.pop(i) for i in (0x110, 0x111, 0x112))
+        if not c1 == c2 == c3 or not s1["QDROP"] == s2["QDROP"] == s3["QDROP"]:
+            self.rec.e2e_errors.append(("mixed pose set", c1, c2, c3))
+            self._fault(FAULT_E2E)
+            return
+        others = [s2["QA"], s3["QB"], s3["QC"]]
+        drop = int(s1["QDROP"])
+        big = math.sqrt(max(0.0, 1.0 - sum(v * v for v in others)))
+        quat = others[:drop] + [big] + others[drop:]
+        self._accept((c1, int(s1["MODE"]), [s1["X"], s1["Y"], s2["Z"], *quat]), now)
 
     def _on_fd_command(self, fid: int, sig: dict, now: float) -> None:
         """CAN FD layout: every slot of one sample in JOINT_CMD_FD (a set in one frame)."""

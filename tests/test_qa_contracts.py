@@ -1048,3 +1048,41 @@ def test_calibrate_eye_in_hand_from_docs(tmp_path):
     assert np.max(np.abs(np.array(fc["position_m"]) - T_flange_cam[:3, 3])) < 1e-4
     d = Rotation.from_quat(fc["quaternion_xyzw"]) * Rotation.from_matrix(T_flange_cam[:3, :3]).inv()
     assert np.degrees(d.magnitude()) < 0.02
+
+
+def test_dbc_pose_space_smallest_three(tmp_path):
+    """--space pose: POSE_CMD_1..3 with the smallest three quaternion components and QDROP
+    (the largest left out, sent positive); decoded by the docs' controller the stream is the
+    samples' PCHIP (position) and Slerp (orientation) to the frames' quanta."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    t = np.round(np.arange(0.0, 1.0 + 1e-9, 0.02), 10)
+    s = 0.5 - 0.5 * np.cos(np.pi * np.clip((t - 0.1) / 0.8, 0, 1))
+    # 150 deg about a tilted axis: the largest component moves from w to x on the way.
+    rot = Rotation.from_rotvec(np.radians(150) * s[:, None] * np.array([0.9, 0.3, 0.1])
+                               / np.linalg.norm([0.9, 0.3, 0.1]))
+    quat = rot.as_quat()
+    pos = np.column_stack([0.5 + 0.05 * s, -0.1 + 0.02 * s, 0.3 - 0.03 * s])
+    path = tmp_path / "pose.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["t", "u", "segment", "sewing", "px", "py", "pz", "x", "y", "z",
+                    "qx", "qy", "qz", "qw", "theta1", "theta2", "feed", "needle_rate"])
+        for k in range(len(t)):
+            w.writerow([repr(float(t[k])), 0.0, "move", 0, 0.0, 0.0, 0.0,
+                        *map(repr, map(float, pos[k])), *map(repr, map(float, quat[k])),
+                        0.0, 0.0, 0.0, 0.0])
+    initial = list(pos[0]) + list(quat[0])
+    rc, out, err, ctrl = stream_to("qa-dbc-pose", initial,
+                                   [str(path), "--space", "pose", "--log", str(tmp_path / "p.log")])
+    assert rc == 0, out + err
+    assert ctrl.rec.host_control[0]["SPACE"] == 1 and ctrl.rec.e2e_errors == []
+    got = np.array([e[2] for e in ctrl.rec.applied])                  # (n, 7)
+    tk = np.minimum(np.arange(len(got)) / RATE_HZ, t[-1])
+    ref_p = PchipInterpolator(t, pos, axis=0)(tk)
+    ref_r = Slerp(t, rot)(tk)
+    assert np.max(np.abs(got[:, :3] - ref_p)) <= 0.5e-6 + 1e-9
+    ang = (Rotation.from_quat(got[:, 3:]) * ref_r.inv()).magnitude()
+    assert np.max(ang) < 1e-6
+    drops = {int(np.argmax(np.abs(q))) for q in got[:, 3:]}
+    assert {0, 3} <= drops                                            # QDROP changed
