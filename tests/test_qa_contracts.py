@@ -1086,3 +1086,30 @@ def test_dbc_pose_space_smallest_three(tmp_path):
     assert np.max(ang) < 1e-6
     drops = {int(np.argmax(np.abs(q))) for q in got[:, 3:]}
     assert {0, 3} <= drops                                            # QDROP changed
+
+
+@pytest.mark.parametrize("case", ["header", "empty", "nan", "order"])
+def test_bad_trajectory_file_one_line_with_line_number(tmp_path, case):
+    """A trajectory file written from docs/trajectory.md, broken: exit 2, one line
+    `file:line: ...`, nothing sent (the header is line 1, sample k is line k + 2)."""
+    write_trajectory(tmp_path / "good.csv")
+    lines = (tmp_path / "good.csv").read_text().splitlines()
+    if case == "header":
+        lines[0] = lines[0].replace(",needle_rate,", ",needle_rpm,")
+    elif case == "empty":
+        lines = lines[:1]
+    elif case == "nan":
+        lines[6] = lines[6].replace(lines[6].split(",")[-1], "nan")
+    else:
+        lines[6], lines[7] = lines[7], lines[6]
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join(lines) + "\n")
+    with can.Bus(interface="virtual", channel="qa-badtraj") as spy:
+        rc, out, err = run_cli(["stream", str(bad), "--interface", "virtual", "--channel",
+                                "qa-badtraj", "--no-progress", "--log", str(tmp_path / "x.log")])
+        assert spy.recv(timeout=0.05) is None
+    assert rc == 2, out + err
+    want = {"header": 1, "empty": 2, "nan": 7, "order": 8}[case]
+    assert len(err.strip().splitlines()) == 1
+    assert err.startswith(f"sewtwin stream: error: {bad}:{want}: "), err
+    assert not (tmp_path / "x.log").exists()

@@ -289,12 +289,17 @@ def read_trajectory(path) -> Trajectory:
     missing = [c for c in BASE_COLUMNS + _TAIL if c not in raw]
     if "theta1" not in raw:
         missing.append("theta1")
+    csv_file = lines is not None
     if missing:
-        raise TrajectoryFileError(f"missing column(s) {', '.join(missing)}", file=path,
-                                  field="header")
+        # CSV: the header is line 1; JSON: the columns mapping.
+        raise TrajectoryFileError(f"missing column(s) {', '.join(missing)}",
+                                  file=path, line=1 if csv_file else None,
+                                  field="header" if csv_file else "columns")
     n = len(raw["t"])
     if n == 0:
-        raise TrajectoryFileError("no samples; expected at least one row", file=path)
+        raise TrajectoryFileError("no samples; expected at least one row",
+                                  file=path, line=2 if csv_file else None,
+                                  field=None if csv_file else "columns.t")
 
     def numeric(name: str) -> np.ndarray:
         vals = raw[name]
