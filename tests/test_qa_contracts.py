@@ -1113,3 +1113,51 @@ def test_bad_trajectory_file_one_line_with_line_number(tmp_path, case):
     assert len(err.strip().splitlines()) == 1
     assert err.startswith(f"sewtwin stream: error: {bad}:{want}: "), err
     assert not (tmp_path / "x.log").exists()
+
+
+OWN_ARM_URDF = """\
+<?xml version="1.0"?>
+<robot name="qa_arm">
+  <link name="base"><inertial><mass value="5"/><inertia ixx="0.1" iyy="0.1" izz="0.1" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="l1"><inertial><mass value="3"/><inertia ixx="0.05" iyy="0.05" izz="0.05" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="l2"><inertial><mass value="3"/><inertia ixx="0.05" iyy="0.05" izz="0.05" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="l3"><inertial><mass value="2"/><inertia ixx="0.03" iyy="0.03" izz="0.03" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="l4"><inertial><mass value="1"/><inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="l5"><inertial><mass value="1"/><inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="tool0"><inertial><mass value="0.5"/><inertia ixx="0.005" iyy="0.005" izz="0.005" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/><origin xyz="0 0 0.35" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-3.0" upper="3.0" velocity="3" effort="200"/></joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/><limit lower="-2.0" upper="2.0" velocity="3" effort="200"/></joint>
+  <joint name="j3" type="revolute"><parent link="l2"/><child link="l3"/><origin xyz="0 0 0.45" rpy="0 0 0"/><axis xyz="0 1 0"/><limit lower="-2.6" upper="2.6" velocity="3" effort="150"/></joint>
+  <joint name="j4" type="revolute"><parent link="l3"/><child link="l4"/><origin xyz="0.42 0 0" rpy="0 0 0"/><axis xyz="1 0 0"/><limit lower="-3.0" upper="3.0" velocity="4" effort="50"/></joint>
+  <joint name="j5" type="revolute"><parent link="l4"/><child link="l5"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 1 0"/><limit lower="-2.2" upper="2.2" velocity="4" effort="50"/></joint>
+  <joint name="j6" type="continuous"><parent link="l5"/><child link="tool0"/><origin xyz="0.08 0 0" rpy="0 1.5707963267948966 0"/><axis xyz="0 0 1"/><limit velocity="5" effort="30"/></joint>
+</robot>
+"""
+
+
+def test_cell_with_own_urdf_relative_to_the_cell(tmp_path):
+    """arm.urdf as a path relative to the cell file: a 6-axis arm written here (wrist 3
+    continuous), its flange link named in arm.flange_link: check passes, plan --joints
+    reaches every world pose (pybullet FK is not needed: the check's own)."""
+    (tmp_path / "arms").mkdir()
+    (tmp_path / "arms" / "myarm.urdf").write_text(OWN_ARM_URDF)
+    cell = _drum_cell(tmp_path, "builtin")
+    text = (cell.read_text().replace("builtin:sewtwin_arm.urdf", "arms/myarm.urdf")
+            .replace("flange_link: flange", "flange_link: tool0")
+            .replace("home_rad: [-0.4, 0.7, -0.5, 0.0, 1.4, 2.7]",
+                     "home_rad: [0.0, 0.3, 0.9, 0.0, 0.9, 0.0]")
+            .replace("[0.70, -0.30, 0.25]", "[0.55, 0.0, 0.0]"))
+    mine = tmp_path / "mine.yaml"
+    mine.write_text(text)
+    rc, out, err = run_cli(["check", str(mine)])
+    assert rc == 0, out + err
+    assert "arms/myarm.urdf" in out and "OK" in out
+    rc, out, err = run_cli(["plan", str(mine), "--joints", "--out", str(tmp_path / "p.csv")])
+    assert rc == 0, out + err
+    c, _ = _read_csv(tmp_path / "p.csv")
+    assert all(f"q{i}" in c for i in range(1, 7)) and "q7" not in c
+    # Bad: a flange link the URDF does not have is one line naming the cell's field.
+    (tmp_path / "bad.yaml").write_text(text.replace("flange_link: tool0", "flange_link: tool9"))
+    rc, out, err = run_cli(["check", str(tmp_path / "bad.yaml")])
+    assert rc == 2 and len(err.strip().splitlines()) == 1, out + err
+    assert "arm.flange_link" in err and "tool9" in err
