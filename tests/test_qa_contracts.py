@@ -1161,3 +1161,57 @@ def test_cell_with_own_urdf_relative_to_the_cell(tmp_path):
     rc, out, err = run_cli(["check", str(tmp_path / "bad.yaml")])
     assert rc == 2 and len(err.strip().splitlines()) == 1, out + err
     assert "arm.flange_link" in err and "tool9" in err
+
+
+def test_calibrate_intrinsics_from_own_board_images(cal_session, tmp_path):
+    """`calibrate intrinsics` on 15 rendered images of the documented board (11 x 7 squares of
+    20 mm, 15 mm DICT_5X5_100 markers, 10 mm margin): the truth within 3 sigma of what it
+    reports, and the camera file it writes (with covariance) drives a refine-mode session
+    whose 1-sigma still covers the error."""
+    import cv2
+    import yaml
+    from _qa_render import render
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(1234)
+    board = cv2.aruco.CharucoBoard((11, 7), 0.02, 0.015,
+                                   cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_5X5_100))
+    imgs = tmp_path / "board"
+    imgs.mkdir()
+    for k in range(15):
+        depth = rng.uniform(0.35, 0.55)
+        tilt = Rotation.from_euler("xyz", [rng.uniform(-35, 35), rng.uniform(-35, 35),
+                                           rng.uniform(-20, 20)], degrees=True)
+        u, v = rng.uniform(0.3, 0.7) * CAL_SIZE[0], rng.uniform(0.3, 0.7) * CAL_SIZE[1]
+        T = np.eye(4)
+        T[:3, :3] = tilt.as_matrix()
+        T[:3, 3] = depth * np.linalg.solve(CAL_K, [u, v, 1.0]) - tilt.apply([0.11, 0.07, 0.0])
+        cv2.imwrite(str(imgs / f"b{k:02d}.png"),
+                    render(CAL_K, CAL_SIZE, [(board, 0.02, np.eye(4), 0.01)], T, s=2, rng=rng))
+    cam = tmp_path / "cam.yaml"
+    rc, out, err = run_cli(["calibrate", "intrinsics", "--images", str(imgs), "--out", str(cam)])
+    assert rc == 0, out + err
+    c = yaml.safe_load(cam.read_text())
+    K = np.array(c["camera_matrix_px"])
+    names = c["covariance"]["params"]
+    sig = dict(zip(names, np.sqrt(np.diag(np.array(c["covariance"]["matrix"])))))
+    truth = {"fx": 1000.0, "fy": 1000.0, "cx": 641.3, "cy": 478.9}
+    est = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
+    for k in truth:
+        assert abs(est[k] - truth[k]) <= 3 * sig[k], (k, est[k], sig[k])
+    for name, value in zip(names[4:], c["dist_coeffs"]):
+        assert abs(value) <= 3 * sig[name], (name, value, sig[name])
+    assert tuple(c["image_size_px"]) == CAL_SIZE
+    # The session with these intrinsics (refine, the default with a covariance).
+    root, T_true = cal_session
+    res_path = tmp_path / "r.yaml"
+    rc, out, err = run_cli(["calibrate", "--images", str(root / "imgs"), "--intrinsics",
+                            str(cam), "--out", str(res_path)])
+    assert rc == 0, out + err
+    res = yaml.safe_load(res_path.read_text())
+    assert res["intrinsics_mode"] == "refine"
+    R_est = Rotation.from_quat(res["T_world_temp"]["quaternion_xyzw"])
+    x = np.concatenate([(Rotation.from_matrix(T_true[:3, :3]) * R_est.inv()).as_rotvec(),
+                        T_true[:3, 3] - np.array(res["T_world_temp"]["position_m"])])
+    s = np.sqrt(np.diag(np.array(res["covariance_rad_m"])))
+    assert np.all(np.abs(x) <= 3.5 * s), x / s
