@@ -1215,3 +1215,24 @@ def test_calibrate_intrinsics_from_own_board_images(cal_session, tmp_path):
                         T_true[:3, 3] - np.array(res["T_world_temp"]["position_m"])])
     s = np.sqrt(np.diag(np.array(res["covariance_rad_m"])))
     assert np.all(np.abs(x) <= 3.5 * s), x / s
+
+
+def test_marker_sheets_print_at_scale(tmp_path):
+    """`calibrate markers`: the PNG carries its DPI and prints the layout at 100 %: markers 0
+    and 3 of the 9 x 3 board (20 mm squares) are 6 squares = 120 mm apart, measured by
+    OpenCV's own detector."""
+    import cv2
+    from PIL import Image
+
+    rc, out, err = run_cli(["calibrate", "markers", "--out", str(tmp_path / "sheets")])
+    assert rc == 0, out + err
+    png = tmp_path / "sheets" / "markers_p1.png"
+    dpi = Image.open(png).info["dpi"]
+    assert dpi[0] == pytest.approx(300, abs=0.01)
+    grey = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_100))
+    corners, ids, _ = det.detectMarkers(grey)
+    found = {int(i): c[0] for i, c in zip(ids.ravel(), corners)}
+    dist_px = np.linalg.norm(found[0][0] - found[3][0])
+    assert dist_px / dpi[0] * 25.4 == pytest.approx(120.0, rel=1e-3)
+    assert (tmp_path / "sheets" / "markers.pdf").read_bytes()[:5] == b"%PDF-"
