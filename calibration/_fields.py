@@ -8,16 +8,15 @@ names the exact element (``dist_coeffs[2]``, ``views[3].theta_rad[1]``).
 from __future__ import annotations
 
 import math
-import re
 
 import numpy as np
 
+from sewtwin._numbers import eval_angle
 from sewtwin.transforms import transform_from_pose
 from sewtwin.yamlio import YamlDoc
 
 __all__ = ["number", "numbers", "pose", "angle", "mapping", "known_keys"]
 
-_PI = re.compile(r"^\s*(-?)\s*(\d*\.?\d*)\s*\*?\s*pi\s*(?:/\s*(\d+\.?\d*))?\s*$")
 
 
 def _is_num(v) -> bool:
@@ -57,18 +56,20 @@ def numbers(doc: YamlDoc, path: str, v, shape: tuple, what: str = "") -> np.ndar
 
 
 def angle(doc: YamlDoc, path: str, v) -> float:
-    """An angle in rad: a number or a string like ``pi/2``, ``-0.5*pi``."""
+    """An angle in rad: a number or an expression of numbers and ``pi`` (``pi/2``,
+    ``50/360*pi``; :func:`sewtwin._numbers.eval_angle`, as in the cell file)."""
     if _is_num(v):
         return number(doc, path, v, what="an angle in rad")
     if isinstance(v, str):
-        m = _PI.match(v)
-        if m:
-            sign = -1.0 if m.group(1) else 1.0
-            k = float(m.group(2)) if m.group(2) else 1.0
-            d = float(m.group(3)) if m.group(3) else 1.0
-            if d != 0:
-                return sign * k * math.pi / d
-    raise doc.error(path, f"expected an angle in rad (a number or like pi/2), got {v!r}")
+        # The cell file's angle expressions (README: `-pi/2`, `50/360*pi`), one parser for both.
+        try:
+            value = eval_angle(v)
+        except ValueError:
+            value = None
+        if value is not None and math.isfinite(value):
+            return float(value)
+    raise doc.error(path, f"expected an angle in rad (a number or an expression of pi like "
+                          f"pi/2 or 50/360*pi), got {v!r}")
 
 
 def pose(doc: YamlDoc, path: str, node) -> np.ndarray:

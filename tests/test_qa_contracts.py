@@ -1236,3 +1236,31 @@ def test_marker_sheets_print_at_scale(tmp_path):
     dist_px = np.linalg.norm(found[0][0] - found[3][0])
     assert dist_px / dpi[0] * 25.4 == pytest.approx(120.0, rel=1e-3)
     assert (tmp_path / "sheets" / "markers.pdf").read_bytes()[:5] == b"%PDF-"
+
+
+@pytest.mark.parametrize("text, value", [("-pi", -math.pi), ("50/360*pi", 50 / 360 * math.pi),
+                                         ("'0'", 0.0), ("2*pi/3 - pi", 2 * math.pi / 3 - math.pi)])
+def test_views_angles_are_the_cell_files_expressions(cal_session, tmp_path, text, value):
+    """Regression: views.yaml took only `k*pi/d` (README's cell example `50/360*pi` and a
+    quoted number were 'expected an angle'); it uses the cell file's angle parser now."""
+    import shutil
+
+    import yaml
+
+    from sewtwin.calibration._fields import angle
+    from sewtwin.yamlio import load_yaml
+
+    root, _ = cal_session
+    imgs = tmp_path / "imgs"
+    shutil.copytree(root / "imgs", imgs)
+    text_doc = (imgs / "views.yaml").read_text()
+    first = repr(yaml.safe_load(text_doc)["views"][0]["theta_rad"][0])     # -pi
+    assert text_doc.count(f"- {first}\n") == 1
+    (imgs / "views.yaml").write_text(text_doc.replace(f"- {first}\n", f"- {text}\n"))
+    d = load_yaml(imgs / "views.yaml", "views")
+    assert angle(d, "views[0].theta_rad[0]", d.data["views"][0]["theta_rad"][0]) == \
+        pytest.approx(value, abs=1e-15)
+    if text == "-pi":                        # the view's true angle: the session solves
+        rc, out, err = run_cli(["calibrate", "--images", str(imgs), "--intrinsics",
+                                str(root / "camera.yaml")])
+        assert rc == 0, out + err
