@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation as R
 
+
 def pose(position, quat):
     """4 x 4 transform from a position (m) and a scalar-last quaternion."""
     T = np.eye(4); T[:3, :3] = R.from_quat(quat).as_matrix(); T[:3, 3] = position; return T
@@ -28,11 +29,17 @@ def render(K, size, boards, T_cam_pbase, s=3, ppm=10000, rng=None, noise=2.0, bl
     w, h = size
     canvas = np.full((h * s, w * s), 150.0)
     A = np.array([[s, 0, (s - 1) / 2], [0, s, (s - 1) / 2], [0, 0, 1.0]])
-    for board, sq, T_pb, margin in boards:
-        cols, rows = board.getChessboardSize()
-        mpx = int(round(margin * ppm))
-        tex = board.generateImage((int(round(cols * sq * ppm)) + 2 * mpx, int(round(rows * sq * ppm)) + 2 * mpx), marginSize=mpx)
-        B = np.array([[1 / ppm, 0, (0.5 - mpx) / ppm], [0, 1 / ppm, (0.5 - mpx) / ppm], [0, 0, 1.0]])
+    for item in boards:
+        if isinstance(item[0], np.ndarray):            # (texture, B, T_pbase_item)
+            tex, B, T_pb = item
+        else:
+            board, sq, T_pb, margin = item
+            cols, rows = board.getChessboardSize()
+            mpx = int(round(margin * ppm))
+            tex = board.generateImage((int(round(cols * sq * ppm)) + 2 * mpx,
+                                       int(round(rows * sq * ppm)) + 2 * mpx), marginSize=mpx)
+            B = np.array([[1 / ppm, 0, (0.5 - mpx) / ppm], [0, 1 / ppm, (0.5 - mpx) / ppm],
+                          [0, 0, 1.0]])
         T = T_cam_pbase @ T_pb
         H = A @ K @ np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]]) @ B
         warped = cv2.warpPerspective(tex.astype(np.float32), H, (w * s, h * s), flags=cv2.INTER_LINEAR)
@@ -44,3 +51,21 @@ def render(K, size, boards, T_cam_pbase, s=3, ppm=10000, rng=None, noise=2.0, bl
     if rng is not None:
         img = img + rng.normal(0, noise, img.shape)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def marker_item(dictionary, marker_id, size_m, T_pbase_marker, ppm=10000):
+    """A single ArUco marker as a render item: its frame at the marker centre (x right, y down
+    the print, z into it), side size_m of the black square, a 2-bit white quiet zone.
+
+    Returns (texture uint8, B (3, 3) texel -> marker-frame metres, T_pbase_marker).
+    """
+    bits = dictionary.markerSize + 2                   # cells across the black square
+    cell = int(round(size_m / bits * ppm))
+    side = bits * cell
+    img = cv2.aruco.generateImageMarker(dictionary, int(marker_id), side, borderBits=1)
+    quiet = 2 * cell
+    tex = cv2.copyMakeBorder(img, quiet, quiet, quiet, quiet, cv2.BORDER_CONSTANT, value=255)
+    m = side / ppm                                     # printed side (rounded to whole cells)
+    off = quiet / ppm + m / 2
+    B = np.array([[1 / ppm, 0, 0.5 / ppm - off], [0, 1 / ppm, 0.5 / ppm - off], [0, 0, 1.0]])
+    return tex, B, T_pbase_marker

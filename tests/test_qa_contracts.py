@@ -1264,3 +1264,62 @@ def test_views_angles_are_the_cell_files_expressions(cal_session, tmp_path, text
         rc, out, err = run_cli(["calibrate", "--images", str(imgs), "--intrinsics",
                                 str(root / "camera.yaml")])
         assert rc == 0, out + err
+
+
+def test_calibrate_with_own_layout_of_single_markers(tmp_path):
+    """A marker layout written from docs/calibration.md with single ArUco markers only (another
+    dictionary, 30 mm, face up on the plate, 2-bit quiet zone): calibrate --layout solves and
+    its covariance covers the error."""
+    import cv2
+    import yaml
+    from _qa_render import look_at, marker_item, pose, render
+    from scipy.spatial.transform import Rotation
+
+    from sewtwin.cell import load_cell
+    from sewtwin.positioner import forward_kinematics
+
+    dic = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_5X5_50)
+    face_up = [1.0, 0.0, 0.0, 0.0]                    # z_marker = -z_pbase
+    markers, items = [], []
+    for k in range(8):
+        a = 2 * np.pi * k / 8
+        p = [0.12 * np.cos(a), 0.12 * np.sin(a), 0.005 + 0.002 * (k % 2)]
+        markers.append({"id": 5 + k, "dictionary": "DICT_5X5_50", "size_m": 0.03,
+                        "pose": {"position_m": [float(v) for v in p], "quaternion_xyzw": face_up}})
+        items.append(marker_item(dic, 5 + k, 0.03, pose(p, face_up)))
+    (tmp_path / "layout.yaml").write_text(yaml.safe_dump({"name": "ring", "markers": markers},
+                                                         sort_keys=False))
+    rng = np.random.default_rng(1234)
+    cell = load_cell(None)
+    truth = cell.T_world_temp @ pose([0.003, 0.002, -0.002], Rotation.from_euler(
+        "xyz", [-0.4, 0.6, 1.5], degrees=True).as_quat())
+    dh, last = cell.positioner.dh, cell.positioner.T_last_pbase
+    centre = (truth @ forward_kinematics(dh, [0.0, 0.0], last))[:3, 3]
+    T_wc = look_at(centre + np.array([-0.3, 0.05, 0.5]), centre)
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    views = []
+    for k in range(12):
+        th = [2 * np.pi * k / 12 - np.pi, 0.35 * np.sin(k)]
+        img = render(CAL_K, CAL_SIZE, items,
+                     np.linalg.inv(T_wc) @ truth @ forward_kinematics(dh, th, last), s=2, rng=rng)
+        cv2.imwrite(str(imgs / f"v{k:02d}.png"), img)
+        views.append({"file": f"v{k:02d}.png", "theta_rad": [float(v) for v in th]})
+    q = Rotation.from_matrix(T_wc[:3, :3]).as_quat()
+    (imgs / "views.yaml").write_text(yaml.safe_dump({
+        "camera": {"T_world_cam": {"position_m": [float(v) for v in T_wc[:3, 3]],
+                                   "quaternion_xyzw": [float(v) for v in q]}},
+        "views": views}, sort_keys=False))
+    (tmp_path / "camera.yaml").write_text(CAMERA_OK)
+    out = tmp_path / "r.yaml"
+    rc, stdout, err = run_cli(["calibrate", "--images", str(imgs), "--intrinsics",
+                               str(tmp_path / "camera.yaml"), "--layout",
+                               str(tmp_path / "layout.yaml"), "--out", str(out)])
+    assert rc == 0, stdout + err
+    res = yaml.safe_load(out.read_text())
+    R_est = Rotation.from_quat(res["T_world_temp"]["quaternion_xyzw"])
+    x = np.concatenate([(Rotation.from_matrix(truth[:3, :3]) * R_est.inv()).as_rotvec(),
+                        truth[:3, 3] - np.array(res["T_world_temp"]["position_m"])])
+    sig = np.sqrt(np.diag(np.array(res["covariance_rad_m"])))
+    assert np.all(np.abs(x) <= 3.5 * sig), x / sig
+    assert np.max(np.abs(x[3:])) < 1e-4
