@@ -83,6 +83,8 @@ class DbcController:
         self._no_status = False
         self._signalled = False
         self._held_status = None
+        self._stale = False
+        self._bad_crc = False
         self.rec = Record()
         self._pending: dict[int, tuple[int, int, list]] = {}
         self._last_counter: dict[int, int] = {}
@@ -104,6 +106,8 @@ class DbcController:
         msg = self.db.get_message_by_name(name)
         data = bytearray(msg.encode({**signals, "CRC": 0}, strict=False))
         data[-1] = crc8(msg.frame_id, bytes(data[:-1]))
+        if self._bad_crc and name.startswith("JOINT_FB"):
+            data[-1] ^= 0x01
         fd = len(data) > 8
         self.bus.send(can.Message(arbitration_id=msg.frame_id, data=bytes(data),
                                   is_extended_id=False, is_fd=fd, bitrate_switch=fd))
@@ -118,7 +122,8 @@ class DbcController:
     def _send_status(self) -> None:
         if self._no_status:
             return
-        self.status_counter = (self.status_counter + 1) % 16
+        if not self._stale:                            # stale: the counter stops advancing
+            self.status_counter = (self.status_counter + 1) % 16
         self._send("STATUS", {"STATE": self.state, "FAULT": self.fault, "FAULT_AXIS": 0,
                               "BOOT_ID": self.boot_id, "COUNTER": self.status_counter})
 
@@ -295,6 +300,13 @@ class DbcController:
                 self._silent = True
             elif self.misbehave == "no-status":
                 self._no_status = True
+            elif self.misbehave == "stale-status":
+                self._stale = True
+            elif self.misbehave == "bad-crc":
+                self._bad_crc = True
+            elif self.misbehave == "reboot" and self.boot_id == 7:
+                self.boot_id = 8                       # a restart: new BOOT_ID
+                self._send_status()
             elif self.misbehave == "sigint" and not self._silent and not self._signalled:
                 # The user's Ctrl-C, while the stream certainly runs.
                 self._signalled = True

@@ -301,6 +301,9 @@ nodes:
     ("estop", "estop", None),           # only the stop frames
     ("silent", "feedback-timeout", None),
     ("no-status", "heartbeat", None),
+    ("stale-status", "heartbeat", None),  # a repeated STATUS counter is a stale heartbeat
+    ("bad-crc", "e2e", 1),
+    ("reboot", "reboot", None),
 ])
 def test_dbc_controller_faults_stop_with_exit_1(tmp_path, misbehave, word, reason):
     t, q, theta = write_trajectory(tmp_path / "traj.csv")
