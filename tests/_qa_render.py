@@ -42,9 +42,22 @@ def render(K, size, boards, T_cam_pbase, s=3, ppm=10000, rng=None, noise=2.0, bl
                           [0, 0, 1.0]])
         T = T_cam_pbase @ T_pb
         H = A @ K @ np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]]) @ B
-        warped = cv2.warpPerspective(tex.astype(np.float32), H, (w * s, h * s), flags=cv2.INTER_LINEAR)
-        mask = cv2.warpPerspective(np.ones_like(tex, np.float32), H, (w * s, h * s), flags=cv2.INTER_LINEAR)
-        canvas = canvas * (1 - mask) + warped
+        # Warp into the item's bounding box only (the same pixels, far less work).
+        th, tw = tex.shape
+        c = H @ np.array([[-0.5, -0.5, 1], [tw - 0.5, -0.5, 1], [tw - 0.5, th - 0.5, 1],
+                          [-0.5, th - 0.5, 1]], float).T
+        c = c[:2] / c[2]
+        x0, y0 = (max(0, int(np.floor(v)) - 2) for v in c.min(axis=1))
+        x1, y1 = min(w * s, int(np.ceil(c[0].max())) + 3), min(h * s, int(np.ceil(c[1].max())) + 3)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        Hs = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]]) @ H
+        size_box = (x1 - x0, y1 - y0)
+        warped = cv2.warpPerspective(tex.astype(np.float32), Hs, size_box, flags=cv2.INTER_LINEAR)
+        mask = cv2.warpPerspective(np.ones_like(tex, np.float32), Hs, size_box,
+                                   flags=cv2.INTER_LINEAR)
+        sub = canvas[y0:y1, x0:x1]
+        canvas[y0:y1, x0:x1] = sub * (1 - mask) + warped
     img = cv2.resize(canvas, (w, h), interpolation=cv2.INTER_AREA)
     if blur:
         img = cv2.GaussianBlur(img, (0, 0), blur)

@@ -280,7 +280,8 @@ nodes:
     # used to come first).
     assert len(err.strip().splitlines()) == 1 and "needle" in err
     assert err.startswith("sewtwin stream: error: ") and "does not fit the dbc frame" in err
-    t, q, theta = write_trajectory(tmp_path / "short.csv", n_pos=1, needle_rate=70.0)
+    t, q, theta = write_trajectory(tmp_path / "short.csv", n_pos=1, needle_rate=210.0,
+                                   duration=1.0, seam=(0.3, 0.7))
     initial = list(q[0]) + list(theta[0]) + [0.0]
     rc, out, err, ctrl = stream_to("qa-dbc-8b", initial,
                                    [str(tmp_path / "short.csv"), "--bus", str(tmp_path / "bus.yaml"),
@@ -289,7 +290,8 @@ nodes:
     assert ctrl.rec.host_control[0]["N_AXES"] == 8
     dev = np.array([e[2] for e in ctrl.rec.applied])
     assert dev.shape[1] == 8
-    assert abs(dev[-1, 7] - TWO_PI * expected_needle_turns(70.0, 1.2)) < 1e-6
+    assert expected_needle_turns(210.0, 0.4) == 1
+    assert abs(dev[-1, 7] - TWO_PI * expected_needle_turns(210.0, 0.4)) < 1e-6
     grid = np.arange(len(t) * 20) / RATE_HZ
     ref = PchipInterpolator(t, np.hstack([q, theta]), axis=0)(np.minimum(grid, t[-1]))
     match_samples(dev[:, :7], t, ref)                   # buffered: ks = 0, 1, 2, ... below
@@ -306,12 +308,12 @@ nodes:
     ("reboot", "reboot", None),
 ])
 def test_dbc_controller_faults_stop_with_exit_1(tmp_path, misbehave, word, reason):
-    t, q, theta = write_trajectory(tmp_path / "traj.csv")
+    t, q, theta = write_trajectory(tmp_path / "traj.csv", duration=1.2, seam=(0.3, 0.9))
     initial = list(q[0]) + list(theta[0]) + [0.0]
     rc, out, err, ctrl = stream_to(f"qa-dbc-{misbehave}", initial,
                                    [str(tmp_path / "traj.csv"), "--log", str(tmp_path / "f.log"),
                                     "--buffer", "0", *UNBUFFERED_DIVIDER],
-                                   controller_kw={"misbehave": misbehave, "at": 150})
+                                   controller_kw={"misbehave": misbehave, "at": 60})
     assert rc == 1, out + err
     assert word in (out + err).lower()
     log = [m for m in can.LogReader(str(tmp_path / "f.log")) if not m.is_rx]
@@ -319,8 +321,8 @@ def test_dbc_controller_faults_stop_with_exit_1(tmp_path, misbehave, word, reaso
     assert stops, "no STOP frame sent"
     if reason is not None:
         assert stops[-1].data[0] == reason
-    # The stream ended well before the plan's 501 sets.
-    assert len(ctrl.rec.applied) < 400
+    # The stream ended well before the plan's 301 sets.
+    assert len(ctrl.rec.applied) < 250
 
 
 def test_dbc_controller_not_at_first_command_is_refused(tmp_path):
