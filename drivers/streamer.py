@@ -718,11 +718,17 @@ class Streamer:
                                                 f"{self.limits.velocity[j]:.4g}")
         # Following error against the commands around the acknowledged one (a drive may lag
         # its command by a tick or two). Buffered, the acknowledgement is STREAM_STATUS, sent
-        # after its feedback set: a drain that ends between the two holds a feedback set one
+        # after its feedback set: a drain that ends between the two holds a feedback set
         # ahead of the last PLAYED read (seen on a loaded host: the needle 0.25 rad "off").
-        ahead = 1 if K else 0
-        near = [v for seq, _, v in self._sent_hist
-                if self._last_acked_seq - 2 <= seq <= self._last_acked_seq + ahead]
+        # The set's own 4-bit ACK names its command: the first sent one from the acknowledged
+        # one on (two back for a lagging drive) with that counter.
+        ref = self._last_acked_seq
+        if K and caps.space == "joint":
+            for cand in range(max(0, ref - 2), min(ref + 15, self._seq - 1) + 1):
+                if cand % 16 == fb.ack % 16:
+                    ref = max(ref, cand)
+                    break
+        near = [v for seq, _, v in self._sent_hist if ref - 2 <= seq <= ref]
         if near:
             errs = [float(np.max(np.abs(act - v[:n]))) for v in near]
             err = min(errs)
