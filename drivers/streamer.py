@@ -311,6 +311,16 @@ class _Fault(Exception):
         self.detail = detail
 
 
+def _first_per_axis(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(sample, axis) of each axis's first True in ``mask`` (m, k), first in time first.
+
+    An axis out of its frame is so for a stretch of samples: one line per axis says more
+    than five neighbouring samples of the same axis.
+    """
+    firsts = [(int(np.argmax(mask[:, j])), j) for j in range(mask.shape[1]) if mask[:, j].any()]
+    return sorted(firsts)
+
+
 class Streamer:
     """Streams a :class:`CommandPlan` through a protocol on an open bus.
 
@@ -425,10 +435,11 @@ class Streamer:
         for j, fn in (exact or {}).items():
             outside[:, j] = False
         if outside.any():
-            i, j = np.argwhere(outside)[0]
-            raise SafetyError(f"refused before the first frame: {lim.names[j]} sample {i} "
-                              f"(t={t[i]:.6g} s): position {values[i, j]:.6g} {lim.units[j]} "
-                              f"outside [{lim.lower[j]:.6g}, {lim.upper[j]:.6g}]")
+            # The first five, first in time, as check_limits lists them (docs/drivers.md).
+            bad = [f"{lim.names[j]} sample {i} (t={t[i]:.6g} s): position {values[i, j]:.6g} "
+                   f"{lim.units[j]} outside [{lim.lower[j]:.6g}, {lim.upper[j]:.6g}]"
+                   for i, j in np.argwhere(outside)[:5]]
+            raise SafetyError("refused before the first frame: " + "; ".join(bad))
         t = t[0] + (t - t[0]) * time_scale
         period = self.config.period
         speed = None
@@ -445,11 +456,11 @@ class Streamer:
         lo, hi = self.protocol.value_range()
         out = (q < lo) | (q > hi)
         if out.any():
-            i, j = np.argwhere(out)[0]
-            name = self.protocol.axis_names()[j]
-            raise SafetyError(f"refused before the first frame: {name} sample {i} = "
-                              f"{q[i, j]:.6g} does not fit the {self.protocol.name} frame "
-                              f"([{lo[j]:.6g}, {hi[j]:.6g}] after sign and zero offset)")
+            names = self.protocol.axis_names()
+            bad = [f"{names[j]} sample {i} = {q[i, j]:.6g} does not fit the "
+                   f"{self.protocol.name} frame ([{lo[j]:.6g}, {hi[j]:.6g}] after sign and "
+                   f"zero offset)" for i, j in _first_per_axis(out)[:5]]
+            raise SafetyError("refused before the first frame: " + "; ".join(bad))
         load = self.bus_load()
         if load > self.config.max_bus_load:
             raise SafetyError(self._load_refusal(load))
@@ -706,9 +717,18 @@ class Streamer:
                                                 f"{fb.velocities[j]:.4g} rad/s exceeds "
                                                 f"{self.limits.velocity[j]:.4g}")
         # Following error against the commands around the acknowledged one (a drive may lag
-        # its command by a tick or two).
-        near = [v for seq, _, v in self._sent_hist
-                if self._last_acked_seq - 2 <= seq <= self._last_acked_seq]
+        # its command by a tick or two). Buffered, the acknowledgement is STREAM_STATUS, sent
+        # after its feedback set: a drain that ends between the two holds a feedback set
+        # ahead of the last PLAYED read (seen on a loaded host: the needle 0.25 rad "off").
+        # The set's own 4-bit ACK names its command: the first sent one from the acknowledged
+        # one on (two back for a lagging drive) with that counter.
+        ref = self._last_acked_seq
+        if K and caps.space == "joint":
+            for cand in range(max(0, ref - 2), min(ref + 15, self._seq - 1) + 1):
+                if cand % 16 == fb.ack % 16:
+                    ref = max(ref, cand)
+                    break
+        near = [v for seq, _, v in self._sent_hist if ref - 2 <= seq <= ref]
         if near:
             errs = [float(np.max(np.abs(act - v[:n]))) for v in near]
             err = min(errs)
@@ -749,10 +769,17 @@ class Streamer:
         here = fb.values[: len(first)].copy()
         if plan.space == "pose" and np.dot(here[3:], first[3:]) < 0:
             here[3:] *= -1                       # q and -q: the same orientation
-        err = np.max(np.abs(here - first))
+        off = np.abs(here - first)
+        err = float(np.max(off))
         if err > self.config.start_tolerance:
-            raise SafetyError(f"controller stands {err:.4g} away from the first command "
-                              f"(tolerance {self.config.start_tolerance:g}); nothing streamed")
+            # Name the axis and the unit: the user has to move that axis or fix its zero.
+            j = int(np.argmax(off))
+            names = list(self.protocol.axis_names()) if hasattr(self.protocol, "axis_names") else []
+            axis = names[j] if j < len(names) else f"value {j + 1}"
+            unit = "rad" if plan.space == "joint" else ("m" if j < 3 else "(quaternion)")
+            raise SafetyError(f"controller stands {err:.4g} {unit} away from the first command "
+                              f"on {axis} (tolerance {self.config.start_tolerance:g}); "
+                              f"nothing streamed")
         items = [(i, plan.values[i]) for i in range(start_index, len(plan))]
         return self._stream(plan, items, progress)
 
