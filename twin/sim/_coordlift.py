@@ -164,13 +164,12 @@ def lift_worst_posture(cell, prog, model, arm, c0, q0, *, v_arm, a_arm, margin_f
 
     # the soft maxima are shifted to equal the true maxima at the start; a start already
     # past a limit keeps its level (the retiming that follows enforces the limits)
-    cost.evaluate(c0)
+    sig0 = cost.evaluate(c0)[2]
     q_start = cost.q.copy()
     ks0, _ = limits(q_start, np.einsum("nkm,nmc->nkc", cost.G, model.M))
     true0 = np.array([np.abs(Vop @ q_start / v_arm).max(), np.abs(Aop @ q_start / a_arm).max(),
                       _limit_ratio(q_start, lo, hi, margin_floor)])
     cap = np.maximum(true0, [LIMIT_SHARE, LIMIT_SHARE, 0.0]) + (ks0 - true0)
-    sig0 = cost.evaluate(c0)[2]
     x0 = np.append(c0, float(sig0.min()))
     cons = [{"type": "ineq", "fun": lambda x: evaluate(x)[2],
              "jac": lambda x: evaluate(x)[3]},

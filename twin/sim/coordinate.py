@@ -1259,9 +1259,9 @@ def _retime(cell, arm, q, theta, prog, report, paths=None) -> Cell:
         D = plan.segments[i].path.duration
         near = np.flatnonzero((prog.seg >= i - 1) & (prog.seg <= i + 1))
         path = _joint_path(cell, arm, plan, i, prog, q, near)
-        a_lim, a_ends, spans = _feasible_accelerations(path, D, vmax, amax, cell, i)
-        sol, sampled = _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, a_lim, a_ends,
-                                    spans)
+        a_lim, a_ends, spans, first = _feasible_accelerations(path, D, vmax, amax, cell, i)
+        sol, sampled = _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, a_lim,
+                                             a_ends, spans, first=first)
         segs[i] = replace(s, time_law=sol.law)
         if paths is not None:
             paths[i] = (path, D, vmax, a_lim)
@@ -1286,18 +1286,17 @@ LAW_SPANS = (None, 48, 96)
 def _feasible_accelerations(path, D, vmax, amax, cell, i):
     """The acceleration limits (d,) a timing of the path can keep: ``amax``, raised for an
     arm joint whose seams already need more at the transition's ends (there the timing is
-    pinned to the seams' speed and acceleration); what the ends need (d,); and the knot
-    spans of the law that keeps them (None: the default)."""
+    pinned to the seams' speed and acceleration); what the ends need (d,); the knot spans
+    of the law that keeps them (None: the default); and that law (the retiming's first)."""
     from sewtwin.sim.timeopt import time_optimal_law
 
     def spans_for(a):
         for n in LAW_SPANS:
             try:
-                time_optimal_law(path, D, vmax, a, n_spans=n)
-                return True, n
+                return time_optimal_law(path, D, vmax, a, n_spans=n), n
             except ValueError:
                 pass
-        return False, None
+        return None, None
 
     ends = np.concatenate([np.linspace(0.0, 0.1 * D, 41), np.linspace(0.9 * D, D, 41)])
     need = np.abs(np.asarray(path(ends, 2))).max(axis=0)
@@ -1307,15 +1306,15 @@ def _feasible_accelerations(path, D, vmax, amax, cell, i):
     k = len(amax) - cell.positioner.n_joints
     need[k:] = np.abs(np.asarray(path(np.array([0.0, D]), 2))).max(axis=0)[k:]
     if np.all(need <= amax):
-        ok, n = spans_for(amax)
-        if ok:
-            return amax, need, n
+        sol, n = spans_for(amax)
+        if sol is not None:
+            return amax, need, n, sol
     # a quarter above what the ends need: room for the samples' spline to be tightened
     a = np.where(need > amax, 1.25 * need, amax)
     for _ in range(6):
-        ok, n = spans_for(a)
-        if ok:
-            return a, need, n
+        sol, n = spans_for(a)
+        if sol is not None:
+            return a, need, n, sol
         a = np.where(a > amax, a * 1.25, a) if np.any(a > amax) else a * 1.25
     raise PlanningError(f"transition '{cell.segments[i].name}': no timing keeps the joints "
                         f"within their speed and acceleration limits, even with the limits "
@@ -1324,7 +1323,7 @@ def _feasible_accelerations(path, D, vmax, amax, cell, i):
 
 
 def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
-                          spans=None):
+                          spans=None, first=None):
     """The time-optimal law, tightened until the spline through its samples (and the seams'
     nodes either side) keeps the limits too; never below what the ends need (``a_ends``),
     where no timing can help.
@@ -1334,6 +1333,9 @@ def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
     positioner's samples passing least, else the law whose samples pass least, is taken:
     its continuous timing is within the limits (the positioner's schedule is what the plan
     checks).
+
+    ``first``, when given, is the law at (``vmax``, ``amax``, ``spans``) already solved
+    (:func:`_feasible_accelerations`).
 
     Returns
     -------
@@ -1349,9 +1351,10 @@ def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
     ok = prev = None                   # limits the law kept; the last that failed
     best = None                        # (positioner's worst ratio, law) with the arm's held
     closest = None                     # (worst ratio, law) of any
-    for _ in range(12):
+    for it in range(12):
         try:
-            sol = time_optimal_law(path, D, v_eff, a_eff, n_spans=spans)
+            sol = (first if it == 0 and first is not None else
+                   time_optimal_law(path, D, v_eff, a_eff, n_spans=spans))
         except ValueError as e:
             if ok is None:
                 raise PlanningError(f"transition '{cell.segments[i].name}': {e}",
@@ -1368,8 +1371,7 @@ def _timed_within_samples(cell, prog, i, path, D, q, theta, vmax, amax, a_ends,
         ok = (v_eff, a_eff)
         rv, ra = _sampled_ratios(cell, prog, i, path, sol.law, q, theta, vmax, amax)
         worst = max(rv.max(), ra.max())
-        pinned = (ra > 1.0 + 1e-6) & (a_eff <= 1.01 * a_ends * (1 + 1e-9))
-        held = (rv <= 1.0 + 1e-6) & (pinned | (ra <= 1.0 + 1e-6))
+        held = _held(rv, ra, a_eff, a_ends)
         if held.all():
             # within the limits, or past them only where the seams' ends pin the timing;
             # each tightening took a little more than its step needed: win some back
@@ -1418,8 +1420,15 @@ def _held_law(cell, prog, i, path, D, q, theta, vmax, amax, a_ends, v_eff, a_eff
     if not _sane(sol, D):
         return None
     rv, ra = _sampled_ratios(cell, prog, i, path, sol.law, q, theta, vmax, amax)
+    return sol if _held(rv, ra, a_eff, a_ends).all() else None
+
+
+def _held(rv, ra, a_eff, a_ends) -> np.ndarray:
+    """Per joint column (d,): its samples' spline keeps the speed limit, and the
+    acceleration limit or is past it only where the seams' ends pin the timing (the law's
+    limit ``a_eff`` already at what the ends need, ``a_ends``)."""
     pinned = (ra > 1.0 + 1e-6) & (a_eff <= 1.01 * a_ends * (1 + 1e-9))
-    return sol if np.all((rv <= 1.0 + 1e-6) & (pinned | (ra <= 1.0 + 1e-6))) else None
+    return (rv <= 1.0 + 1e-6) & (pinned | (ra <= 1.0 + 1e-6))
 
 
 def _relaxed(sol, held, failed, try_law, steps: int = 2):
