@@ -1,4 +1,46 @@
+"""Options and checks shared by the subcommands."""
 
+import math
+
+
+def positive_seconds(value: float | None, field: str) -> None:
+    """A command-line duration (s): None (not given) or a positive, finite number.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``field`` (the option).
+    """
+    from sewtwin.errors import ConfigError
+
+    if value is not None and not 0.0 < value < math.inf:
+        raise ConfigError(f"expected a positive, finite number of seconds, got {value!r}",
+                          field=field)
+
+
+def positioner_choice(args) -> tuple[str, float | None]:
+    """``--positioner`` and ``--transition-budget`` (added by :func:`add_positioner_option`),
+    checked before any work.
+
+    Returns
+    -------
+    option : {"cell", "auto", "max-min"}
+    transition_budget_s : float or None, s
+
+    Raises
+    ------
+    ConfigError
+        A budget that is not a positive, finite number of seconds, or one given without
+        ``--positioner auto`` or ``max-min``.
+    """
+    from sewtwin.errors import ConfigError
+
+    budget = args.transition_budget
+    if budget is not None and args.positioner not in ("auto", "max-min"):
+        raise ConfigError("expected with --positioner auto or max-min",
+                          field="--transition-budget")
+    positive_seconds(budget, "--transition-budget")
+    return args.positioner, budget
 
 
 def add_positioner_option(parser) -> None:

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from sewtwin.commands import add_positioner_option
+from sewtwin.commands import add_positioner_option, positioner_choice, positive_seconds
 
 __all__ = ["register", "run"]
 
@@ -41,10 +41,9 @@ def run(args: argparse.Namespace) -> int:
     from sewtwin.sim.check import CHECK_EVERY_S, check_cell
 
     t0 = time.perf_counter()
+    positive_seconds(args.every, "--every")
     every = CHECK_EVERY_S if args.every is None else args.every
-    if not 0 < every < float("inf"):
-        raise ConfigError(f"expected a positive, finite number of seconds, got {args.every!r}",
-                          field="--every")
+    option, budget = positioner_choice(args)
     if args.plot is not None:
         from sewtwin.fileio import check_output
 
@@ -53,8 +52,7 @@ def run(args: argparse.Namespace) -> int:
     cell = load_cell(args.cell)
     from sewtwin.sim.coordinate import apply_positioner_option, summary_lines
 
-    cell, report = apply_positioner_option(
-        cell, args.positioner, transition_budget_s=args.transition_budget)
+    cell, report = apply_positioner_option(cell, option, transition_budget_s=budget)
     res = check_cell(cell, every_s=every)
     traj = res.plan.trajectory
     print(f"cell        {cell.name} ({cell.path})")

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from sewtwin.commands import add_positioner_option
+from sewtwin.commands import add_positioner_option, positioner_choice
 from sewtwin.errors import ConfigError
 
 __all__ = ["register", "run"]
@@ -47,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
     if out.suffix.lower() not in (".csv", ".json"):
         raise ConfigError("expected an output file ending in .csv or .json", file=out,
                           field="--out")
+    option, budget = positioner_choice(args)
     # before any work: the output must be writable and must not replace the cell
     check_output(out, inputs=[args.cell])
     if args.plot:
@@ -55,8 +56,7 @@ def run(args: argparse.Namespace) -> int:
     cell = load_cell(args.cell)
     from sewtwin.sim.coordinate import apply_positioner_option, summary_lines
 
-    cell, report = apply_positioner_option(
-        cell, args.positioner, transition_budget_s=args.transition_budget)
+    cell, report = apply_positioner_option(cell, option, transition_budget_s=budget)
     plan = make_plan(cell, feed_method=args.feed_method, orientation=args.orientation)
     traj = plan.trajectory
     if args.joints:

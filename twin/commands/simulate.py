@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from sewtwin.commands import add_positioner_option
+from sewtwin.commands import add_positioner_option, positioner_choice
 
 __all__ = ["register", "run"]
 
@@ -51,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
             if given:
                 raise ConfigError("expected without --trajectory (the trajectory file's "
                                   "positioner angles are run as they are)", field=flag)
+    option, budget = positioner_choice(args)
     # before any work: the report folder must be new, empty or an older report, writable,
     # and must not hold the inputs
     check_output(args.out, inputs=[args.cell, args.trajectory], folder=True,
@@ -65,8 +66,7 @@ def run(args: argparse.Namespace) -> int:
         from sewtwin.plan import plan_cell
         from sewtwin.sim.coordinate import apply_positioner_option
 
-        cell, report = apply_positioner_option(
-            cell, args.positioner, transition_budget_s=args.transition_budget)
+        cell, report = apply_positioner_option(cell, option, transition_budget_s=budget)
         traj = plan_cell(cell)
     return _simulate_and_report(args, cell, traj, report)
 

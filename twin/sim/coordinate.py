@@ -206,20 +206,14 @@ def apply_positioner_option(cell: Cell, option: str | None, progress=None,
 
     Raises
     ------
-    ConfigError
-        ``transition_budget_s`` not a positive finite number, or given without ``auto`` or
-        ``max-min``.
+    ValueError
+        ``transition_budget_s`` without ``auto`` or ``max-min`` (the commands check their
+        options first: :func:`sewtwin.commands.positioner_choice`).
     """
     every = option in ("auto", "max-min")
-    if transition_budget_s is not None:
-        from sewtwin.errors import ConfigError
-
-        if not every:
-            raise ConfigError("expected with --positioner auto or max-min",
-                              field="--transition-budget")
-        if not 0.0 < transition_budget_s < math.inf:
-            raise ConfigError(f"expected a positive, finite number of seconds, got "
-                              f"{transition_budget_s!r}", field="--transition-budget")
+    if transition_budget_s is not None and not every:
+        raise ValueError(f"Expected a transition budget with option 'auto' or 'max-min', "
+                         f"got {option!r}")
     if not every and not needs_coordination(cell):
         return cell, None
     from sewtwin.plan_checks import located
