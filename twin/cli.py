@@ -126,10 +126,7 @@ def _main(argv: list[str] | None) -> int:
         print(f"{who}: error: {e.one_line()}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print(f"{who}: interrupted", file=sys.stderr)
-        if argv is None:
-            _exit_interrupted()
-        return EXIT_INTERRUPTED
+        return _interrupt_exit(who, argv)
     except MemoryError:
         print(f"{who}: error: out of memory (the input asks for more than this machine has)",
               file=sys.stderr)
@@ -141,10 +138,7 @@ def _main(argv: list[str] | None) -> int:
     except Exception as e:  # noqa: BLE001 - a bug: one line for the user, traceback on demand
         if _interrupted(e):
             # a Ctrl-C inside a C extension's initialisation surfaces as its ImportError
-            print(f"{who}: interrupted", file=sys.stderr)
-            if argv is None:
-                _exit_interrupted()
-            return EXIT_INTERRUPTED
+            return _interrupt_exit(who, argv)
         if _debug():
             raise
         msg = " ".join(str(e).split())[:300]
@@ -156,6 +150,14 @@ def _main(argv: list[str] | None) -> int:
             with _suppress_interrupt():
                 sys.stdout.flush()
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _interrupt_exit(who: str, argv) -> int:
+    """Say the command was interrupted; 130 (the console script ends here with it)."""
+    print(f"{who}: interrupted", file=sys.stderr)
+    if argv is None:
+        _exit_interrupted()
+    return EXIT_INTERRUPTED
 
 
 def _interrupted(e: BaseException) -> bool:
