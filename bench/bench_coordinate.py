@@ -25,25 +25,12 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
-
 from sewtwin.cell import load_cell
 from sewtwin.sim.coordinate import coordinate_cell
-from sewtwin.sim.feasibility import joint_spline
 from sewtwin.sim.simulate import simulate
 
-from _coordbench import CELLS, save_figure  # bench/ is the script's folder
+from _coordbench import CELLS, peaks, save_figure  # bench/ is the script's folder
 
-
-
-def peaks(traj) -> dict:
-    """Peak joint speed / acceleration (rad/s, rad/s^2) of the twin's joint spline."""
-    sp = joint_spline(traj.t, traj.joints, traj.sewing)
-    tt = np.linspace(traj.t[0], traj.t[-1], 40001)
-    i = np.clip(np.searchsorted(traj.t, tt, side="right") - 1, 0, len(traj.t) - 2)
-    sew = traj.sewing[i] & traj.sewing[i + 1]
-    qd, qdd = np.abs(sp(tt, 1)), np.abs(sp(tt, 2))
-    return dict(qd=qd.max(), qdd=qdd.max(), qd_sew=qd[sew].max(), qdd_sew=qdd[sew].max())
 
 
 def row_values(r) -> dict:

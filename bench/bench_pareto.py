@@ -53,7 +53,7 @@ from sewtwin.cell import SewSegment, TransitionSegment, load_cell
 from sewtwin.sim import _coordgrid as G
 from sewtwin.sim.coordinate import _arm, _program, coordinate_cell, make_auto
 
-from _coordbench import CELLS, save_figure  # bench/ is the script's folder
+from _coordbench import CELLS, peaks, save_figure  # bench/ is the script's folder
 
 STAGE_S = 0.5
 STEPS_PER_STAGE = 5          # grid cells the positioner crosses in one stage at full speed
@@ -187,7 +187,6 @@ def front(cell, margin: float):
 
 def realised(cell, budgets) -> list[dict]:
     """The optimiser's results: (label, cycle s, sigma, margin, peak speed, peak accel)."""
-    from sewtwin.sim.feasibility import joint_spline
     from sewtwin.sim.simulate import simulate
 
     out = []
@@ -198,13 +197,11 @@ def realised(cell, budgets) -> list[dict]:
         c = cell if start is None else coordinate_cell(
             cell, every_segment=True, start=start, transition_budget_s=budget).cell
         r = simulate(c, mode="kinematic")
-        tr = r.trajectory
-        sp = joint_spline(tr.t, tr.joints, tr.sewing)
-        tt = np.linspace(tr.t[0], tr.t[-1], 20001)
-        out.append(dict(label=label, cycle=float(tr.t[-1]),
+        p = peaks(r.trajectory, n=20001)
+        out.append(dict(label=label, cycle=float(r.trajectory.t[-1]),
                         sigma=r.metrics["posture"]["sigma_min_sewing"],
                         margin=r.metrics["ik"]["joint_limit_margin_rad"],
-                        qd=float(np.abs(sp(tt, 1)).max()), qdd=float(np.abs(sp(tt, 2)).max()),
+                        qd=float(p["qd"]), qdd=float(p["qdd"]),
                         passed=all(x.passed for x in r.checks)))
     return out
 
