@@ -206,17 +206,25 @@ class DbcController:
         elif msg.name.startswith("JOINT_CMD_") and msg.name != "JOINT_CMD_FD" and not self.fd:
             self._on_command(fid, sig, now)
 
-    def _on_command(self, fid: int, sig: dict, now: float) -> None:
+    def _counted(self, fid: int, sig: dict, now: float) -> int | None:
+        """A command frame's COUNTER, checked +1 mod 16 against the frame's last one (the
+        first command is recorded); None after an E2E fault."""
         counter = int(sig["COUNTER"])
         prev = self._last_counter.get(fid)
         if prev is not None and counter != (prev + 1) % 16:
             self.rec.e2e_errors.append(("counter", fid, prev, counter))
             self._fault(FAULT_E2E)
-            return
+            return None
         self._last_counter[fid] = counter
         if self.rec.first_command_at is None:
             self.rec.first_command_at = now
             self.rec.order.append(("command", now))
+        return counter
+
+    def _on_command(self, fid: int, sig: dict, now: float) -> None:
+        counter = self._counted(fid, sig, now)
+        if counter is None:
+            return
         k = fid - 0x100
         values = ([sig["Q9"]] if k == 4 else [sig[f"Q{2 * k + 1}"], sig[f"Q{2 * k + 2}"]])
         self._pending[fid] = (counter, int(sig["MODE"]), values)
@@ -234,16 +242,9 @@ class DbcController:
     def _on_pose_command(self, fid: int, sig: dict, now: float) -> None:
         """Pose space: POSE_CMD_1..3 = (X, Y), (Z, QA), (QB, QC); QDROP names the left-out
         largest quaternion component, sent positive (docs/drivers.md, DBC comments)."""
-        counter = int(sig["COUNTER"])
-        prev = self._last_counter.get(fid)
-        if prev is not None and counter != (prev + 1) % 16:
-            self.rec.e2e_errors.append(("counter", fid, prev, counter))
-            self._fault(FAULT_E2E)
+        counter = self._counted(fid, sig, now)
+        if counter is None:
             return
-        self._last_counter[fid] = counter
-        if self.rec.first_command_at is None:
-            self.rec.first_command_at = now
-            self.rec.order.append(("command", now))
         self._pending[fid] = (counter, sig)
         if fid != 0x112 or any(i not in self._pending for i in (0x110, 0x111, 0x112)):
             return
@@ -260,16 +261,9 @@ class DbcController:
 
     def _on_fd_command(self, fid: int, sig: dict, now: float) -> None:
         """CAN FD layout: every slot of one sample in JOINT_CMD_FD (a set in one frame)."""
-        counter = int(sig["COUNTER"])
-        prev = self._last_counter.get(fid)
-        if prev is not None and counter != (prev + 1) % 16:
-            self.rec.e2e_errors.append(("counter", fid, prev, counter))
-            self._fault(FAULT_E2E)
+        counter = self._counted(fid, sig, now)
+        if counter is None:
             return
-        self._last_counter[fid] = counter
-        if self.rec.first_command_at is None:
-            self.rec.first_command_at = now
-            self.rec.order.append(("command", now))
         values = [sig[f"Q{j + 1}"] for j in range(self.n_axes)]
         self._accept((counter, int(sig["MODE"]), values), now)
 

@@ -533,9 +533,20 @@ def sewtwin_root():
     return Path(sewtwin.calibration.__file__).resolve().parent.parent
 
 
+def _error_and_sigma(res: dict, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A calibration result's error [omega, v] (6,) rad and m against the true
+    T_world_temp (docs: T_true = (Exp(omega) R, t + v), omega about world axes), and the
+    1-sigma (6,) of its reported covariance."""
+    from scipy.spatial.transform import Rotation
+
+    R_est = Rotation.from_quat(res["T_world_temp"]["quaternion_xyzw"])
+    x = np.concatenate([(Rotation.from_matrix(truth[:3, :3]) * R_est.inv()).as_rotvec(),
+                        truth[:3, 3] - np.array(res["T_world_temp"]["position_m"])])
+    return x, np.sqrt(np.diag(np.array(res["covariance_rad_m"])))
+
+
 def test_calibrate_own_images_recovers_truth_within_its_sigma(cal_session, tmp_path):
     import yaml
-    from scipy.spatial.transform import Rotation
 
     root, truth = cal_session
     out = tmp_path / "result.yaml"
@@ -543,14 +554,9 @@ def test_calibrate_own_images_recovers_truth_within_its_sigma(cal_session, tmp_p
                                str(root / "camera.yaml"), "--out", str(out)])
     assert rc == 0, stdout + err
     res = yaml.safe_load(out.read_text())
-    p = np.array(res["T_world_temp"]["position_m"])
-    R_est = Rotation.from_quat(res["T_world_temp"]["quaternion_xyzw"])
-    # docs: covariance of [omega, v], T_true = (Exp(omega) R, t + v), omega about world axes.
-    omega = (Rotation.from_matrix(truth[:3, :3]) * R_est.inv()).as_rotvec()
-    v = truth[:3, 3] - p
-    x = np.concatenate([omega, v])
+    x, sig = _error_and_sigma(res, truth)
+    omega, v = x[:3], x[3:]
     C = np.array(res["covariance_rad_m"])
-    sig = np.sqrt(np.diag(C))
     assert np.all(np.abs(x) <= 3.5 * sig), (x / sig)
     assert float(x @ np.linalg.solve(C, x)) < 22.5                # chi^2(6) at 99.9 %
     assert np.max(np.abs(v)) < 5e-5 and np.degrees(np.max(np.abs(omega))) < 0.01
@@ -1044,10 +1050,7 @@ def test_calibrate_eye_in_hand_from_docs(tmp_path):
     assert rc == 0, stdout + err
     res = yaml.safe_load(out.read_text())
     assert res["mode"] == "eye_in_hand"
-    R_est = Rotation.from_quat(res["T_world_temp"]["quaternion_xyzw"])
-    x = np.concatenate([(Rotation.from_matrix(truth[:3, :3]) * R_est.inv()).as_rotvec(),
-                        truth[:3, 3] - np.array(res["T_world_temp"]["position_m"])])
-    sig = np.sqrt(np.diag(np.array(res["covariance_rad_m"])))
+    x, sig = _error_and_sigma(res, truth)
     assert np.all(np.abs(x) <= 3.5 * sig), x / sig
     fc = res["T_flange_cam"]
     assert np.max(np.abs(np.array(fc["position_m"]) - T_flange_cam[:3, 3])) < 1e-4
@@ -1215,11 +1218,8 @@ def test_calibrate_intrinsics_from_own_board_images(cal_session, tmp_path):
     assert rc == 0, out + err
     res = yaml.safe_load(res_path.read_text())
     assert res["intrinsics_mode"] == "refine"
-    R_est = Rotation.from_quat(res["T_world_temp"]["quaternion_xyzw"])
-    x = np.concatenate([(Rotation.from_matrix(T_true[:3, :3]) * R_est.inv()).as_rotvec(),
-                        T_true[:3, 3] - np.array(res["T_world_temp"]["position_m"])])
-    s = np.sqrt(np.diag(np.array(res["covariance_rad_m"])))
-    assert np.all(np.abs(x) <= 3.5 * s), x / s
+    x, sig = _error_and_sigma(res, T_true)
+    assert np.all(np.abs(x) <= 3.5 * sig), x / sig
 
 
 def test_marker_sheets_print_at_scale(tmp_path):
@@ -1322,9 +1322,6 @@ def test_calibrate_with_own_layout_of_single_markers(tmp_path):
                                str(tmp_path / "layout.yaml"), "--out", str(out)])
     assert rc == 0, stdout + err
     res = yaml.safe_load(out.read_text())
-    R_est = Rotation.from_quat(res["T_world_temp"]["quaternion_xyzw"])
-    x = np.concatenate([(Rotation.from_matrix(truth[:3, :3]) * R_est.inv()).as_rotvec(),
-                        truth[:3, 3] - np.array(res["T_world_temp"]["position_m"])])
-    sig = np.sqrt(np.diag(np.array(res["covariance_rad_m"])))
+    x, sig = _error_and_sigma(res, truth)
     assert np.all(np.abs(x) <= 3.5 * sig), x / sig
     assert np.max(np.abs(x[3:])) < 1e-4
