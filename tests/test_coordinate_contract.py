@@ -54,6 +54,24 @@ def _read_plan(path) -> dict:
     return out
 
 
+def _plan_ok(tmp_path, cell: dict, *options, name: str = "cell.yaml") -> dict:
+    """Write ``cell`` as ``name``, ``sewtwin plan`` it with ``options`` (exit 0 asserted) and
+    read the plan output's columns."""
+    path = _write(tmp_path, cell, name)
+    out = tmp_path / (path.stem + ".csv")
+    rc, err, _ = run_cli(["plan", path, "--out", out, *options])
+    assert rc == 0, err
+    return _read_plan(out)
+
+
+def _normal_angle_deg(plan: dict, direction) -> np.ndarray:
+    """Angle (n,) deg of the outward fabric normal at the needle (-needle Z, from the plan's
+    world quaternions) from a world direction."""
+    R = Rotation.from_quat(np.column_stack([plan[k] for k in ("qx", "qy", "qz", "qw")]))
+    n_world = -R.as_matrix()[:, :, 2]             # needle Z = -(outward fabric normal)
+    return np.degrees(np.arccos(np.clip(n_world @ np.asarray(direction, float), -1, 1)))
+
+
 def _num(x) -> float:
     return float(eval(x, {"pi": math.pi})) if isinstance(x, str) else float(x)
 
@@ -204,11 +222,8 @@ def test_an_infeasible_auto_problem_names_its_segment_never_exit_3(tmp_path, wid
 def test_auto_on_the_hat_keeps_the_positioner_limits_in_the_plan_output(tmp_path):
     """The retimed transition's samples too: a spline through them passed theta1's 2 rad/s^2
     by 8 % while the schedule itself kept it."""
-    cell = _write(tmp_path, copy.deepcopy(HAT))
-    out = tmp_path / "plan.csv"
-    rc, err, _ = run_cli(["plan", cell, "--out", out, "--positioner", "auto"])
-    assert rc == 0, err
-    _assert_plan_keeps_the_contract(HAT, _read_plan(out))
+    plan = _plan_ok(tmp_path, copy.deepcopy(HAT), "--positioner", "auto")
+    _assert_plan_keeps_the_contract(HAT, plan)
 
 
 def test_auto_seam_after_a_blend_and_a_slow_positioner(tmp_path):
@@ -219,11 +234,7 @@ def test_auto_seam_after_a_blend_and_a_slow_positioner(tmp_path):
     d["segments"][2]["positioner"] = {"auto": {"margin_rad": 0.4}}
     d["positioner"]["max_velocity_rad_per_s"] = [0.6, 0.6]
     d["positioner"]["max_acceleration_rad_per_s2"] = [0.8, 0.8]
-    cell = _write(tmp_path, d)
-    out = tmp_path / "plan.csv"
-    rc, err, _ = run_cli(["plan", cell, "--out", out])
-    assert rc == 0, err
-    plan = _read_plan(out)
+    plan = _plan_ok(tmp_path, d)
     _assert_plan_keeps_the_contract(d, plan)
     brim = np.flatnonzero(plan["segment"] == "brim")
     np.testing.assert_allclose([plan["theta1"][brim[0]], plan["theta2"][brim[0]]], [0, 0],
@@ -237,24 +248,13 @@ def test_prefer_normal_is_held_within_its_cone_where_the_arm_allows(tmp_path, co
     d = _brim()
     d["segments"][0]["positioner"] = {"auto": {"prefer_normal": [-1, 0, 0],
                                                "cone_deg": cone_deg}}
-    cell = _write(tmp_path, d)
-    out = tmp_path / "plan.csv"
-    rc, err, _ = run_cli(["plan", cell, "--out", out])
-    assert rc == 0, err
-    plan = _read_plan(out)
-    R = Rotation.from_quat(np.column_stack([plan[k] for k in ("qx", "qy", "qz", "qw")]))
-    n_world = -R.as_matrix()[:, :, 2]             # needle Z = -(outward fabric normal)
-    alpha = np.degrees(np.arccos(np.clip(n_world @ [-1.0, 0.0, 0.0], -1, 1)))
-    sew = plan["sewing"].astype(bool)
-    assert alpha[sew].max() <= cone_deg
+    plan = _plan_ok(tmp_path, d)
+    alpha = _normal_angle_deg(plan, [-1.0, 0.0, 0.0])
+    assert alpha[plan["sewing"].astype(bool)].max() <= cone_deg
     # and without the preference the normal wanders well outside that cone
     d["segments"][0]["positioner"] = {"auto": {}}
-    free = _write(tmp_path, d, "free.yaml")
-    rc, err, _ = run_cli(["plan", free, "--out", tmp_path / "free.csv"])
-    assert rc == 0, err
-    plan = _read_plan(tmp_path / "free.csv")
-    R = Rotation.from_quat(np.column_stack([plan[k] for k in ("qx", "qy", "qz", "qw")]))
-    alpha = np.degrees(np.arccos(np.clip(-R.as_matrix()[:, :, 2] @ [-1.0, 0.0, 0.0], -1, 1)))
+    plan = _plan_ok(tmp_path, d, name="free.yaml")
+    alpha = _normal_angle_deg(plan, [-1.0, 0.0, 0.0])
     assert alpha[plan["sewing"].astype(bool)].max() > cone_deg + 5
 
 
@@ -269,11 +269,7 @@ def test_two_auto_seams_back_to_back_join_c2(tmp_path):
     a2.update(name="brim-b", points_m=b["points_m"][7:], key_poses={"every_m": 0.02},
               positioner={"auto": {"margin_rad": 0.3}})
     d["segments"] = [a1, a2]
-    cell = _write(tmp_path, d)
-    out = tmp_path / "plan.csv"
-    rc, err, _ = run_cli(["plan", cell, "--out", out])
-    assert rc == 0, err
-    plan = _read_plan(out)
+    plan = _plan_ok(tmp_path, d)
     _assert_plan_keeps_the_contract(d, plan)
 
 
@@ -288,11 +284,8 @@ def test_a_three_joint_positioner_auto_seam(tmp_path):
                {"alpha_rad": "pi/2", "a_m": 0.0, "d_m": 0.0, "theta_offset_rad": 0.0}],
         "lower_rad": [-3.0, -6.5, -1.75], "upper_rad": [3.0, 6.5, 1.75],
         "max_velocity_rad_per_s": [0.5, 1.0, 1.0]}
-    cell = _write(tmp_path, d)
-    out = tmp_path / "plan.csv"
-    rc, err, _ = run_cli(["plan", cell, "--out", out])
-    assert rc == 0, err
-    _assert_plan_keeps_the_contract(d, _read_plan(out))
+    plan = _plan_ok(tmp_path, d)
+    _assert_plan_keeps_the_contract(d, plan)
 
 
 def test_a_slow_positioner_keeps_its_node_to_node_speeds(tmp_path):
@@ -303,11 +296,7 @@ def test_a_slow_positioner_keeps_its_node_to_node_speeds(tmp_path):
     d = copy.deepcopy(HAT)
     d["positioner"]["max_velocity_rad_per_s"] = [0.5, 0.4]
     d["positioner"]["max_acceleration_rad_per_s2"] = [0.6, 0.5]
-    cell = _write(tmp_path, d)
-    out = tmp_path / "plan.csv"
-    rc, err, _ = run_cli(["plan", cell, "--out", out, "--positioner", "auto"])
-    assert rc == 0, err
-    plan = _read_plan(out)
+    plan = _plan_ok(tmp_path, d, "--positioner", "auto")
     th = np.column_stack([plan["theta1"], plan["theta2"]])
     chord = np.abs(np.diff(th, axis=0)) / np.diff(plan["t"])[:, None]
     assert np.all(chord <= np.array([0.5, 0.4]))
@@ -323,8 +312,5 @@ def test_a_redundant_arm_plans_with_auto(tmp_path):
                 "base": {"position_m": [0.1, 0.2, 0.2], "quaternion_xyzw": [0, 0, 0, 1]},
                 "flange_link": "lbr_iiwa_link_7",
                 "tool": {"position_m": [0, 0, 0.2], "quaternion_xyzw": [0, 0, 0, 1]}}
-    cell = _write(tmp_path, d)
-    out = tmp_path / "plan.csv"
-    rc, err, _ = run_cli(["plan", cell, "--out", out, "--positioner", "auto"])
-    assert rc == 0, err
-    _assert_plan_keeps_the_contract(d, _read_plan(out))
+    plan = _plan_ok(tmp_path, d, "--positioner", "auto")
+    _assert_plan_keeps_the_contract(d, plan)
